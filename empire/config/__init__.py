@@ -1,0 +1,27 @@
+"""Typed configs and their YAML presets (`tiny`, `paper`)."""
+
+from empire.config.loader import (
+    ConfigError,
+    available_presets,
+    config_to_dict,
+    load_config,
+    save_config,
+)
+from empire.config.schema import (
+    ActorConfig,
+    DataConfig,
+    EmpireConfig,
+    EvalConfig,
+    HandsConfig,
+    PlannerConfig,
+    ServeConfig,
+    SyntheticConfig,
+    TrackingConfig,
+    TrainConfig,
+)
+
+__all__ = [
+    "ActorConfig", "ConfigError", "DataConfig", "EmpireConfig", "EvalConfig", "HandsConfig",
+    "PlannerConfig", "ServeConfig", "SyntheticConfig", "TrackingConfig", "TrainConfig",
+    "available_presets", "config_to_dict", "load_config", "save_config",
+]

@@ -1,0 +1,159 @@
+"""Typed configuration: one frozen dataclass per concern, gathered in `EmpireConfig`.
+
+The YAML presets in `presets/` fill these; `empire.config.load_config` validates every key
+against the fields declared here, so a typo fails at load time with the closest valid name.
+Defaults are the paper's published settings (`paper` preset); `tiny` overrides what a CPU
+run needs to finish in minutes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class SyntheticConfig:
+    """Procedural EgoDex-format recordings (`empire.data.synthetic`)."""
+
+    recordings: int = 8
+    seed: int = 0
+    splits: tuple[str, ...] = ("part1", "test")
+    # Video resolution; intrinsics are EgoDex's, scaled to this size.
+    width: int = 256
+    height: int = 144
+    # Task instances (one per forecasting window) per episode, and episodes per recording.
+    windows_per_episode: tuple[int, int] = (1, 3)
+    episodes_per_recording: tuple[int, int] = (1, 2)
+    # Frames with both hands out of view between two episodes (longer than episode_gap_frames).
+    gap_frames: int = 24
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """EgoDex reading, episode splitting and forecasting windows (paper, Dataset (B))."""
+
+    source_fps: int = 30
+    target_fps: int = 12
+    # A window spans 5 s: `window_frames` source frames from its observation frame to the
+    # last future frame, sampled at target_fps into `future_frames` future poses.
+    window_frames: int = 150
+    future_frames: int = 60
+    # A hand is valid in a frame when its wrist confidence reaches this and its 21 joints are
+    # finite. Files without a /confidences group are judged on finiteness alone.
+    min_hand_confidence: float = 0.5
+    # Episode rule: a run of at least this many frames with neither hand valid, or a camera
+    # jump larger than max_camera_step_m between two frames, ends an episode.
+    episode_gap_frames: int = 15
+    max_camera_step_m: float = 0.25
+    # A window is kept when at least this fraction of its 61 sampled frames has a valid hand
+    # and its observation frame has one.
+    min_valid_fraction: float = 0.5
+    # The observation is a video frame: recordings without video yield no windows unless off.
+    require_video: bool = True
+    train_splits: tuple[str, ...] = ("part1", "part2", "part3", "part4", "part5")
+    test_splits: tuple[str, ...] = ("test",)
+    synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
+
+    def __post_init__(self) -> None:
+        if self.window_frames * self.target_fps != self.future_frames * self.source_fps:
+            raise ValueError(
+                f"data.window_frames={self.window_frames} at {self.source_fps} fps does not give "
+                f"data.future_frames={self.future_frames} at {self.target_fps} fps"
+            )
+
+    @property
+    def source_step(self) -> float:
+        """Source frames between two sampled frames (2.5 for 30 -> 12 fps)."""
+        return self.source_fps / self.target_fps
+
+
+@dataclass(frozen=True)
+class HandsConfig:
+    """MANO model and the sequence-level skeleton-to-MANO fit (paper, Dataset (A))."""
+
+    mano_dir: str = ""
+    num_pca_comps: int = 15
+    fit_iterations: int = 500
+    fit_lr: float = 0.01
+    weight_joint: float = 100.0
+    weight_smooth: float = 0.2
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Stage I planner: PaliGemma-2 with depth and FoV tokens (paper, Method, Stage I)."""
+
+    pretrained: str = "google/paligemma2-3b-mix-224"
+    image_size: int = 224
+    num_image_tokens: int = 256
+    depth_encoder: str = "depth-anything/DA3METRIC-LARGE"
+    depth_feature_dim: int = 1024
+    depth_grid: int = 16
+    max_plan_tokens: int = 96
+
+
+@dataclass(frozen=True)
+class ActorConfig:
+    """Stage II actor: flow-matching DiT (paper, Method, Stage II; DiT-B)."""
+
+    depth: int = 12
+    width: int = 768
+    heads: int = 12
+    condition_dropout: float = 0.1
+    euler_steps: int = 4
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation shared by both stages; per-stage values where the paper gives them."""
+
+    stage1_epochs: int = 1
+    stage1_lr: float = 1.0e-5
+    stage2_epochs: int = 4
+    stage2_lr: float = 1.0e-4
+    global_batch_size: int = 64
+    weight_decay: float = 0.1
+    grad_clip: float = 1.0
+    zero_stage: int = 2
+    num_workers: int = 8
+    use_gpu: bool = True
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class ServeConfig:
+    """Ray Serve deployments of planner and actor."""
+
+    host: str = "127.0.0.1"
+    port: int = 8000
+    planner_replicas: int = 1
+    actor_replicas: int = 1
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation protocol (paper, Experiment, Evaluation Protocol and Metrics)."""
+
+    num_samples: int = 8
+    euler_steps: int = 4
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    """MLflow: SQLite under the run directory unless MLFLOW_TRACKING_URI names a server."""
+
+    experiment: str = "empire"
+    tracking_uri: str = ""
+
+
+@dataclass(frozen=True)
+class EmpireConfig:
+    preset: str = "paper"
+    data: DataConfig = field(default_factory=DataConfig)
+    hands: HandsConfig = field(default_factory=HandsConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    actor: ActorConfig = field(default_factory=ActorConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    serve: ServeConfig = field(default_factory=ServeConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)

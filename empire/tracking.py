@@ -1,0 +1,50 @@
+"""MLflow tracking for every job: local SQLite under the run directory unless configured.
+
+Precedence for the tracking URI: the `MLFLOW_TRACKING_URI` environment variable (a server),
+then `tracking.tracking_uri` in the config, then `sqlite:///<run_dir>/mlflow.db`. MLflow 3
+refuses the plain file store, so the local default is SQLite (REFERENCE.md section 5).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from empire.config import EmpireConfig, config_to_dict, save_config
+
+
+def tracking_uri(cfg: EmpireConfig, run_dir: Path | str) -> str:
+    if os.environ.get("MLFLOW_TRACKING_URI"):
+        return os.environ["MLFLOW_TRACKING_URI"]
+    if cfg.tracking.tracking_uri:
+        return cfg.tracking.tracking_uri
+    return f"sqlite:///{Path(run_dir).resolve() / 'mlflow.db'}"
+
+
+def flatten(tree: dict, prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(flatten(value, f"{name}."))
+        else:
+            out[name] = value
+    return out
+
+
+@contextlib.contextmanager
+def mlflow_run(cfg: EmpireConfig, run_dir: Path | str, run_name: str) -> Iterator[Any]:
+    """Start an MLflow run with the resolved config logged as params and as an artifact."""
+    import mlflow
+
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    mlflow.set_tracking_uri(tracking_uri(cfg, run_dir))
+    mlflow.set_experiment(cfg.tracking.experiment)
+    with mlflow.start_run(run_name=run_name) as run:
+        mlflow.log_params({k: str(v)[:500] for k, v in flatten(config_to_dict(cfg)).items()})
+        mlflow.log_artifact(str(save_config(cfg, run_dir / "config.yaml")))
+        yield run

@@ -1,0 +1,66 @@
+"""Shared fixtures: the real EgoDex sample (read in place, never copied into the repo) and a
+small synthetic EgoDex-format dataset generated once per test session."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+from empire.config import SyntheticConfig, load_config
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE_ROOT = Path(os.environ.get("EMPIRE_EGODEX_SAMPLE", REPO.parent / "shared" / "egodex-sample"))
+
+# What the sample holds (its README): frames per recording and whether the video is there.
+SAMPLE_RECORDINGS = {
+    "add_remove_lid/0.hdf5": (94, True),
+    "add_remove_lid/1.hdf5": (266, False),
+    "basic_pick_and_place/0.hdf5": (126, True),
+    "basic_pick_and_place/1.hdf5": (160, True),
+    "open_close/1.hdf5": (171, True),
+    "insert_remove/1.hdf5": (666, False),
+}
+
+
+@pytest.fixture(scope="session")
+def sample_root() -> Path:
+    if not (SAMPLE_ROOT / "open_close" / "1.hdf5").exists():
+        pytest.fail(f"the EgoDex sample is not at {SAMPLE_ROOT}; set EMPIRE_EGODEX_SAMPLE to its folder")
+    return SAMPLE_ROOT
+
+
+@pytest.fixture(scope="session")
+def tiny_config():
+    return load_config("tiny")
+
+
+@pytest.fixture(scope="session")
+def synthetic_root(tmp_path_factory, tiny_config) -> Path:
+    """Four recordings (one per task), two splits, at the tiny preset's resolution."""
+    from empire.data.synthetic import generate
+
+    root = tmp_path_factory.mktemp("synthetic")
+    cfg = SyntheticConfig(**{**tiny_config.data.synthetic.__dict__, "recordings": 4, "seed": 7,
+                             "splits": ("part1",)})
+    generate(root, cfg, tiny_config.data)
+    return root
+
+
+@pytest.fixture
+def sample_copy(tmp_path, sample_root):
+    """Copy one sample recording (with its video) into a temp dir so a test can damage it."""
+
+    def copy(relative: str) -> Path:
+        src = sample_root / relative
+        dst = tmp_path / "split" / src.parent.name / src.name
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(src, dst)
+        if src.with_suffix(".mp4").exists():
+            shutil.copy(src.with_suffix(".mp4"), dst.with_suffix(".mp4"))
+        dst.chmod(0o644)
+        return dst
+
+    return copy

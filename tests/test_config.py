@@ -1,0 +1,79 @@
+import dataclasses
+
+import pytest
+
+from empire.config import ConfigError, EmpireConfig, available_presets, load_config, save_config
+
+
+def test_presets_exist_and_paper_holds_the_published_settings():
+    assert {"paper", "tiny"} <= set(available_presets())
+    cfg = load_config("paper")
+    assert cfg.preset == "paper"
+    assert (cfg.data.window_frames, cfg.data.future_frames, cfg.data.source_fps, cfg.data.target_fps) == (150, 60, 30, 12)
+    assert (cfg.hands.num_pca_comps, cfg.hands.fit_iterations, cfg.hands.fit_lr) == (15, 500, 0.01)
+    assert (cfg.hands.weight_joint, cfg.hands.weight_smooth) == (100.0, 0.2)
+    assert (cfg.train.stage1_lr, cfg.train.global_batch_size, cfg.train.weight_decay) == (1e-5, 64, 0.1)
+    assert (cfg.actor.depth, cfg.actor.width, cfg.actor.heads) == (12, 768, 12)
+    assert cfg.eval.num_samples == 8
+    assert cfg.data.train_splits == ("part1", "part2", "part3", "part4", "part5")
+
+
+def test_tiny_inherits_paper_and_overrides_what_cpu_needs():
+    paper, tiny = load_config("paper"), load_config("tiny")
+    assert tiny.preset == "tiny"
+    assert tiny.data.window_frames == paper.data.window_frames  # inherited
+    assert tiny.train.use_gpu is False and paper.train.use_gpu is True
+    assert tiny.actor.width < paper.actor.width
+
+
+def test_overrides_are_typed():
+    cfg = load_config("tiny", ["data.min_hand_confidence=0.7", "train.zero_stage=3",
+                               "data.synthetic.splits=[part2,test]", "data.require_video=false"])
+    assert cfg.data.min_hand_confidence == 0.7
+    assert cfg.train.zero_stage == 3
+    assert cfg.data.synthetic.splits == ("part2", "test")
+    assert cfg.data.require_video is False
+
+
+def test_unknown_key_names_the_closest_valid_one():
+    with pytest.raises(ConfigError, match=r"data\.window_frame.*did you mean 'data\.window_frames'"):
+        load_config("tiny", ["data.window_frame=10"])
+    with pytest.raises(ConfigError, match="did you mean 'planner'"):
+        load_config("tiny", ["planer.image_size=10"])
+
+
+def test_unknown_preset_suggests(tmp_path):
+    with pytest.raises(ConfigError, match="did you mean 'tiny'"):
+        load_config("tinyy")
+
+
+def test_wrong_types_fail_with_the_key():
+    with pytest.raises(ConfigError, match="train.zero_stage: expected an integer"):
+        load_config("tiny", ["train.zero_stage=two"])
+    with pytest.raises(ConfigError, match="data.require_video: expected true/false"):
+        load_config("tiny", ["data.require_video=3"])
+
+
+def test_inconsistent_window_lengths_fail():
+    with pytest.raises(ConfigError, match="does not give data.future_frames"):
+        load_config("tiny", ["data.future_frames=50"])
+
+
+def test_yaml_file_inherits_preset_and_expands_env(tmp_path, monkeypatch):
+    child = tmp_path / "mine.yaml"
+    child.write_text("inherit: tiny\nhands:\n  mano_dir: ${MANO_HOME}/models\n")
+    monkeypatch.setenv("MANO_HOME", "/opt/mano")
+    cfg = load_config(child)
+    assert cfg.hands.mano_dir == "/opt/mano/models"
+    assert cfg.actor.width == load_config("tiny").actor.width
+    monkeypatch.delenv("MANO_HOME")
+    with pytest.raises(ConfigError, match=r"\$\{MANO_HOME\} is not set"):
+        load_config(child)
+
+
+def test_resolved_config_round_trips(tmp_path):
+    cfg = load_config("tiny", ["data.synthetic.recordings=3"])
+    path = save_config(cfg, tmp_path / "config.yaml")
+    again = load_config(path)
+    assert again == cfg
+    assert isinstance(again, EmpireConfig) and dataclasses.is_dataclass(again)

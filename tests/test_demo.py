@@ -1,0 +1,44 @@
+"""The README's main command, run as a user runs it (a subprocess), on a small synthetic set."""
+
+import json
+import subprocess
+import sys
+
+from conftest import REPO
+
+
+def _run_demo(out, *extra):
+    cmd = [sys.executable, str(REPO / "jobs" / "demo.py"), "--config", "tiny", "--out", str(out), *extra]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=REPO)
+    assert done.returncode == 0, done.stdout + done.stderr
+    return done
+
+
+def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
+    overrides = ["data.synthetic.recordings=2", "data.synthetic.width=96", "data.synthetic.height=54"]
+    done = _run_demo(tmp_path, *overrides)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["recordings_seen"] == 2 and summary["windows"] >= 2
+    assert summary["annotated_windows_missing"] == [] and summary["unannotated_windows"] == []
+    assert f"{summary['windows']} windows" in done.stdout
+    assert (tmp_path / "config.yaml").exists()
+
+    import mlflow
+
+    mlflow.set_tracking_uri(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    run = mlflow.get_run(summary["mlflow_run_id"])
+    assert run.data.metrics["windows"] == summary["windows"]
+    assert run.data.params["data.window_frames"] == "150"
+
+    mp4 = next((tmp_path / "egodex").rglob("*.mp4"))
+    before = mp4.stat().st_mtime_ns
+    done = _run_demo(tmp_path, *overrides)
+    assert "synthetic data already in" in done.stderr
+    assert mp4.stat().st_mtime_ns == before
+
+
+def test_demo_on_the_real_sample(tmp_path, sample_root):
+    done = _run_demo(tmp_path, "--data-root", str(sample_root))
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["windows"] == 2 and summary["recordings_skipped"] == 4
+    assert "has no video (1.mp4 is missing)" in done.stdout
