@@ -50,6 +50,16 @@ class DataConfig:
     min_valid_fraction: float = 0.5
     # The observation is a video frame: recordings without video yield no windows unless off.
     require_video: bool = True
+    # The stored observation image: resized to this width (aspect kept, intrinsics scaled), JPEG.
+    observation_width: int = 640
+    jpeg_quality: int = 90
+    # Dataset build (jobs/build_dataset.py): recordings per resumable shard, actor pool sizes,
+    # CPUs per actor (fractional, so read tasks keep a CPU on small machines), fit batch size.
+    recordings_per_shard: int = 64
+    fit_workers: int = 2
+    depth_workers: int = 1
+    cpus_per_actor: float = 1.0
+    fit_batch_windows: int = 32
     train_splits: tuple[str, ...] = ("part1", "part2", "part3", "part4", "part5")
     test_splits: tuple[str, ...] = ("test",)
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
@@ -77,6 +87,9 @@ class HandsConfig:
     fit_lr: float = 0.01
     weight_joint: float = 100.0
     weight_smooth: float = 0.2
+    # Joints below this confidence are left out of the fit. ARKit fingertips often report
+    # 0.2-0.5 while tracked, so the threshold is low; invalid frames are always left out.
+    min_joint_confidence: float = 0.1
 
 
 @dataclass(frozen=True)
@@ -89,6 +102,7 @@ class PlannerConfig:
     depth_encoder: str = "depth-anything/DA3METRIC-LARGE"
     depth_feature_dim: int = 1024
     depth_grid: int = 16
+    depth_layer: int = -1  # backbone layer whose patch tokens are the depth features
     max_plan_tokens: int = 96
 
 

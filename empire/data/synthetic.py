@@ -28,6 +28,7 @@ import numpy as np
 from empire.config import DataConfig, SyntheticConfig
 from empire.data.egodex import SIDES, TRANSFORM_NAMES
 from empire.data.windows import make_window_id
+from empire.hands import template
 
 logger = logging.getLogger(__name__)
 
@@ -36,21 +37,9 @@ EGODEX_SIZE = (1920, 1080)
 TABLE_Y = 0.72  # table surface height, world frame (ARKit: y up)
 ANNOTATIONS_FILE = "annotations.jsonl"
 
-# -- hand skeleton (right hand, wrist frame: -x to the knuckles, +z thumb side, +y back) -----
-# Knuckle positions and bone lengths (knuckle->intermediate base->intermediate tip->tip) are
-# rounded from the EgoDex sample's ARKit template; the left hand is the point reflection.
-_FINGERS = {
-    "Index": ((-0.094, 0.002, 0.029), (0.046, 0.026, 0.024), 0.15),
-    "Middle": ((-0.093, 0.002, 0.008), (0.052, 0.031, 0.024), 0.0),
-    "Ring": ((-0.092, 0.000, -0.014), (0.044, 0.028, 0.023), -0.12),
-    "Little": ((-0.083, -0.001, -0.032), (0.035, 0.020, 0.022), -0.25),
-}
+# -- hand skeleton: ARKit's template (empire.hands.template), posed by a grip in [0, 1] -------
 _METACARPAL_X = -0.025
-_THUMB_KNUCKLE = (-0.021, -0.009, 0.022)
-_THUMB_BONES = (0.055, 0.033, 0.031)
-_THUMB_DIRECTION = np.array([-0.76, -0.65, 0.05])
-_GRASP_OFFSET = np.array([-0.085, -0.045, 0.012])  # where a held object's centre sits
-_PALM = np.array([0.0, -1.0, 0.0])
+_GRASP_OFFSET = np.array([-0.085, -0.045, 0.012])  # where a held object's centre sits (right hand)
 
 
 def _rodrigues(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -81,31 +70,22 @@ def _hand_local_transforms(grip: float) -> dict[str, np.ndarray]:
         t[:3, :3], t[:3, 3] = rotation, position
         out[name] = t
 
-    for finger, (knuckle, bones, spread) in _FINGERS.items():
-        d0 = np.array([-1.0, 0.0, spread * 0.4])
-        d0 /= np.linalg.norm(d0)
-        axis = np.cross(d0, _PALM)
+    for finger in ("Thumb", *template.FINGERS):
+        d0, axis = template.finger_direction(finger), template.flexion_axis(finger)
         base = _frame_for(d0, axis)
-        put(f"{finger}FingerMetacarpal", np.array([_METACARPAL_X, knuckle[1], knuckle[2] * 0.7]), base)
-        flex = np.cumsum([0.15 + 1.0 * grip, 0.2 + 1.2 * grip, 0.1 + 0.7 * grip])
-        position = np.array(knuckle, dtype=float)
-        names = ("Knuckle", "IntermediateBase", "IntermediateTip")
-        for part, length, angle in zip(names, bones, flex):
+        knuckle = np.array(template.KNUCKLES[finger])
+        if finger == "Thumb":
+            prefix, flex = "Thumb", np.cumsum([0.5 * grip, 0.1 + 0.4 * grip, 0.1 + 0.4 * grip])
+        else:
+            prefix, flex = f"{finger}Finger", np.cumsum([0.15 + 1.0 * grip, 0.2 + 1.2 * grip, 0.1 + 0.7 * grip])
+            put(f"{prefix}Metacarpal", np.array([_METACARPAL_X, knuckle[1], knuckle[2] * 0.7]), base)
+        position = knuckle
+        for part, length, angle in zip(("Knuckle", "IntermediateBase", "IntermediateTip"),
+                                       template.BONES[finger], flex):
             rotation = _rodrigues(axis, angle) @ base
-            put(f"{finger}Finger{part}", position, rotation)
+            put(prefix + part, position, rotation)
             position = position + length * (_rodrigues(axis, angle) @ d0)
-        put(f"{finger}FingerTip", position, rotation)
-
-    d0 = _THUMB_DIRECTION / np.linalg.norm(_THUMB_DIRECTION)
-    axis = np.cross(d0, np.array([0.0, -0.3, -1.0]))
-    base = _frame_for(d0, axis)
-    position = np.array(_THUMB_KNUCKLE)
-    flex = np.cumsum([0.5 * grip, 0.1 + 0.4 * grip, 0.1 + 0.4 * grip])
-    for part, length, angle in zip(("Knuckle", "IntermediateBase", "IntermediateTip"), _THUMB_BONES, flex):
-        rotation = _rodrigues(axis, angle) @ base
-        put(f"Thumb{part}", position, rotation)
-        position = position + length * (_rodrigues(axis, angle) @ d0)
-    put("ThumbTip", position, rotation)
+        put(f"{prefix}Tip", position, rotation)
     return out
 
 

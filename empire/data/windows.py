@@ -21,7 +21,6 @@ A recording is split into episodes, each episode into non-overlapping windows:
 from __future__ import annotations
 
 import logging
-import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +29,7 @@ import numpy as np
 
 from empire.config import DataConfig
 from empire.data.egodex import Recording, RecordingError, fov_from_intrinsics, read_recording
+from empire.geometry import slerp_rotations
 
 logger = logging.getLogger(__name__)
 
@@ -104,57 +104,6 @@ class RecordingWindows:
 def make_window_id(split: str, task: str, recording_stem: str, start_frame: int) -> str:
     """Stable window key: `split/task/recording:start_frame`."""
     return f"{split}/{task}/{recording_stem}:{start_frame}"
-
-
-# -- rotations ------------------------------------------------------------------------------
-def _matrix_to_quaternion(r: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) rotation matrices -> (..., 4) unit quaternions (w, x, y, z), w >= 0."""
-    m = r.reshape(-1, 3, 3)
-    q = np.empty((m.shape[0], 4))
-    trace = np.trace(m, axis1=1, axis2=2)
-    for i, (mi, tr) in enumerate(zip(m, trace)):
-        if tr > 0:
-            s = 2.0 * math.sqrt(tr + 1.0)
-            q[i] = [0.25 * s, (mi[2, 1] - mi[1, 2]) / s, (mi[0, 2] - mi[2, 0]) / s, (mi[1, 0] - mi[0, 1]) / s]
-        else:
-            k = int(np.argmax(np.diag(mi)))
-            a, b = (k + 1) % 3, (k + 2) % 3
-            s = 2.0 * math.sqrt(max(1.0 + mi[k, k] - mi[a, a] - mi[b, b], 1e-12))
-            v = np.empty(3)
-            v[k] = 0.25 * s
-            v[a] = (mi[a, k] + mi[k, a]) / s
-            v[b] = (mi[b, k] + mi[k, b]) / s
-            q[i] = [(mi[b, a] - mi[a, b]) / s, *v]
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    q[q[:, 0] < 0] *= -1
-    return q.reshape(*r.shape[:-2], 4)
-
-
-def _quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
-
-
-def slerp_rotations(r0: np.ndarray, r1: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-    """Spherical interpolation of (N, ..., 3, 3) rotations with per-sample weights alpha (N,)."""
-    q0, q1 = _matrix_to_quaternion(r0), _matrix_to_quaternion(r1)
-    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
-    q1 = np.where(dot < 0, -q1, q1)
-    dot = np.clip(np.abs(dot), -1.0, 1.0)
-    theta = np.arccos(dot)
-    a = alpha.reshape(-1, *([1] * (q0.ndim - 1)))
-    small = theta < 1e-6
-    sin_theta = np.where(small, 1.0, np.sin(theta))
-    w0 = np.where(small, 1.0 - a, np.sin((1.0 - a) * theta) / sin_theta)
-    w1 = np.where(small, a, np.sin(a * theta) / sin_theta)
-    return _quaternion_to_matrix(w0 * q0 + w1 * q1)
 
 
 def sample_at(values: np.ndarray, times: np.ndarray) -> np.ndarray:

@@ -1,6 +1,12 @@
 # CPU tests and the demo: the paper's data rules, small synthetic data, small everything else.
 inherit: paper
 data:
+  observation_width: 256
+  recordings_per_shard: 2
+  fit_workers: 1
+  depth_workers: 1
+  cpus_per_actor: 0.5
+  fit_batch_windows: 8
   synthetic:
     recordings: 8
     seed: 0

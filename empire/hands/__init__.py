@@ -1,0 +1,1 @@
+"""Hand model: MANO loading, joints-only kinematics, skeleton-to-MANO fitting."""

@@ -1,0 +1,185 @@
+"""Sequence-level skeleton-to-MANO fitting (paper, Dataset (A)).
+
+For each hand of each sequence, in the ARKit wrist frame (so global motion drops out):
+
+    min_{r, theta_1..T}  w_joint * mean_{t,j valid} || J(r, theta_t)_j - J_root - x_{t,j} ||^2
+                       + w_smooth * mean_t || theta_{t+1} - theta_t ||^2
+
+`theta_t` are 15 PCA pose coefficients per frame, beta = 0, `r` one constant axis-angle rotation
+from the ARKit wrist frame to the MANO root (ARKit's and MANO's wrist axes differ; the left hand
+uses the left model, whose own constant rotation absorbs ARKit's point-reflected left frame).
+Adam, 500 iterations, lr 0.01, weights 100 and 0.2. The ARKit wrist SE(3) is kept for the
+global motion (`empire.hands.state`). Low-confidence joints and invalid frames are masked out.
+Every sequence and hand is optimised independently, all in one batch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from empire.config import HandsConfig
+from empire.geometry import axis_angle_to_matrix, axis_angle_to_matrix_np, matrix_to_axis_angle_np
+from empire.hands.kinematics import ManoJoints
+from empire.hands.mano import FINGERTIP_VERTICES, MANO_TO_OPENPOSE, ManoModel
+
+SIDES = ("left", "right")
+PALM_JOINTS = (0, 1, 5, 9, 13, 17)  # wrist and the five base joints: rigid, for initialisation
+
+
+@dataclass
+class FitResult:
+    """Arrays over (sequences N, hands 2, frames T); hand 0 = left."""
+
+    wrist_to_mano: np.ndarray  # (N, 2, 3) axis-angle of the constant ARKit-wrist -> MANO rotation
+    pca: np.ndarray  # (N, 2, T, 15)
+    hand_pose: np.ndarray  # (N, 2, T, 45) finger axis-angles, mean included
+    joints: np.ndarray  # (N, 2, T, 21, 3) fitted joints in the ARKit wrist frame
+    error: np.ndarray  # (N, 2, T, 21) per-joint distance to the target; NaN where masked
+    final_loss: np.ndarray  # (N, 2)
+
+
+def wrist_frame_targets(joints: np.ndarray, wrist: np.ndarray) -> np.ndarray:
+    """Joints (..., 21, 3) expressed in their wrist frame (..., 4, 4): inv(T_wrist) @ x."""
+    rotation, origin = wrist[..., :3, :3], wrist[..., :3, 3]
+    return np.einsum("...ji,...kj->...ki", rotation, joints - origin[..., None, :])
+
+
+def _kabsch(source: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """Rotations (B, 3, 3) best mapping centred `source` (B, K, 3) onto `target`, weighted."""
+    h = torch.einsum("bk,bki,bkj->bij", weight, source, target)
+    u, _, vt = torch.linalg.svd(h)
+    d = torch.sign(torch.linalg.det(vt.transpose(1, 2) @ u.transpose(1, 2)))
+    fix = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], -1))
+    return vt.transpose(1, 2) @ fix @ u.transpose(1, 2)
+
+
+def _matrix_to_axis_angle(r: torch.Tensor) -> torch.Tensor:
+    return torch.as_tensor(matrix_to_axis_angle_np(r.detach().cpu().double().numpy()), dtype=r.dtype)
+
+
+def _swing(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) smallest rotations taking directions u onto v (identity where v is zero)."""
+    u = u / np.linalg.norm(u, axis=-1, keepdims=True)
+    v_norm = np.linalg.norm(v, axis=-1, keepdims=True)
+    v = v / np.maximum(v_norm, 1e-12)
+    axis = np.cross(u, v)
+    sin = np.linalg.norm(axis, axis=-1, keepdims=True)
+    cos = np.sum(u * v, axis=-1, keepdims=True)
+    rotvec = axis / np.maximum(sin, 1e-12) * np.arctan2(sin, cos)
+    rotvec = np.where(v_norm > 1e-9, rotvec, 0.0)
+    return axis_angle_to_matrix_np(rotvec)
+
+
+class HandFitter:
+    """Fits MANO (left and right models) to 21-joint skeletons in their wrist frames."""
+
+    def __init__(self, models: dict[str, ManoModel], cfg: HandsConfig, device: str | torch.device = "cpu"):
+        self.cfg = cfg
+        self.device = torch.device(device)
+        self.models = models
+        self.hands = ManoJoints([models[side] for side in SIDES], cfg.num_pca_comps).to(self.device)
+
+    def _local_joints(self, rotvec: torch.Tensor, pca: torch.Tensor) -> torch.Tensor:
+        """Root-centred joints (N, 2, T, 21, 3) for per-sequence rotations (N, 2, 3) and pca (N, 2, T, k).
+
+        MANO's global rotation turns every joint about the root, so the constant rotation is
+        applied once per sequence after an unrotated forward pass of both hands together.
+        """
+        pose = self.hands.full_hand_pose(pca.transpose(1, 2))  # (N, T, 2, 45)
+        joints = self.hands(None, pose).transpose(1, 2)  # (N, 2, T, 21, 3)
+        joints = joints - joints[..., :1, :]
+        return torch.einsum("nhij,nhtkj->nhtki", axis_angle_to_matrix(rotvec), joints)
+
+    def _initial_pca(self, side: str, rotation: np.ndarray, targets: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """PCA coefficients (N, T, k) from inverse kinematics on the target skeleton.
+
+        Each joint's local rotation is the swing that turns its rest bone onto the target bone
+        (no twist); the 45 angles are projected onto the PCA basis. Adam starts here, near the
+        optimum, instead of at the mean pose.
+        """
+        model = self.models[side]
+        rest = model.rest_joints
+        tips_rest = model.v_template[list(FINGERTIP_VERTICES)]
+        openpose = np.asarray(MANO_TO_OPENPOSE)
+        # Targets in the canonical MANO frame, absolute (root at its rest position).
+        canonical = np.einsum("nji,ntkj->ntki", rotation, targets) + rest[0]
+        valid = mask
+        n, t = targets.shape[:2]
+        local = np.tile(np.eye(3), (n, t, 15, 1, 1))
+        position_of = {int(m): i for i, m in enumerate(openpose)}  # MANO index (0..20) -> OpenPose index
+        for chain in range(5):
+            joints = [1 + 3 * chain, 2 + 3 * chain, 3 + 3 * chain]
+            tip = 16 + (1, 2, 4, 3, 0)[chain]  # chain order index, middle, pinky, ring, thumb -> tip slot
+            points_rest = [rest[j] for j in joints] + [tips_rest[tip - 16]]
+            ids = [position_of[j] for j in joints] + [position_of[tip]]
+            parent = np.tile(np.eye(3), (n, t, 1, 1))
+            for i in range(3):
+                bone_rest = points_rest[i + 1] - points_rest[i]
+                target = canonical[:, :, ids[i + 1]] - canonical[:, :, ids[i]]
+                ok = valid[:, :, ids[i + 1]] & valid[:, :, ids[i]]
+                target_local = np.einsum("ntji,ntj->nti", parent, target)
+                swing = _swing(np.broadcast_to(bone_rest, target_local.shape), target_local)
+                swing[~ok] = np.eye(3)
+                local[:, :, joints[i] - 1] = swing
+                parent = parent @ swing
+        theta = matrix_to_axis_angle_np(local).reshape(n, t, 45)
+        components = model.hands_components[: self.cfg.num_pca_comps]
+        return (theta - model.hands_mean) @ components.T
+
+    def _objective(self, rotvec: torch.Tensor, pca: torch.Tensor, x: torch.Tensor, m: torch.Tensor,
+                   valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-sequence, per-hand loss (N, 2) and the predicted joints."""
+        pred = self._local_joints(rotvec, pca)
+        joint = (((pred - x) ** 2).sum(-1) * m).sum(dim=(2, 3)) / valid
+        smooth = ((pca[:, :, 1:] - pca[:, :, :-1]) ** 2).sum(-1).mean(-1) if pca.shape[2] > 1 else torch.zeros_like(joint)
+        return self.cfg.weight_joint * joint + self.cfg.weight_smooth * smooth, pred
+
+    def fit(self, targets: np.ndarray, mask: np.ndarray, iterations: int | None = None) -> FitResult:
+        """`targets` (N, 2, T, 21, 3) in each hand's ARKit wrist frame; `mask` (N, 2, T, 21) bool."""
+        cfg = self.cfg
+        iterations = cfg.fit_iterations if iterations is None else iterations
+        x = torch.as_tensor(targets, dtype=torch.float32, device=self.device)
+        m = torch.as_tensor(mask, dtype=torch.float32, device=self.device)
+        n, _, t, _, _ = x.shape
+        k = cfg.num_pca_comps
+
+        rotvec = torch.zeros(n, 2, 3, device=self.device)
+        with torch.no_grad():  # start from the rotation that aligns the mean-pose palm
+            mean_pose = self._local_joints(torch.zeros(1, 2, 3, device=self.device),
+                                           torch.zeros(1, 2, 1, k, device=self.device))[0, :, 0]
+            for h in range(2):
+                rest = mean_pose[h, list(PALM_JOINTS)]
+                w = m[:, h][:, :, list(PALM_JOINTS)]
+                target = (x[:, h][:, :, list(PALM_JOINTS)] * w[..., None]).sum(1) / w.sum(1).clamp(min=1)[..., None]
+                weight = (w.sum(1) > 0).float()
+                rotvec[:, h] = _matrix_to_axis_angle(_kabsch(rest.expand(n, -1, -1), target, weight))
+        rotation = axis_angle_to_matrix(rotvec.double()).cpu().numpy()
+        pca0 = np.stack([self._initial_pca(side, rotation[:, h], targets[:, h], mask[:, h])
+                         for h, side in enumerate(SIDES)], 1)
+        rotvec.requires_grad_(True)
+        pca = torch.tensor(pca0, dtype=torch.float32, device=self.device, requires_grad=True)
+        optimiser = torch.optim.Adam([rotvec, pca], lr=cfg.fit_lr)
+        valid = m.sum(dim=(2, 3)).clamp(min=1.0)  # (N, 2)
+
+        for _ in range(iterations):
+            optimiser.zero_grad(set_to_none=True)
+            loss, _ = self._objective(rotvec, pca, x, m, valid)
+            loss.sum().backward()  # sequences are independent: the sum keeps each one's gradient
+            optimiser.step()
+
+        with torch.no_grad():
+            loss, pred = self._objective(rotvec, pca, x, m, valid)
+            error = torch.linalg.norm(pred - x, dim=-1)
+            error = torch.where(m > 0, error, torch.full_like(error, float("nan")))
+            hand_pose = self.hands.full_hand_pose(pca.transpose(1, 2)).transpose(1, 2)
+        return FitResult(
+            wrist_to_mano=rotvec.detach().cpu().numpy(),
+            pca=pca.detach().cpu().numpy(),
+            hand_pose=hand_pose.cpu().numpy(),
+            joints=pred.cpu().numpy(),
+            error=error.cpu().numpy(),
+            final_loss=loss.cpu().numpy(),
+        )
