@@ -3,10 +3,13 @@
     python jobs/demo.py --config tiny --out runs/demo [--data-root EGODEX_ROOT] [key=value ...]
 
 Steps (each resumable: a rerun reuses what is already written):
-  1. synthetic EgoDex-format recordings (skipped when --data-root points at real EgoDex data);
+  1. synthetic EgoDex-format recordings (skipped when --data-root points at real EgoDex data),
+     a MANO-format stand-in (unless --mano-dir) and a tiny depth encoder (unless --depth-model);
   2. 5-second forecasting windows of every recording, with every skipped input and its reason;
-  3. a summary (`summary.json`) and an MLflow run with the counts.
-Later stages (dataset build, annotation, Stage I/II, evaluation, serving) extend this job.
+  3. the window dataset through Ray Data (jobs/build_dataset.py): MANO fit, depth features,
+     Parquet, manifest and normalisation statistics under OUT/dataset;
+  4. a summary (`summary.json`) and an MLflow run with the counts.
+Later stages (annotation, Stage I/II, evaluation, serving) extend this job.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from empire.data import list_recordings
 from empire.data.synthetic import generate, load_annotations
 from empire.data.windows import iter_windows, summarize
 from empire.tracking import mlflow_run
+from build_dataset import build  # jobs/ is this script's folder
 
 logger = logging.getLogger("empire.demo")
 
@@ -41,11 +45,32 @@ def synthetic_data(cfg, out: Path) -> Path:
     return root
 
 
+def stand_in_mano(out: Path) -> Path:
+    """The project's MANO-format stand-in (real MANO is licence-gated: pass --mano-dir)."""
+    from empire.hands.synthetic_mano import write_synthetic_mano
+
+    folder = out / "mano"
+    if not (folder / "MANO_LEFT.pkl").exists():
+        write_synthetic_mano(folder)
+    return folder
+
+
+def tiny_depth_encoder(cfg, out: Path) -> Path:
+    from empire.depth import save_tiny_depth_encoder
+
+    folder = out / "depth_encoder"
+    if not (folder / "config.json").exists():
+        save_tiny_depth_encoder(folder, cfg.planner.depth_feature_dim, cfg.planner.depth_grid)
+    return folder
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", default="tiny", help="preset name or YAML path")
     parser.add_argument("--out", type=Path, default=Path("runs/demo"))
     parser.add_argument("--data-root", type=Path, help="real EgoDex data instead of synthetic")
+    parser.add_argument("--mano-dir", type=Path, help="the MANO model folder (default: a generated stand-in)")
+    parser.add_argument("--depth-model", type=Path, help="depth encoder checkpoint (default: a tiny random one)")
     parser.add_argument("overrides", nargs="*", help="key=value config overrides")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
@@ -63,11 +88,20 @@ def main(argv: list[str] | None = None) -> dict:
         summary["annotated_windows_missing"] = sorted(expected - made)
         summary["unannotated_windows"] = sorted(made - expected)
 
+    mano_dir = args.mano_dir or cfg.hands.mano_dir or stand_in_mano(args.out)
+    depth_model = args.depth_model or cfg.planner.depth_encoder or tiny_depth_encoder(cfg, args.out)
+    manifest = build(cfg, root, args.out / "dataset", str(mano_dir), str(depth_model))
+    summary["dataset"] = {"path": str(args.out / "dataset"), **manifest["counts"], "fit_error_mm": manifest["fit_error_mm"]}
+
     with mlflow_run(cfg, args.out, run_name="demo") as run:
         import mlflow
 
         mlflow.log_metrics({k: summary[k] for k in ("recordings_seen", "recordings_used", "episodes",
                                                     "windows", "recordings_skipped", "windows_skipped")})
+        mlflow.log_metrics({f"dataset.{k}": v for k, v in manifest["counts"].items() if isinstance(v, int)})
+        for side, stats in manifest["fit_error_mm"].items():
+            if stats["mean"] is not None:
+                mlflow.log_metrics({f"fit_error_mm.{side}.mean": stats["mean"], f"fit_error_mm.{side}.p95": stats["p95"]})
         summary["mlflow_run_id"] = run.info.run_id
         (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
         mlflow.log_artifact(str(args.out / "summary.json"))
@@ -76,6 +110,10 @@ def main(argv: list[str] | None = None) -> dict:
           f"({summary['windows_by_split']}); {len(summary['skipped'])} skipped")
     for s in summary["skipped"]:
         print(f"  skipped {s['window_id'] or s['source']}: {s['reason']}")
+    d = summary["dataset"]
+    print(f"dataset {d['path']}: {d['windows_written']} windows {d['windows_by_split']}, "
+          f"{d['inputs_quarantined']} inputs quarantined; MANO fit error (mm) "
+          + ", ".join(f"{s} mean {v['mean']:.2f} p95 {v['p95']:.2f}" for s, v in d["fit_error_mm"].items() if v["mean"]))
     print(f"summary: {args.out / 'summary.json'}; MLflow run {summary['mlflow_run_id']}")
     return summary
 

@@ -64,3 +64,21 @@ def sample_copy(tmp_path, sample_root):
         return dst
 
     return copy
+
+
+@pytest.fixture(scope="session")
+def mano_dir(tmp_path_factory) -> Path:
+    """The project's MANO-format stand-in (the real model is licence-gated)."""
+    from empire.hands.synthetic_mano import write_synthetic_mano
+
+    out = tmp_path_factory.mktemp("mano")
+    write_synthetic_mano(out)
+    return out
+
+
+@pytest.fixture(scope="session")
+def depth_model(tmp_path_factory, tiny_config) -> Path:
+    from empire.depth import save_tiny_depth_encoder
+
+    return save_tiny_depth_encoder(tmp_path_factory.mktemp("depth") / "tiny", tiny_config.planner.depth_feature_dim,
+                                   tiny_config.planner.depth_grid)

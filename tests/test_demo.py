@@ -22,18 +22,25 @@ def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     assert summary["annotated_windows_missing"] == [] and summary["unannotated_windows"] == []
     assert f"{summary['windows']} windows" in done.stdout
     assert (tmp_path / "config.yaml").exists()
+    dataset = summary["dataset"]
+    assert dataset["windows_written"] == summary["windows"]
+    assert (tmp_path / "dataset" / "manifest.json").exists() and (tmp_path / "dataset" / "statistics.json").exists()
+    assert "MANO fit error (mm)" in done.stdout
 
     import mlflow
 
     mlflow.set_tracking_uri(f"sqlite:///{tmp_path / 'mlflow.db'}")
     run = mlflow.get_run(summary["mlflow_run_id"])
     assert run.data.metrics["windows"] == summary["windows"]
+    assert run.data.metrics["dataset.windows_written"] == summary["windows"]
+    assert run.data.metrics["fit_error_mm.right.mean"] > 0
     assert run.data.params["data.window_frames"] == "150"
 
     mp4 = next((tmp_path / "egodex").rglob("*.mp4"))
     before = mp4.stat().st_mtime_ns
     done = _run_demo(tmp_path, *overrides)
     assert "synthetic data already in" in done.stderr
+    assert "already written; skipped" in done.stderr
     assert mp4.stat().st_mtime_ns == before
 
 
@@ -41,4 +48,5 @@ def test_demo_on_the_real_sample(tmp_path, sample_root):
     done = _run_demo(tmp_path, "--data-root", str(sample_root))
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["windows"] == 2 and summary["recordings_skipped"] == 4
+    assert summary["dataset"]["windows_written"] == 2
     assert "has no video (1.mp4 is missing)" in done.stdout

@@ -85,7 +85,12 @@ class ManoJoints(nn.Module):
         self.register_buffer("tip_weights", stack([m.weights[tips] for m in models]))  # (H, 5, 16)
         self.register_buffer("hands_components", stack([m.hands_components[:num_pca_comps] for m in models]))
         self.register_buffer("hands_mean", stack([m.hands_mean for m in models]))  # (H, 45)
-        self.register_buffer("openpose_order", torch.as_tensor(MANO_TO_OPENPOSE))
+        # Tip vertices come as (thumb, index, middle, ring, pinky); chains as (index, middle,
+        # pinky, ring, thumb). The output order is checked against MANO_TO_OPENPOSE below.
+        self.register_buffer("tip_chain_order", torch.tensor([1, 2, 4, 3, 0]))
+        chain_order = [0] + [j for c in (4, 0, 1, 3, 2) for j in (*(1 + 3 * c + i for i in range(3)),
+                                                                   16 + (1, 2, 4, 3, 0)[c])]
+        assert tuple(chain_order) == MANO_TO_OPENPOSE, chain_order
         # Batch-last layouts (xyz first, then joints, hands, batch) for the forward pass.
         self.register_buffer("offsets_bl", offsets[:, 1:].reshape(-1, 5, 3, 3).permute(3, 1, 2, 0)[..., None].contiguous())
         self.register_buffer("root_bl", rest[:, 0].T[:, None, :, None].contiguous())  # (3, 1, H, 1)
@@ -137,9 +142,13 @@ class ManoJoints(nn.Module):
         blend_r = blend_r.reshape(h, 5, 3, 3, b).permute(2, 3, 1, 0, 4)  # (3, 3, 5, H, B)
         moved = (trans_g - _mv(rot_g, self.rest_bl)).permute(2, 1, 0, 3).reshape(h, 16, 3 * b)
         blend_t = torch.bmm(self.tip_weights, moved).reshape(h, 5, 3, b).permute(2, 1, 0, 3)
-        tips = _mv(blend_r, tips) + blend_t
+        tips = (_mv(blend_r, tips) + blend_t)[:, self.tip_chain_order]  # chain order
 
-        joints = torch.cat([trans_g, tips], dim=1)[:, self.openpose_order]  # (3, 21, H, B)
+        # OpenPose order by concatenation (a gather's backward is a slow scatter): the wrist,
+        # then per finger its three joints and its tip; chains are index, middle, pinky, ring, thumb.
+        chain_joints = torch.stack([t1, t2, t3], 2)  # (3, 5, 3, H, B)
+        per_finger = torch.cat([chain_joints, tips[:, :, None]], 2)  # (3, 5 chains, 4, H, B)
+        joints = torch.cat([t0.expand(3, 1, h, b)] + [per_finger[:, c] for c in (4, 0, 1, 3, 2)], 1)  # (3, 21, H, B)
         if global_orient is not None:
             root = self.root_bl
             rotation = rodrigues_batch_last(global_orient.reshape(b, h, 3).permute(2, 1, 0))  # (3, 3, H, B)
