@@ -8,8 +8,11 @@ Steps (each resumable: a rerun reuses what is already written):
   2. 5-second forecasting windows of every recording, with every skipped input and its reason;
   3. the window dataset through Ray Data (jobs/build_dataset.py): MANO fit, depth features,
      Parquet, manifest and normalisation statistics under OUT/dataset;
-  4. a summary (`summary.json`) and an MLflow run with the counts.
-Later stages (annotation, Stage I/II, evaluation, serving) extend this job.
+  4. captions and plans (jobs/annotate.py) from the synthetic ground truth (the `sidecar`
+     backend), consistent windows merged under OUT/annotated (skipped on real data unless
+     annotate.sidecar_path names an annotation file);
+  5. a summary (`summary.json`) and an MLflow run with the counts.
+Later stages (Stage I/II, evaluation, serving) extend this job.
 """
 
 from __future__ import annotations
@@ -27,7 +30,8 @@ from empire.data import list_recordings
 from empire.data.synthetic import generate, load_annotations
 from empire.data.windows import iter_windows, summarize
 from empire.tracking import mlflow_run
-from build_dataset import build  # jobs/ is this script's folder
+from annotate import annotate  # jobs/ is this script's folder
+from build_dataset import build
 
 logger = logging.getLogger("empire.demo")
 
@@ -92,6 +96,10 @@ def main(argv: list[str] | None = None) -> dict:
     depth_model = args.depth_model or cfg.planner.depth_encoder or tiny_depth_encoder(cfg, args.out)
     manifest = build(cfg, root, args.out / "dataset", str(mano_dir), str(depth_model))
     summary["dataset"] = {"path": str(args.out / "dataset"), **manifest["counts"], "fit_error_mm": manifest["fit_error_mm"]}
+    sidecar = cfg.annotate.sidecar_path or ("" if args.data_root else str(root))
+    if sidecar:
+        ann_cfg = load_config(args.config, [*args.overrides, f"annotate.sidecar_path={sidecar}"])
+        summary["annotation"] = annotate(ann_cfg, args.out / "dataset", args.out / "annotated")["counts"]
 
     with mlflow_run(cfg, args.out, run_name="demo") as run:
         import mlflow
@@ -99,6 +107,8 @@ def main(argv: list[str] | None = None) -> dict:
         mlflow.log_metrics({k: summary[k] for k in ("recordings_seen", "recordings_used", "episodes",
                                                     "windows", "recordings_skipped", "windows_skipped")})
         mlflow.log_metrics({f"dataset.{k}": v for k, v in manifest["counts"].items() if isinstance(v, int)})
+        if "annotation" in summary:
+            mlflow.log_metrics({f"annotation.{k}": v for k, v in summary["annotation"].items() if isinstance(v, int)})
         for side, stats in manifest["fit_error_mm"].items():
             if stats["mean"] is not None:
                 mlflow.log_metrics({f"fit_error_mm.{side}.mean": stats["mean"], f"fit_error_mm.{side}.p95": stats["p95"]})
@@ -114,6 +124,10 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"dataset {d['path']}: {d['windows_written']} windows {d['windows_by_split']}, "
           f"{d['inputs_quarantined']} inputs quarantined; MANO fit error (mm) "
           + ", ".join(f"{s} mean {v['mean']:.2f} p95 {v['p95']:.2f}" for s, v in d["fit_error_mm"].items() if v["mean"]))
+    if "annotation" in summary:
+        a = summary["annotation"]
+        print(f"annotation: {a['consistent']} consistent, {a['inconsistent']} inconsistent, {a['rejected']} rejected; "
+              f"{a['windows_written']} windows under {args.out / 'annotated'}")
     print(f"summary: {args.out / 'summary.json'}; MLflow run {summary['mlflow_run_id']}")
     return summary
 

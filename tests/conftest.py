@@ -82,3 +82,17 @@ def depth_model(tmp_path_factory, tiny_config) -> Path:
 
     return save_tiny_depth_encoder(tmp_path_factory.mktemp("depth") / "tiny", tiny_config.planner.depth_feature_dim,
                                    tiny_config.planner.depth_grid)
+
+
+@pytest.fixture(scope="session")
+def built_dataset(tmp_path_factory, synthetic_root, mano_dir, depth_model) -> Path:
+    """jobs/build_dataset.py run on the session's synthetic recordings (a subprocess, local Ray)."""
+    import subprocess
+    import sys
+
+    out = tmp_path_factory.mktemp("dataset")
+    cmd = [sys.executable, str(REPO / "jobs" / "build_dataset.py"), "--config", "tiny", "--data-root",
+           str(synthetic_root), "--out", str(out), "--mano-dir", str(mano_dir), "--depth-model", str(depth_model)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    return out

@@ -26,6 +26,7 @@ def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     assert dataset["windows_written"] == summary["windows"]
     assert (tmp_path / "dataset" / "manifest.json").exists() and (tmp_path / "dataset" / "statistics.json").exists()
     assert "MANO fit error (mm)" in done.stdout
+    assert summary["annotation"]["consistent"] == summary["windows"] == summary["annotation"]["windows_written"]
 
     import mlflow
 

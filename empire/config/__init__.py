@@ -9,6 +9,7 @@ from empire.config.loader import (
 )
 from empire.config.schema import (
     ActorConfig,
+    AnnotateConfig,
     DataConfig,
     EmpireConfig,
     EvalConfig,
@@ -21,7 +22,7 @@ from empire.config.schema import (
 )
 
 __all__ = [
-    "ActorConfig", "ConfigError", "DataConfig", "EmpireConfig", "EvalConfig", "HandsConfig",
+    "ActorConfig", "AnnotateConfig", "ConfigError", "DataConfig", "EmpireConfig", "EvalConfig", "HandsConfig",
     "PlannerConfig", "ServeConfig", "SyntheticConfig", "TrackingConfig", "TrainConfig",
     "available_presets", "config_to_dict", "load_config", "save_config",
 ]

@@ -153,6 +153,21 @@ class EvalConfig:
 
 
 @dataclass(frozen=True)
+class AnnotateConfig:
+    """Caption / plan / consistency annotation (paper, Dataset (C); jobs/annotate.py)."""
+
+    backend: str = "sidecar"
+    sidecar_path: str = ""  # annotations.jsonl (or its folder) for the sidecar backend
+    caption_model: str = "Qwen/Qwen2.5-VL-7B-Instruct"
+    consistency_model: str = "Qwen/Qwen3-30B-A3B-Instruct-2507"
+    frames_fps: int = 3
+    max_retries: int = 2
+    prompt_version: int = 1
+    # Windows per written part: a killed run loses at most one part's work.
+    part_windows: int = 256
+
+
+@dataclass(frozen=True)
 class TrackingConfig:
     """MLflow: SQLite under the run directory unless MLFLOW_TRACKING_URI names a server."""
 
@@ -170,4 +185,5 @@ class EmpireConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
     serve: ServeConfig = field(default_factory=ServeConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    annotate: AnnotateConfig = field(default_factory=AnnotateConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)

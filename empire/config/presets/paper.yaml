@@ -46,3 +46,9 @@ train:
 eval:
   num_samples: 8            # best-of-K
   euler_steps: 4
+annotate:
+  backend: sidecar
+  caption_model: Qwen/Qwen2.5-VL-7B-Instruct       # captions and plans, frames at 3 fps
+  consistency_model: Qwen/Qwen3-30B-A3B-Instruct-2507
+  frames_fps: 3
+  max_retries: 2

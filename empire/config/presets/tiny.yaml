@@ -33,3 +33,5 @@ train:
   use_gpu: false
 eval:
   num_samples: 4
+annotate:
+  part_windows: 8

@@ -1,0 +1,1 @@
+"""Caption and manipulation-plan annotation (paper, Dataset (C)): prompts, answer validation, backends."""
