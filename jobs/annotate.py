@@ -30,25 +30,44 @@ from empire.annotate.backends import Clip, make_backend  # noqa: E402
 from empire.annotate.pipeline import annotate_clips  # noqa: E402
 from empire.annotate.table import read_annotations, write_part  # noqa: E402
 from empire.config import config_to_dict, load_config, save_config  # noqa: E402
+from empire.data import read_recording  # noqa: E402
 from empire.data.schema import ARROW_SCHEMA, load_windows, write_table  # noqa: E402
 from empire.tracking import mlflow_run  # noqa: E402
 
 logger = logging.getLogger("empire.annotate")
 
 
-def annotate(cfg, dataset: Path, out: Path) -> dict:
+def clip_frames(data_root: Path, window: dict, cfg) -> list:
+    """The window's frames at annotate.frames_fps (5 s from the observation), resized."""
+    import cv2
+
+    step = cfg.data.source_fps // cfg.annotate.frames_fps
+    frames = []
+    with read_recording(data_root / window["recording"]) as rec:
+        for t in range(window["start_frame"], window["start_frame"] + cfg.data.window_frames, step):
+            image = rec.frame(min(t, rec.num_frames - 1))
+            height = int(round(image.shape[0] * cfg.annotate.frame_width / image.shape[1]))
+            frames.append(cv2.resize(image, (cfg.annotate.frame_width, height), interpolation=cv2.INTER_AREA))
+    return frames
+
+
+def annotate(cfg, dataset: Path, out: Path, data_root: Path | None = None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     save_config(cfg, out / "config.yaml")
     backend = make_backend(cfg)
     table_dir = out / "annotations"
-    window_ids = [w["window_id"] for w in load_windows(dataset, columns=["window_id"])]
+    windows = {w["window_id"]: w for w in load_windows(dataset, columns=["window_id", "recording", "start_frame"])}
+    window_ids = list(windows)
+    if backend.needs_frames and data_root is None:
+        data_root = Path(json.loads((dataset / "manifest.json").read_text())["data_root"])
     done = read_annotations(table_dir)
     todo = [w for w in window_ids if w not in done]
     logger.info("%d windows, %d already annotated, %d to go", len(window_ids), len(window_ids) - len(todo), len(todo))
     step = cfg.annotate.part_windows
     for start in range(0, len(todo), step):
         chunk = todo[start:start + step]
-        records = annotate_clips(backend, [Clip(w) for w in chunk], cfg.annotate.max_retries, cfg.annotate.prompt_version)
+        clips = [Clip(w, clip_frames(data_root, windows[w], cfg) if backend.needs_frames else []) for w in chunk]
+        records = annotate_clips(backend, clips, cfg.annotate.max_retries, cfg.annotate.prompt_version)
         path = write_part(table_dir, records)
         logger.info("annotated %d/%d windows (%s)", start + len(chunk), len(todo), path.name)
 
@@ -104,11 +123,12 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--config", default="tiny")
     parser.add_argument("--dataset", type=Path, required=True, help="output of jobs/build_dataset.py")
     parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--data-root", type=Path, help="EgoDex root for the videos (default: the dataset manifest's)")
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     cfg = load_config(args.config, args.overrides)
-    manifest = annotate(cfg, args.dataset, args.out)
+    manifest = annotate(cfg, args.dataset, args.out, args.data_root)
     with mlflow_run(cfg, args.out, run_name="annotate"):
         import mlflow
 

@@ -5,6 +5,7 @@ import re
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from conftest import REPO
@@ -128,3 +129,89 @@ def test_annotate_job_with_sidecar_resumes_and_merges(tmp_path, built_dataset, s
     assert "0 to go" in done.stderr
     assert len(list((out / "annotations").glob("part-*.parquet"))) == len(parts)
     assert json.loads((out / "manifest.json").read_text())["counts"] == manifest["counts"]
+
+
+@pytest.fixture(scope="module")
+def tiny_qwen(tmp_path_factory):
+    from empire.annotate.tiny import save_tiny_qwen3, save_tiny_qwen_vl
+
+    root = tmp_path_factory.mktemp("qwen")
+    return save_tiny_qwen_vl(root / "vl"), save_tiny_qwen3(root / "llm")
+
+
+def test_transformers_backend_end_to_end_rejects_garbage_with_reasons(tmp_path, built_dataset, tiny_qwen):
+    vl, llm = tiny_qwen
+    out = tmp_path / "tf"
+    _annotate(built_dataset, out, "annotate.backend=transformers", f"annotate.caption_model={vl}",
+              f"annotate.consistency_model={llm}", "annotate.max_new_tokens=16", "annotate.frame_width=64")
+    manifest = json.loads((out / "manifest.json").read_text())
+    c = manifest["counts"]
+    assert c["annotated"] == c["windows_in"] > 0 and c["rejected"] == c["windows_in"] and c["windows_written"] == 0
+    assert manifest["models"] == {"caption": str(vl), "plan": str(vl), "consistency": str(llm)}
+    records = read_annotations(out / "annotations")
+    assert all(r["reject_reason"].startswith("caption: caption not of the form") for r in records.values())
+    assert all(r["attempts"] == 3 and r["caption_raw"] for r in records.values())
+
+    # The plan and consistency calls of the same backend, on real frames, validated the same way.
+    from empire.annotate.backends import TransformersBackend
+
+    backend = TransformersBackend(str(vl), str(llm), max_new_tokens=16)
+    frames = [np.zeros((36, 64, 3), np.uint8) + i for i in range(3)]
+    clips = [Clip("a", frames), Clip("b", frames[:2])]
+    plans = backend.plan(clips, [prompts.plan_prompt("Left hand: A. Right hand: None.")] * 2)
+    labels = backend.consistency(["a", "b"], [prompts.consistency_prompt("c", "p")] * 2)
+    assert len(plans) == len(labels) == 2 and all(isinstance(x, str) for x in plans + labels)
+    for plan in plans:
+        with pytest.raises(AnswerError):
+            parse_plan(plan)
+
+
+@pytest.fixture(scope="module")
+def openai_server(tiny_qwen):
+    """A real OpenAI-compatible server on loopback: `transformers serve` with the tiny Qwen3."""
+    import os
+    import socket
+    import time
+    import urllib.request
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cli = os.path.join(os.path.dirname(sys.executable), "transformers")
+    server = subprocess.Popen([cli, "serve", str(tiny_qwen[1]), "--host", "127.0.0.1", "--port", str(port)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        for _ in range(120):
+            try:
+                urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2)
+                break
+            except OSError:
+                if server.poll() is not None:
+                    pytest.fail("transformers serve exited")
+                time.sleep(1)
+        else:
+            pytest.fail("transformers serve did not come up in 120 s")
+        yield f"http://127.0.0.1:{port}/v1"
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+
+
+def test_openai_backend_against_a_real_server(tmp_path, built_dataset, tiny_qwen, openai_server):
+    llm = tiny_qwen[1]
+    out = tmp_path / "openai"
+    _annotate(built_dataset, out, "annotate.backend=openai", f"annotate.openai_base_url={openai_server}",
+              f"annotate.caption_model={llm}", f"annotate.consistency_model={llm}", "annotate.max_new_tokens=16",
+              "annotate.frame_width=64", "annotate.max_concurrency=4")
+    records = read_annotations(out / "annotations")
+    assert records and all(r["status"] == "rejected" and r["caption_raw"] for r in records.values())
+    assert all(r["reject_reason"].startswith("caption: caption not of the form") for r in records.values())
+
+    from empire.annotate.backends import OpenAIBackend
+
+    backend = OpenAIBackend(openai_server, str(llm), str(llm), max_new_tokens=8)
+    assert all(isinstance(x, str) for x in backend.consistency(["a", "b", "c"], ["p1", "p2", "p3"]))
+    dead = OpenAIBackend("http://127.0.0.1:9/v1", "m", "m", retries=1, timeout_s=2)
+    records = annotate_clips(dead, [Clip("x", [np.zeros((8, 8, 3), np.uint8)])], max_retries=0)
+    assert records[0]["status"] == "rejected" and "request failed" in records[0]["reject_reason"]
+    assert "unreachable after 2 tries" in records[0]["reject_reason"]

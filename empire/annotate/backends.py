@@ -8,7 +8,19 @@ the answers and retries. Implemented here:
   consistency answer is the file's `label` when present; otherwise the precomputed pair is
   taken as consistent and the model id says so (`sidecar:assumed-consistent`).
 
-The `transformers`, `openai` and `vllm` backends of the issue are not written yet.
+- `transformers`: local checkpoints by path or id, batched, greedy. Captions and plans by a
+  Qwen2.5-VL model (`annotate.caption_model`) given the window's frames at 3 fps; consistency by
+  a text model (`annotate.consistency_model`, Qwen3). The frames go in as a sequence of images
+  through the model's slow image processor (`Qwen2VLImageProcessor`), which needs no
+  torchvision; the image-token expansion is the processor's rule (one pad token per merged
+  patch).
+
+- `openai`: any OpenAI-compatible chat-completions server (vLLM in production, `transformers
+  serve` in the tests): frames as JPEG data URLs, `annotate.max_concurrency` requests in flight,
+  a timeout per request and retries with backoff on connection errors, 429 and 5xx. A request
+  that still fails comes back as an exception, which the pipeline records as the reason.
+
+The `vllm` (Ray Data LLM processors) backend is not written yet.
 """
 
 from __future__ import annotations
@@ -64,7 +76,160 @@ class SidecarBackend:
         return ["CONSISTENT" if w in self.rows else "" for w in window_ids]
 
 
-def make_backend(cfg) -> SidecarBackend:
-    if cfg.annotate.backend == "sidecar":
-        return SidecarBackend(cfg.annotate.sidecar_path)
-    raise ValueError(f"annotate.backend '{cfg.annotate.backend}' is not available; implemented: sidecar")
+class TransformersBackend:
+    name = "transformers"
+    needs_frames = True
+
+    def __init__(self, vlm: str, llm: str, max_new_tokens: int = 256, batch_size: int = 4, device: str = "cpu"):
+        from transformers import AutoModelForCausalLM, AutoModelForImageTextToText, AutoTokenizer, Qwen2VLImageProcessor
+
+        self.vlm_id, self.llm_id = vlm, llm
+        self.max_new_tokens, self.batch_size, self.device = max_new_tokens, batch_size, device
+        self.vlm_tokenizer = AutoTokenizer.from_pretrained(vlm, padding_side="left")
+        self.image_processor = Qwen2VLImageProcessor.from_pretrained(vlm)
+        self.vlm = AutoModelForImageTextToText.from_pretrained(vlm).to(device).eval()
+        self.llm_tokenizer = AutoTokenizer.from_pretrained(llm, padding_side="left")
+        self.llm = AutoModelForCausalLM.from_pretrained(llm).to(device).eval()
+
+    @property
+    def model_ids(self) -> dict[str, str]:
+        return {"caption": self.vlm_id, "plan": self.vlm_id, "consistency": self.llm_id}
+
+    def _vlm_generate(self, clips: list[Clip], prompts: list[str]) -> list[str]:
+        import torch
+
+        out = []
+        for i in range(0, len(clips), self.batch_size):
+            batch, texts = clips[i:i + self.batch_size], prompts[i:i + self.batch_size]
+            frames = [f for c in batch for f in c.frames]
+            vision = self.image_processor(images=frames, return_tensors="pt")
+            grids = vision["image_grid_thw"]
+            per_token = self.image_processor.merge_size ** 2
+            inputs, g = [], 0
+            for clip, text in zip(batch, texts):
+                content = [{"type": "image"}] * len(clip.frames) + [{"type": "text", "text": text}]
+                chat = self.vlm_tokenizer.apply_chat_template([{"role": "user", "content": content}],
+                                                              add_generation_prompt=True, tokenize=False)
+                pieces = chat.split("<|image_pad|>")
+                expanded = pieces[0]
+                for piece in pieces[1:]:
+                    expanded += "<|image_pad|>" * (int(grids[g].prod()) // per_token) + piece
+                    g += 1
+                inputs.append(expanded)
+            enc = self.vlm_tokenizer(inputs, return_tensors="pt", padding=True).to(self.device)
+            with torch.no_grad():
+                ids = self.vlm.generate(**enc, pixel_values=vision["pixel_values"].to(self.device),
+                                        image_grid_thw=grids.to(self.device), max_new_tokens=self.max_new_tokens,
+                                        do_sample=False)
+            out += self.vlm_tokenizer.batch_decode(ids[:, enc["input_ids"].shape[1]:], skip_special_tokens=True)
+        return out
+
+    def caption(self, clips: list[Clip], prompt: str) -> list[str]:
+        return self._vlm_generate(clips, [prompt] * len(clips))
+
+    def plan(self, clips: list[Clip], prompts: list[str]) -> list[str]:
+        return self._vlm_generate(clips, prompts)
+
+    def consistency(self, window_ids: list[str], prompts: list[str]) -> list[str]:
+        import torch
+
+        out = []
+        for i in range(0, len(prompts), self.batch_size):
+            chats = [self.llm_tokenizer.apply_chat_template([{"role": "user", "content": p}], add_generation_prompt=True,
+                                                            tokenize=False) for p in prompts[i:i + self.batch_size]]
+            enc = self.llm_tokenizer(chats, return_tensors="pt", padding=True).to(self.device)
+            with torch.no_grad():
+                ids = self.llm.generate(**enc, max_new_tokens=8, do_sample=False)
+            out += self.llm_tokenizer.batch_decode(ids[:, enc["input_ids"].shape[1]:], skip_special_tokens=True)
+        return out
+
+
+class OpenAIBackend:
+    name = "openai"
+    needs_frames = True
+
+    def __init__(self, base_url: str, caption_model: str, consistency_model: str, api_key: str = "",
+                 max_concurrency: int = 8, timeout_s: float = 120.0, retries: int = 3, max_new_tokens: int = 256):
+        self.url = base_url.rstrip("/") + "/chat/completions"
+        self.caption_model, self.consistency_model = caption_model, consistency_model
+        self.api_key, self.max_concurrency, self.timeout_s = api_key, max_concurrency, timeout_s
+        self.retries, self.max_new_tokens = retries, max_new_tokens
+
+    @property
+    def model_ids(self) -> dict[str, str]:
+        return {"caption": self.caption_model, "plan": self.caption_model, "consistency": self.consistency_model}
+
+    def _chat(self, model: str, content, max_tokens: int) -> str:
+        import time
+        import urllib.error
+        import urllib.request
+
+        body = json.dumps({"model": model, "messages": [{"role": "user", "content": content}],
+                           "max_tokens": max_tokens, "temperature": 0.0}).encode()
+        headers = {"Content-Type": "application/json"}
+        if self.api_key:
+            headers["Authorization"] = f"Bearer {self.api_key}"
+        for attempt in range(self.retries + 1):
+            request = urllib.request.Request(self.url, data=body, headers=headers, method="POST")
+            try:
+                with urllib.request.urlopen(request, timeout=self.timeout_s) as response:
+                    return json.loads(response.read())["choices"][0]["message"]["content"] or ""
+            except urllib.error.HTTPError as e:
+                if e.code not in (429, 500, 502, 503, 504) or attempt == self.retries:
+                    raise RuntimeError(f"{self.url} answered HTTP {e.code}: {e.read()[:200]!r}") from None
+            except (urllib.error.URLError, TimeoutError, ConnectionError) as e:
+                if attempt == self.retries:
+                    raise RuntimeError(f"{self.url} unreachable after {self.retries + 1} tries: {e}") from None
+            time.sleep(0.5 * 2 ** attempt)
+        raise AssertionError("unreachable")
+
+    def _map(self, calls) -> list:
+        """Run calls concurrently; a failed call yields its exception in place of the answer."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        def guarded(call):
+            try:
+                return call()
+            except RuntimeError as e:
+                return e
+
+        with ThreadPoolExecutor(self.max_concurrency) as pool:
+            return list(pool.map(guarded, calls))
+
+    @staticmethod
+    def _with_frames(clip: Clip, text: str) -> list[dict]:
+        import base64
+
+        from empire.data.build import encode_jpeg
+
+        images = [{"type": "image_url", "image_url": {
+            "url": "data:image/jpeg;base64," + base64.b64encode(encode_jpeg(f, 85)).decode()}} for f in clip.frames]
+        return [*images, {"type": "text", "text": text}]
+
+    def caption(self, clips: list[Clip], prompt: str) -> list:
+        return self.plan(clips, [prompt] * len(clips))
+
+    def plan(self, clips: list[Clip], prompts: list[str]) -> list:
+        return self._map([lambda c=c, p=p: self._chat(self.caption_model, self._with_frames(c, p), self.max_new_tokens)
+                          for c, p in zip(clips, prompts)])
+
+    def consistency(self, window_ids: list[str], prompts: list[str]) -> list:
+        return self._map([lambda p=p: self._chat(self.consistency_model, p, 8) for p in prompts])
+
+
+BACKENDS = ("sidecar", "transformers", "openai")
+
+
+def make_backend(cfg):
+    a = cfg.annotate
+    if a.backend == "sidecar":
+        return SidecarBackend(a.sidecar_path)
+    if a.backend == "transformers":
+        return TransformersBackend(a.caption_model, a.consistency_model, a.max_new_tokens, a.batch_size)
+    if a.backend == "openai":
+        import os
+
+        return OpenAIBackend(a.openai_base_url, a.caption_model, a.consistency_model,
+                             os.environ.get(a.openai_api_key_env, ""), a.max_concurrency, a.request_timeout_s,
+                             a.http_retries, a.max_new_tokens)
+    raise ValueError(f"annotate.backend '{a.backend}' is not available; implemented: {', '.join(BACKENDS)}")

@@ -24,8 +24,13 @@ def _ask(step: str, ids: list[int], ask: Callable[[list[int]], list[str]], parse
         failed = []
         for i, raw in zip(pending, answers):
             r = records[i]
-            r[f"{step}_raw"] = raw
             r["attempts"] += 1
+            if isinstance(raw, Exception):  # the backend could not get an answer at all
+                r[f"{step}_raw"] = ""
+                r["reject_reason"] = f"{step}: request failed ({raw})"
+                failed.append(i)
+                continue
+            r[f"{step}_raw"] = raw
             try:
                 r[step] = parse(raw)
                 r["reject_reason"] = ""

@@ -161,7 +161,16 @@ class AnnotateConfig:
     caption_model: str = "Qwen/Qwen2.5-VL-7B-Instruct"
     consistency_model: str = "Qwen/Qwen3-30B-A3B-Instruct-2507"
     frames_fps: int = 3
+    frame_width: int = 448  # frames are resized to this width before the VLM's own processor
+    max_new_tokens: int = 256
+    batch_size: int = 4
     max_retries: int = 2
+    # openai backend: any OpenAI-compatible chat-completions server (vLLM, transformers serve).
+    openai_base_url: str = "http://127.0.0.1:8000/v1"
+    openai_api_key_env: str = "OPENAI_API_KEY"
+    max_concurrency: int = 8
+    request_timeout_s: float = 120.0
+    http_retries: int = 3
     prompt_version: int = 1
     # Windows per written part: a killed run loses at most one part's work.
     part_windows: int = 256
