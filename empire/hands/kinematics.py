@@ -70,7 +70,9 @@ class ManoJoints(nn.Module):
             if tuple(int(p) for p in m.parents) != MANO_PARENTS:
                 raise ValueError(f"{m.side} MANO model has kinematic tree {m.parents.tolist()}, "
                                  f"expected MANO's {MANO_PARENTS}")
-        tips = list(FINGERTIP_VERTICES)
+        # Tip vertices in chain order (index, middle, pinky, ring, thumb), so that each chain's
+        # tip follows its three joints without a reordering in the forward pass.
+        tips = [FINGERTIP_VERTICES[i] for i in (1, 2, 4, 3, 0)]
         parents = np.array(MANO_PARENTS[1:])
 
         def stack(values) -> torch.Tensor:
@@ -82,14 +84,16 @@ class ManoJoints(nn.Module):
         self.register_buffer("rest_joints", rest)
         # posedirs (V, 3, 135) -> (135, 5 * 3) for the tips, as smplx lays out pose blend shapes.
         self.register_buffer("tip_posedirs", stack([m.posedirs[tips].reshape(-1, 135) for m in models]))  # (H, 15, 135)
-        self.register_buffer("tip_weights", stack([m.weights[tips] for m in models]))  # (H, 5, 16)
+        weights = np.stack([m.weights[tips] for m in models])  # (H, 5, 16)
+        # Only joints that move some tip enter the skinning blend (in MANO, a few per tip).
+        skin = np.flatnonzero((weights != 0).any(axis=(0, 1)))
+        self.register_buffer("skin_joints", torch.as_tensor(skin))
+        self.register_buffer("tip_weights", torch.as_tensor(weights[:, :, skin], dtype=dtype))  # (H, 5, J')
         self.register_buffer("hands_components", stack([m.hands_components[:num_pca_comps] for m in models]))
         self.register_buffer("hands_mean", stack([m.hands_mean for m in models]))  # (H, 45)
-        # Tip vertices come as (thumb, index, middle, ring, pinky); chains as (index, middle,
-        # pinky, ring, thumb). The output order is checked against MANO_TO_OPENPOSE below.
-        self.register_buffer("tip_chain_order", torch.tensor([1, 2, 4, 3, 0]))
+        # The output order (below) is checked against MANO_TO_OPENPOSE.
         chain_order = [0] + [j for c in (4, 0, 1, 3, 2) for j in (*(1 + 3 * c + i for i in range(3)),
-                                                                   16 + (1, 2, 4, 3, 0)[c])]
+                                                                   16 + (1, 2, 4, 3, 0)[c])]  # tip ids in MANO_TO_OPENPOSE
         assert tuple(chain_order) == MANO_TO_OPENPOSE, chain_order
         # Batch-last layouts (xyz first, then joints, hands, batch) for the forward pass.
         self.register_buffer("offsets_bl", offsets[:, 1:].reshape(-1, 5, 3, 3).permute(3, 1, 2, 0)[..., None].contiguous())
@@ -138,11 +142,17 @@ class ManoJoints(nn.Module):
         # [R_k | t_k - R_k J_k] by the skinning weights, then apply them to the pose-corrected tips.
         pose_feature = (local - eye).permute(3, 2, 0, 1, 4).reshape(h, 135, b)
         tips = self.tips_bl + torch.bmm(self.tip_posedirs, pose_feature).reshape(h, 5, 3, b).permute(2, 1, 0, 3)
-        blend_r = torch.bmm(self.tip_weights, rot_g.permute(3, 2, 0, 1, 4).reshape(h, 16, 9 * b))
+        k = len(self.skin_joints)
+        if k < 16:
+            rot_s, trans_s = rot_g[:, :, self.skin_joints], trans_g[:, self.skin_joints]
+            rest_s = self.rest_bl[:, self.skin_joints]
+        else:
+            rot_s, trans_s, rest_s = rot_g, trans_g, self.rest_bl
+        blend_r = torch.bmm(self.tip_weights, rot_s.permute(3, 2, 0, 1, 4).reshape(h, k, 9 * b))
         blend_r = blend_r.reshape(h, 5, 3, 3, b).permute(2, 3, 1, 0, 4)  # (3, 3, 5, H, B)
-        moved = (trans_g - _mv(rot_g, self.rest_bl)).permute(2, 1, 0, 3).reshape(h, 16, 3 * b)
+        moved = (trans_s - _mv(rot_s, rest_s)).permute(2, 1, 0, 3).reshape(h, k, 3 * b)
         blend_t = torch.bmm(self.tip_weights, moved).reshape(h, 5, 3, b).permute(2, 1, 0, 3)
-        tips = (_mv(blend_r, tips) + blend_t)[:, self.tip_chain_order]  # chain order
+        tips = _mv(blend_r, tips) + blend_t  # (3, 5, H, B), chain order
 
         # OpenPose order by concatenation (a gather's backward is a slow scatter): the wrist,
         # then per finger its three joints and its tip; chains are index, middle, pinky, ring, thumb.
