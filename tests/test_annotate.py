@@ -215,3 +215,16 @@ def test_openai_backend_against_a_real_server(tmp_path, built_dataset, tiny_qwen
     records = annotate_clips(dead, [Clip("x", [np.zeros((8, 8, 3), np.uint8)])], max_retries=0)
     assert records[0]["status"] == "rejected" and "request failed" in records[0]["reject_reason"]
     assert "unreachable after 2 tries" in records[0]["reject_reason"]
+
+
+def test_ray_data_http_backend_against_the_same_server(tmp_path, built_dataset, tiny_qwen, openai_server):
+    """The Ray Data LLM path (`ray_http`: Ray Data's HTTP processor); `vllm` differs only in its engine."""
+    llm = tiny_qwen[1]
+    out = tmp_path / "ray_http"
+    _annotate(built_dataset, out, "annotate.backend=ray_http", f"annotate.openai_base_url={openai_server}",
+              f"annotate.caption_model={llm}", f"annotate.consistency_model={llm}", "annotate.max_new_tokens=16",
+              "annotate.frame_width=64", "annotate.max_concurrency=1")
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["counts"]["annotated"] == manifest["counts"]["windows_in"] > 0
+    records = read_annotations(out / "annotations")
+    assert all(r["status"] == "rejected" and r["caption_raw"] and r["attempts"] == 3 for r in records.values())

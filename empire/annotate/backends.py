@@ -20,7 +20,11 @@ the answers and retries. Implemented here:
   a timeout per request and retries with backoff on connection errors, 429 and 5xx. A request
   that still fails comes back as an exception, which the pipeline records as the reason.
 
-The `vllm` (Ray Data LLM processors) backend is not written yet.
+- `vllm` and `ray_http`: Ray Data LLM processors, for batch throughput on a cluster. `vllm`
+  runs vLLM engines in Ray actors (`annotate.vllm_engines` of them; GPU clusters, needs vllm);
+  `ray_http` sends the same requests to an OpenAI-compatible endpoint through Ray Data's HTTP
+  processor. Both take the requests of one call as a Ray dataset. The `vllm` variant is not
+  exercised by the CPU tests (no vllm there); `ray_http` is, against `transformers serve`.
 """
 
 from __future__ import annotations
@@ -217,7 +221,69 @@ class OpenAIBackend:
         return self._map([lambda p=p: self._chat(self.consistency_model, p, 8) for p in prompts])
 
 
-BACKENDS = ("sidecar", "transformers", "openai")
+class RayLLMBackend:
+    needs_frames = True
+
+    def __init__(self, kind: str, base_url: str, caption_model: str, consistency_model: str, api_key: str = "",
+                 concurrency: int = 1, batch_size: int = 16, retries: int = 3, max_new_tokens: int = 256):
+        if kind not in ("vllm", "ray_http"):
+            raise ValueError(f"unknown Ray Data LLM backend {kind!r}")
+        self.name, self.kind = kind, kind
+        self.url = base_url.rstrip("/") + "/chat/completions"
+        self.caption_model, self.consistency_model, self.api_key = caption_model, consistency_model, api_key
+        self.concurrency, self.batch_size, self.retries = concurrency, batch_size, retries
+        self.max_new_tokens = max_new_tokens
+
+    @property
+    def model_ids(self) -> dict[str, str]:
+        return {"caption": self.caption_model, "plan": self.caption_model, "consistency": self.consistency_model}
+
+    def _processor(self, model: str, max_tokens: int):
+        from ray.data.llm import HttpRequestProcessorConfig, build_processor, vLLMEngineProcessorConfig
+
+        if self.kind == "vllm":
+            config = vLLMEngineProcessorConfig(model_source=model, batch_size=self.batch_size,
+                                               concurrency=self.concurrency, prepare_multimodal_stage=True,
+                                               should_continue_on_error=True)
+            return build_processor(
+                config,
+                preprocess=lambda row: {"idx": row["idx"], "messages": json.loads(row["messages"]),
+                                        "sampling_params": {"temperature": 0.0, "max_tokens": max_tokens}},
+                postprocess=lambda row: {"idx": row["idx"], "answer": row.get("generated_text") or ""})
+        headers = {"Content-Type": "application/json"}
+        if self.api_key:
+            headers["Authorization"] = f"Bearer {self.api_key}"
+        config = HttpRequestProcessorConfig(url=self.url, headers=headers, concurrency=self.concurrency,
+                                            batch_size=self.batch_size, max_retries=self.retries)
+        return build_processor(
+            config,
+            preprocess=lambda row: {"idx": row["idx"], "payload": {
+                "model": model, "messages": json.loads(row["messages"]), "max_tokens": max_tokens, "temperature": 0.0}},
+            postprocess=lambda row: {"idx": row["idx"],
+                                     "answer": row["http_response"]["choices"][0]["message"]["content"] or ""})
+
+    def _run(self, model: str, contents: list, max_tokens: int) -> list:
+        import ray
+
+        if not ray.is_initialized():
+            ray.init(log_to_driver=False)
+        items = [{"idx": i, "messages": json.dumps([{"role": "user", "content": c}])} for i, c in enumerate(contents)]
+        rows = self._processor(model, max_tokens)(ray.data.from_items(items)).take_all()
+        answers = {int(r["idx"]): r["answer"] for r in rows}
+        return [answers.get(i, RuntimeError("no answer from the Ray Data LLM processor")) for i in range(len(contents))]
+
+    def caption(self, clips: list[Clip], prompt: str) -> list:
+        return self.plan(clips, [prompt] * len(clips))
+
+    def plan(self, clips: list[Clip], prompts: list[str]) -> list:
+        contents = [OpenAIBackend._with_frames(c, p) for c, p in zip(clips, prompts)]
+        return self._run(self.caption_model, contents, self.max_new_tokens)
+
+    def consistency(self, window_ids: list[str], prompts: list[str]) -> list:
+        return self._run(self.consistency_model, list(prompts), 8)
+
+
+BACKENDS = ("sidecar", "transformers", "openai", "vllm", "ray_http")
 
 
 def make_backend(cfg):
@@ -232,4 +298,11 @@ def make_backend(cfg):
         return OpenAIBackend(a.openai_base_url, a.caption_model, a.consistency_model,
                              os.environ.get(a.openai_api_key_env, ""), a.max_concurrency, a.request_timeout_s,
                              a.http_retries, a.max_new_tokens)
+    if a.backend in ("vllm", "ray_http"):
+        import os
+
+        concurrency = a.vllm_engines if a.backend == "vllm" else a.max_concurrency
+        return RayLLMBackend(a.backend, a.openai_base_url, a.caption_model, a.consistency_model,
+                             os.environ.get(a.openai_api_key_env, ""), concurrency, a.batch_size, a.http_retries,
+                             a.max_new_tokens)
     raise ValueError(f"annotate.backend '{a.backend}' is not available; implemented: {', '.join(BACKENDS)}")
