@@ -87,7 +87,8 @@ class ManoJoints(nn.Module):
         weights = np.stack([m.weights[tips] for m in models])  # (H, 5, 16)
         # Only joints that move some tip enter the skinning blend (in MANO, a few per tip).
         skin = np.flatnonzero((weights != 0).any(axis=(0, 1)))
-        self.register_buffer("skin_joints", torch.as_tensor(skin))
+        self.skin_list = [int(j) for j in skin]
+        self.register_buffer("rest_skin_bl", rest[:, skin].permute(2, 1, 0)[..., None].contiguous())  # (3, K, H, 1)
         self.register_buffer("tip_weights", torch.as_tensor(weights[:, :, skin], dtype=dtype))  # (H, 5, J')
         self.register_buffer("hands_components", stack([m.hands_components[:num_pca_comps] for m in models]))
         self.register_buffer("hands_mean", stack([m.hands_mean for m in models]))  # (H, 45)
@@ -98,7 +99,6 @@ class ManoJoints(nn.Module):
         # Batch-last layouts (xyz first, then joints, hands, batch) for the forward pass.
         self.register_buffer("offsets_bl", offsets[:, 1:].reshape(-1, 5, 3, 3).permute(3, 1, 2, 0)[..., None].contiguous())
         self.register_buffer("root_bl", rest[:, 0].T[:, None, :, None].contiguous())  # (3, 1, H, 1)
-        self.register_buffer("rest_bl", rest.permute(2, 1, 0)[..., None].contiguous())  # (3, 16, H, 1)
         self.register_buffer("tips_bl", stack([m.v_template[tips] for m in models]).permute(2, 1, 0)[..., None].contiguous())
 
     def full_hand_pose(self, pca: torch.Tensor) -> torch.Tensor:
@@ -135,30 +135,34 @@ class ManoJoints(nn.Module):
         t2 = t1 + _mv(g1, offsets[:, :, 1])
         t3 = t2 + _mv(g2, offsets[:, :, 2])
         eye = torch.eye(3, dtype=local.dtype, device=local.device)[:, :, None, None, None]
-        rot_g = torch.cat([eye.expand(3, 3, 1, h, b), torch.stack([g1, g2, g3], 3).reshape(3, 3, 15, h, b)], 2)
-        trans_g = torch.cat([t0.expand(3, 1, h, b), torch.stack([t1, t2, t3], 2).reshape(3, 15, h, b)], 1)
+        rotations, positions = (g1, g2, g3), (t1, t2, t3)
+        root_r, root_t = eye[:, :, 0].expand(3, 3, h, b), t0[:, 0].expand(3, h, b)
 
-        # Skinned fingertips (smplx's LBS on 5 vertices): blend the 16 rigid transforms
-        # [R_k | t_k - R_k J_k] by the skinning weights, then apply them to the pose-corrected tips.
+        def joint_rotation(j: int) -> torch.Tensor:  # (3, 3, H, B) global rotation of MANO joint j
+            return root_r if j == 0 else rotations[(j - 1) % 3][:, :, (j - 1) // 3]
+
+        def joint_position(j: int) -> torch.Tensor:
+            return root_t if j == 0 else positions[(j - 1) % 3][:, (j - 1) // 3]
+
+        # Skinned fingertips (smplx's LBS on 5 vertices): blend the rigid transforms
+        # [R_k | t_k - R_k J_k] of the joints that move a tip by the skinning weights, then apply
+        # them to the pose-corrected tips. Stacking only those joints keeps the copies small.
         pose_feature = (local - eye).permute(3, 2, 0, 1, 4).reshape(h, 135, b)
         tips = self.tips_bl + torch.bmm(self.tip_posedirs, pose_feature).reshape(h, 5, 3, b).permute(2, 1, 0, 3)
-        k = len(self.skin_joints)
-        if k < 16:
-            rot_s, trans_s = rot_g[:, :, self.skin_joints], trans_g[:, self.skin_joints]
-            rest_s = self.rest_bl[:, self.skin_joints]
-        else:
-            rot_s, trans_s, rest_s = rot_g, trans_g, self.rest_bl
+        skin = self.skin_list
+        rot_s = torch.stack([joint_rotation(j) for j in skin], 2)  # (3, 3, K, H, B)
+        trans_s = torch.stack([joint_position(j) for j in skin], 1)  # (3, K, H, B)
+        k = len(skin)
         blend_r = torch.bmm(self.tip_weights, rot_s.permute(3, 2, 0, 1, 4).reshape(h, k, 9 * b))
         blend_r = blend_r.reshape(h, 5, 3, 3, b).permute(2, 3, 1, 0, 4)  # (3, 3, 5, H, B)
-        moved = (trans_s - _mv(rot_s, rest_s)).permute(2, 1, 0, 3).reshape(h, k, 3 * b)
+        moved = (trans_s - _mv(rot_s, self.rest_skin_bl)).permute(2, 1, 0, 3).reshape(h, k, 3 * b)
         blend_t = torch.bmm(self.tip_weights, moved).reshape(h, 5, 3, b).permute(2, 1, 0, 3)
         tips = _mv(blend_r, tips) + blend_t  # (3, 5, H, B), chain order
 
-        # OpenPose order by concatenation (a gather's backward is a slow scatter): the wrist,
+        # OpenPose order, stacked from views (a gather's backward is a slow scatter): the wrist,
         # then per finger its three joints and its tip; chains are index, middle, pinky, ring, thumb.
-        chain_joints = torch.stack([t1, t2, t3], 2)  # (3, 5, 3, H, B)
-        per_finger = torch.cat([chain_joints, tips[:, :, None]], 2)  # (3, 5 chains, 4, H, B)
-        joints = torch.cat([t0.expand(3, 1, h, b)] + [per_finger[:, c] for c in (4, 0, 1, 3, 2)], 1)  # (3, 21, H, B)
+        joints = torch.stack([root_t] + [p for c in (4, 0, 1, 3, 2) for p in (t1[:, c], t2[:, c], t3[:, c], tips[:, c])],
+                             1)  # (3, 21, H, B)
         if global_orient is not None:
             root = self.root_bl
             rotation = rodrigues_batch_last(global_orient.reshape(b, h, 3).permute(2, 1, 0))  # (3, 3, H, B)
