@@ -1,0 +1,1 @@
+"""Models: the Stage I planner's modality adapters so far (Stage I, II and the actor come next)."""

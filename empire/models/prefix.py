@@ -1,0 +1,68 @@
+"""The planner's multimodal prefix and its objective (paper, Method, Stage I).
+
+    Z = [Z_rgb; Z_depth; Z_cap; Z_fov]                                   (prefix, fixed order)
+    L_plan = - sum_i log p(P_i | Z, P_<i)                                (plan tokens only)
+
+- `DepthMapper`: depth-encoder patch features -> one token per patch: an MLP
+  (1024 -> 4608 -> 2304 at paper scale) whose output is scaled by 1/sqrt(2304), the same scale
+  PaliGemma applies to its image tokens, so depth and RGB tokens enter the decoder alike.
+- `FovEncoder`: (horizontal, vertical) field of view in radians -> one token.
+- `prefix_lm_mask`: the prefix attends bidirectionally, plan tokens causally (prefix-LM).
+- `plan_loss`: next-token cross-entropy over plan positions only.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+
+class DepthMapper(nn.Module):
+    def __init__(self, feature_dim: int, hidden_dim: int, text_dim: int):
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(feature_dim, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, text_dim))
+        self.scale = 1.0 / math.sqrt(text_dim)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        """(B, tokens, feature_dim) -> (B, tokens, text_dim)."""
+        return self.mlp(features) * self.scale
+
+
+class FovEncoder(nn.Module):
+    def __init__(self, text_dim: int):
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(2, text_dim), nn.GELU(), nn.Linear(text_dim, text_dim))
+
+    def forward(self, fov: torch.Tensor) -> torch.Tensor:
+        """(B, 2) radians -> (B, 1, text_dim)."""
+        return self.mlp(fov).unsqueeze(1)
+
+
+def prefix_lm_mask(prefix_lengths: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
+    """(B, 1, L, L) boolean mask, True where query i may attend to key j.
+
+    `prefix_lengths` (B,): prefix tokens at the start of each row; `attention_mask` (B, L): 1 for
+    real tokens, 0 for padding (padding on the right). Prefix queries see the whole prefix;
+    every later query sees the prefix and the plan tokens up to itself.
+    """
+    length = attention_mask.shape[1]
+    position = torch.arange(length, device=attention_mask.device)
+    causal = position[None, :] <= position[:, None]  # (L, L): key j <= query i
+    in_prefix = position[None, :] < prefix_lengths[:, None]  # (B, L) for keys
+    allowed = causal[None] | in_prefix[:, None, :]
+    allowed = allowed & attention_mask.bool()[:, None, :]
+    return allowed.unsqueeze(1)
+
+
+def plan_loss(logits: torch.Tensor, input_ids: torch.Tensor, plan_mask: torch.Tensor) -> torch.Tensor:
+    """Mean next-token cross-entropy over positions whose *target* token is a plan token.
+
+    `logits` (B, L, V) predict token t+1 at position t; `plan_mask` (B, L) marks plan tokens.
+    """
+    targets = input_ids[:, 1:]
+    mask = plan_mask[:, 1:].float()
+    nll = F.cross_entropy(logits[:, :-1].reshape(-1, logits.shape[-1]), targets.reshape(-1), reduction="none")
+    return (nll.view_as(mask) * mask).sum() / mask.sum().clamp(min=1.0)
