@@ -13,8 +13,29 @@ def test_depth_mapper_and_fov_encoder_shapes_and_scale():
     features = torch.randn(2, 16, 32)
     tokens = mapper(features)
     assert tokens.shape == (2, 16, 64)
-    torch.testing.assert_close(tokens, mapper.mlp(features) / math.sqrt(64))
     assert FovEncoder(64)(torch.tensor([[1.8, 1.2], [1.0, 0.6]])).shape == (2, 1, 64)
+
+
+def test_installed_paligemma_scales_text_embeddings_not_image_features():
+    """Why DepthMapper applies no 1/sqrt(d): image features enter PaliGemma unscaled here."""
+    from transformers import PaliGemmaConfig, PaliGemmaForConditionalGeneration
+
+    config = PaliGemmaConfig(
+        text_config={"model_type": "gemma2", "hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 1,
+                     "num_attention_heads": 2, "num_key_value_heads": 1, "head_dim": 32, "vocab_size": 300},
+        vision_config={"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1, "num_attention_heads": 2,
+                       "image_size": 28, "patch_size": 14, "projection_dim": 64},
+        image_token_index=299, projection_dim=64)
+    model = PaliGemmaForConditionalGeneration(config)
+    embed = model.get_input_embeddings()
+    ids = torch.tensor([[5]])
+    torch.testing.assert_close(embed(ids), embed.weight[5][None, None] * math.sqrt(64))
+    pixels = torch.randn(1, 3, 28, 28)
+    with torch.no_grad():
+        features = model.get_image_features(pixels)
+        features = features.pooler_output if hasattr(features, "pooler_output") else features
+        vision = model.model.vision_tower(pixels).last_hidden_state
+        torch.testing.assert_close(features, model.model.multi_modal_projector(vision))
 
 
 def test_paper_scale_adapter_sizes():

@@ -4,16 +4,17 @@
     L_plan = - sum_i log p(P_i | Z, P_<i)                                (plan tokens only)
 
 - `DepthMapper`: depth-encoder patch features -> one token per patch: an MLP
-  (1024 -> 4608 -> 2304 at paper scale) whose output is scaled by 1/sqrt(2304), the same scale
-  PaliGemma applies to its image tokens, so depth and RGB tokens enter the decoder alike.
+  (1024 -> 4608 -> 2304 at paper scale). The release scales its output by 1/sqrt(2304), as old
+  transformers scaled PaliGemma's image features, because its Gemma decoder multiplied every
+  input embedding by sqrt(2304). In transformers 5 the sqrt(2304) lives in the text embedding
+  layer and image features enter unscaled, so the equivalent here is no scaling: depth tokens
+  are treated exactly as the RGB tokens (checked against the installed PaliGemma in the tests).
 - `FovEncoder`: (horizontal, vertical) field of view in radians -> one token.
 - `prefix_lm_mask`: the prefix attends bidirectionally, plan tokens causally (prefix-LM).
 - `plan_loss`: next-token cross-entropy over plan positions only.
 """
 
 from __future__ import annotations
-
-import math
 
 import torch
 from torch import nn
@@ -24,11 +25,10 @@ class DepthMapper(nn.Module):
     def __init__(self, feature_dim: int, hidden_dim: int, text_dim: int):
         super().__init__()
         self.mlp = nn.Sequential(nn.Linear(feature_dim, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, text_dim))
-        self.scale = 1.0 / math.sqrt(text_dim)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         """(B, tokens, feature_dim) -> (B, tokens, text_dim)."""
-        return self.mlp(features) * self.scale
+        return self.mlp(features)
 
 
 class FovEncoder(nn.Module):
