@@ -10,7 +10,8 @@ from the ARKit wrist frame to the MANO root (ARKit's and MANO's wrist axes diffe
 uses the left model, whose own constant rotation absorbs ARKit's point-reflected left frame).
 Adam, 500 iterations, lr 0.01, weights 100 and 0.2. The ARKit wrist SE(3) is kept for the
 global motion (`empire.hands.state`). Low-confidence joints and invalid frames are masked out.
-Every sequence and hand is optimised independently, all in one batch.
+Every sequence and hand is optimised independently, all in one batch. Adam starts from a
+Kabsch fit of the palm (the rotation) and inverse kinematics (the pose); docs/HANDS.md says why.
 """
 
 from __future__ import annotations
