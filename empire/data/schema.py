@@ -68,9 +68,7 @@ def encode_rows(rows: list[dict]) -> pa.Table:
                 if bad:
                     raise ValueError(f"column {c.name} of {rows[bad[0]]['window_id']} has {values[bad[0]].size} "
                                      f"values, expected shape {c.shape}")
-            columns[c.name] = pa.array(values, type=c.type)
-        else:
-            columns[c.name] = pa.array(values, type=c.type)
+        columns[c.name] = pa.array(values, type=c.type)
     return pa.table(columns, schema=ARROW_SCHEMA)
 
 
