@@ -11,8 +11,11 @@ Steps (each resumable: a rerun reuses what is already written):
   4. captions and plans (jobs/annotate.py) from the synthetic ground truth (the `sidecar`
      backend), consistent windows merged under OUT/annotated (skipped on real data unless
      annotate.sidecar_path names an annotation file);
-  5. a summary (`summary.json`) and an MLflow run with the counts.
-Later stages (Stage I/II, evaluation, serving) extend this job.
+  5. Stage I (jobs/stage1.py): the planner trained on the annotated windows by Ray Train +
+     DeepSpeed ZeRO on local workers, exported under OUT/stage1/planner, its decoded held-out
+     plans scored against a chance baseline (OUT/stage1/eval.json);
+  6. a summary (`summary.json`) and an MLflow run with the counts.
+Later stages (plan cache, Stage II, evaluation, serving) extend this job.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -32,6 +36,7 @@ from empire.data.windows import iter_windows, summarize
 from empire.tracking import mlflow_run
 from annotate import annotate  # jobs/ is this script's folder
 from build_dataset import build
+from stage1 import stage1
 
 logger = logging.getLogger("empire.demo")
 
@@ -80,6 +85,9 @@ def main(argv: list[str] | None = None) -> dict:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     cfg = load_config(args.config, args.overrides)
     args.out.mkdir(parents=True, exist_ok=True)
+    # Every stage logs into one MLflow store: the demo's SQLite file unless a server is named.
+    if not (os.environ.get("MLFLOW_TRACKING_URI") or cfg.tracking.tracking_uri):
+        os.environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{args.out.resolve() / 'mlflow.db'}"
 
     root = args.data_root or synthetic_data(cfg, args.out)
     paths = list_recordings(root)
@@ -100,6 +108,11 @@ def main(argv: list[str] | None = None) -> dict:
     if sidecar:
         ann_cfg = load_config(args.config, [*args.overrides, f"annotate.sidecar_path={sidecar}"])
         summary["annotation"] = annotate(ann_cfg, args.out / "dataset", args.out / "annotated")["counts"]
+
+        if summary["annotation"]["windows_written"]:
+            result = stage1(ann_cfg, args.out / "annotated", args.out / "stage1")
+            summary["stage1"] = {"planner": str(args.out / "stage1" / "planner"),
+                                 **{k: result[k] for k in ("planner", "chance") if k in result}}
 
     with mlflow_run(cfg, args.out, run_name="demo") as run:
         import mlflow
@@ -128,6 +141,14 @@ def main(argv: list[str] | None = None) -> dict:
         a = summary["annotation"]
         print(f"annotation: {a['consistent']} consistent, {a['inconsistent']} inconsistent, {a['rejected']} rejected; "
               f"{a['windows_written']} windows under {args.out / 'annotated'}")
+    if "stage1" in summary:
+        s1 = summary["stage1"]
+        line = f"Stage I planner: {s1['planner']}"
+        if "planner" in s1:
+            line += "; held-out plans " + ", ".join(
+                f"{k} {s1['planner'][k]:.2f} (chance {s1['chance'][k]:.2f})"
+                for k in ("template", "slots", "word_similarity", "exact") if k in s1["planner"])
+        print(line)
     print(f"summary: {args.out / 'summary.json'}; MLflow run {summary['mlflow_run_id']}")
     return summary
 

@@ -96,3 +96,53 @@ def built_dataset(tmp_path_factory, synthetic_root, mano_dir, depth_model) -> Pa
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     return out
+
+
+@pytest.fixture(scope="session")
+def annotated_dataset(tmp_path_factory, built_dataset, synthetic_root) -> Path:
+    """jobs/annotate.py (sidecar backend: the synthetic ground truth) on the built dataset."""
+    import subprocess
+    import sys
+
+    out = tmp_path_factory.mktemp("annotated")
+    cmd = [sys.executable, str(REPO / "jobs" / "annotate.py"), "--config", "tiny", "--dataset", str(built_dataset),
+           "--out", str(out), f"annotate.sidecar_path={synthetic_root}"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=REPO, check=False)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_base(tmp_path_factory, tiny_config) -> Path:
+    """A tiny random PaliGemma base checkpoint in the real checkpoint layout."""
+    from empire.models.tiny import save_tiny_paligemma
+
+    return save_tiny_paligemma(tmp_path_factory.mktemp("paligemma") / "tiny", tiny_config.planner)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def ray_head():
+    """A real single-node Ray cluster started as a user would (`ray start --head`), per module."""
+    import subprocess
+    import sys
+
+    ray_cli = os.path.join(os.path.dirname(sys.executable), "ray")
+    port, dashboard = _free_port(), _free_port()
+    # As with an activated virtual environment: `python` in a job's entrypoint is this one.
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0",
+           "PATH": os.path.dirname(sys.executable) + os.pathsep + os.environ.get("PATH", "")}
+    subprocess.run([ray_cli, "start", "--head", "--port", str(port), "--dashboard-port", str(dashboard),
+                    "--num-cpus", "2", "--include-dashboard", "true", "--disable-usage-stats"],
+                   check=True, capture_output=True, timeout=180, env=env)
+    try:
+        yield ray_cli, f"http://127.0.0.1:{dashboard}"
+    finally:
+        subprocess.run([ray_cli, "stop", "--force"], capture_output=True, timeout=120, check=False)

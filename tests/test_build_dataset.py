@@ -1,9 +1,7 @@
 """The dataset build through Ray Data: locally, resumed, and by `ray job submit` to a real head."""
 
 import json
-import os
 import shutil
-import socket
 import subprocess
 import sys
 
@@ -92,29 +90,6 @@ def test_build_counts_schema_statistics_and_resume(tmp_path, data_root, mano_dir
     done = _build(root, out, mano_dir, depth_model)
     assert done.stderr.count("already written; skipped") == 2
     assert json.loads((out / "manifest.json").read_text())["counts"] == counts
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.fixture(scope="module")
-def ray_head(tmp_path_factory):
-    """A real single-node Ray cluster started as a user would (`ray start --head`)."""
-    ray_cli = os.path.join(os.path.dirname(sys.executable), "ray")
-    port, dashboard = _free_port(), _free_port()
-    # As with an activated virtual environment: `python` in a job's entrypoint is this one.
-    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0",
-           "PATH": os.path.dirname(sys.executable) + os.pathsep + os.environ.get("PATH", "")}
-    subprocess.run([ray_cli, "start", "--head", "--port", str(port), "--dashboard-port", str(dashboard),
-                    "--num-cpus", "2", "--include-dashboard", "true", "--disable-usage-stats"],
-                   check=True, capture_output=True, timeout=180, env=env)
-    try:
-        yield ray_cli, f"http://127.0.0.1:{dashboard}"
-    finally:
-        subprocess.run([ray_cli, "stop", "--force"], capture_output=True, timeout=120, check=False)
 
 
 def test_ray_job_submit(tmp_path, data_root, mano_dir, depth_model, ray_head):

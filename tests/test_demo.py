@@ -15,7 +15,8 @@ def _run_demo(out, *extra):
 
 
 def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
-    overrides = ["data.synthetic.recordings=2", "data.synthetic.width=96", "data.synthetic.height=54"]
+    overrides = ["data.synthetic.recordings=2", "data.synthetic.width=96", "data.synthetic.height=54",
+                 "train.max_steps=10"]  # learning is tested in test_planner; here the chain runs
     done = _run_demo(tmp_path, *overrides)
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["recordings_seen"] == 2 and summary["windows"] >= 2
@@ -27,6 +28,11 @@ def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     assert (tmp_path / "dataset" / "manifest.json").exists() and (tmp_path / "dataset" / "statistics.json").exists()
     assert "MANO fit error (mm)" in done.stdout
     assert summary["annotation"]["consistent"] == summary["windows"] == summary["annotation"]["windows_written"]
+
+    stage1 = summary["stage1"]
+    assert (tmp_path / "stage1" / "planner" / "planner.json").exists()
+    assert stage1["planner"]["windows"] == summary["dataset"]["windows_by_split"]["test"]
+    assert "Stage I planner:" in done.stdout and "chance" in done.stdout
 
     import mlflow
 
@@ -43,6 +49,9 @@ def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     assert "synthetic data already in" in done.stderr
     assert "already written; skipped" in done.stderr
     assert mp4.stat().st_mtime_ns == before
+    assert "Stage I already finished" in done.stderr
+    stage1_run = json.loads((tmp_path / "stage1" / "mlflow_run.json").read_text())["run_id"]
+    assert mlflow.get_run(stage1_run).data.metrics["eval.planner.windows"] == stage1["planner"]["windows"]
 
 
 def test_demo_on_the_real_sample(tmp_path, sample_root):

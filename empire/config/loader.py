@@ -148,6 +148,11 @@ def _build(cls: type, values: dict, where: str = "") -> Any:
         raise ConfigError(str(e)) from e
 
 
+def build_dataclass(cls: type, values: dict, where: str = "") -> Any:
+    """One config section from a plain dict (e.g. the `planner` saved in a checkpoint)."""
+    return _build(cls, values, f"{where}." if where else "")
+
+
 def _apply_override(tree: dict, override: str) -> None:
     if "=" not in override:
         raise ConfigError(f"override '{override}' is not of the form key=value")

@@ -106,6 +106,22 @@ class PlannerConfig:
     depth_grid: int = 16
     depth_layer: int = -1  # backbone layer whose patch tokens are the depth features
     max_plan_tokens: int = 96
+    # The architecture a planner is built with when `pretrained` is empty (random init: tiny
+    # tests, the meta-device parameter count). The defaults are paligemma2-3b-mix-224's: a
+    # Gemma-2-2B decoder and a SigLIP-So400m/14 encoder; a loaded checkpoint brings its own.
+    vocab_size: int = 257216
+    text_hidden_size: int = 2304
+    text_intermediate_size: int = 9216
+    text_layers: int = 26
+    text_heads: int = 8
+    text_kv_heads: int = 4
+    text_head_dim: int = 256
+    vision_hidden_size: int = 1152
+    vision_intermediate_size: int = 4304
+    vision_layers: int = 27
+    vision_heads: int = 16
+    patch_size: int = 14
+    depth_mapper_hidden: int = 4608  # the release's MLP 1024 -> 4608 -> 2304
 
 
 @dataclass(frozen=True)
@@ -130,9 +146,27 @@ class TrainConfig:
     global_batch_size: int = 64
     weight_decay: float = 0.1
     grad_clip: float = 1.0
+    betas: tuple[float, float] = (0.9, 0.999)
     zero_stage: int = 2
     num_workers: int = 8
     use_gpu: bool = True
+    cpus_per_worker: float = 1.0
+    # Global batch = micro batch x gradient accumulation x workers (paper: 2 x 4 x 8 in Stage I).
+    stage1_micro_batch: int = 2
+    stage2_micro_batch: int = 4
+    # bf16 and activation checkpointing apply on GPU; CPU runs train in fp32.
+    bf16: bool = True
+    activation_checkpointing: bool = True
+    max_steps: int = 0  # optimizer steps; 0 = the epochs
+    checkpoint_every_steps: int = 500
+    log_every_steps: int = 10
+    # Every eval_every_steps, the plans of eval_windows held-out windows are decoded and logged.
+    eval_every_steps: int = 500
+    eval_windows: int = 4
+    # Small datasets (tiny): each worker reads its shard once and runs later epochs from memory,
+    # instead of one Ray Data execution (seconds of start-up) per epoch.
+    cache_shard: bool = False
+    max_failures: int = 0  # worker failures a run recovers from (from its latest checkpoint)
     seed: int = 0
 
 

@@ -309,6 +309,29 @@ _TASK_ATTRS = {
 }
 
 
+def plan_catalogue(samples_per_task: int = 2000, seed: int = 0) -> dict[str, tuple[str, dict]]:
+    """Every distinct synthetic plan -> (task, variant), from sampled instances of each task.
+
+    The variants are few (hands x colours x places), so a few hundred samples per task name
+    them all (2,000 per task do). Used to build the tiny planner's tokenizer and to score decoded plans
+    (`empire.eval.plans`): a decoded plan is a valid plan of some variant, or it is not.
+    """
+    rng = np.random.default_rng(seed)
+    catalogue: dict[str, tuple[str, dict]] = {}
+    for task, make in TASKS.items():
+        for _ in range(samples_per_task):
+            instance = make(rng)
+            catalogue.setdefault(instance.plan, (task, instance.variant))
+    return catalogue
+
+
+def text_corpus(samples_per_task: int = 100, seed: int = 0) -> list[str]:
+    """Captions and plans of sampled instances (the tiny planner's tokenizer corpus)."""
+    rng = np.random.default_rng(seed)
+    return [text for make in TASKS.values() for _ in range(samples_per_task)
+            for instance in [make(rng)] for text in (instance.caption, instance.plan)]
+
+
 def _smooth(u: np.ndarray) -> np.ndarray:
     """Minimum-jerk profile 10u^3 - 15u^4 + 6u^5: zero velocity and acceleration at both ends."""
     return u * u * u * (10 - 15 * u + 6 * u * u)

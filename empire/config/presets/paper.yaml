@@ -26,6 +26,20 @@ planner:
   depth_feature_dim: 1024
   depth_grid: 16
   max_plan_tokens: 96
+  # paligemma2-3b-mix-224 (Gemma-2-2B + SigLIP-So400m/14), used when built without a checkpoint.
+  vocab_size: 257216
+  text_hidden_size: 2304
+  text_intermediate_size: 9216
+  text_layers: 26
+  text_heads: 8
+  text_kv_heads: 4
+  text_head_dim: 256
+  vision_hidden_size: 1152
+  vision_intermediate_size: 4304
+  vision_layers: 27
+  vision_heads: 16
+  patch_size: 14
+  depth_mapper_hidden: 4608
 actor:                      # DiT-B
   depth: 12
   width: 768
@@ -40,9 +54,21 @@ train:
   global_batch_size: 64
   weight_decay: 0.1
   grad_clip: 1.0
+  betas: [0.9, 0.999]
   zero_stage: 2
   num_workers: 8            # 8x A40
   use_gpu: true
+  stage1_micro_batch: 2     # x 4 accumulation x 8 workers = 64
+  stage2_micro_batch: 4     # x 2 accumulation x 8 workers = 64
+  bf16: true
+  activation_checkpointing: true
+  max_steps: 0
+  checkpoint_every_steps: 500
+  log_every_steps: 10
+  eval_every_steps: 500
+  eval_windows: 4
+  cache_shard: false
+  max_failures: 3          # recover from worker failures from the latest checkpoint
 eval:
   num_samples: 8            # best-of-K
   euler_steps: 4

@@ -22,15 +22,40 @@ planner:
   depth_encoder: ""
   depth_feature_dim: 32
   depth_grid: 4
+  # A small Gemma-2 / SigLIP pair, random-initialised (empire.models.tiny), BPE tokenizer.
+  vocab_size: 1024
+  text_hidden_size: 128
+  text_intermediate_size: 256
+  text_layers: 2
+  text_heads: 4
+  text_kv_heads: 2
+  text_head_dim: 32
+  vision_hidden_size: 64
+  vision_intermediate_size: 128
+  vision_layers: 2
+  vision_heads: 2
+  patch_size: 16
+  depth_mapper_hidden: 256
 actor:
   depth: 2
   width: 64
   heads: 4
 train:
+  # A random-initialised tiny planner needs a larger lr and many passes over few windows.
+  stage1_epochs: 1000
+  stage1_lr: 1.0e-3
+  max_steps: 300
   global_batch_size: 8
+  stage1_micro_batch: 2     # x 2 accumulation x 2 workers = 8
   zero_stage: 2
   num_workers: 2
+  cpus_per_worker: 0.5      # 2 workers on 2 cores still leave Ray Data its read tasks
   use_gpu: false
+  checkpoint_every_steps: 100
+  log_every_steps: 10
+  eval_every_steps: 100
+  eval_windows: 4
+  cache_shard: true
 eval:
   num_samples: 4
 annotate:

@@ -1,0 +1,432 @@
+"""Stage I, Learn to Plan: the Planner p_phi(P | O), a PaliGemma-2 VLM with depth and FoV tokens.
+
+    Z = [Z_rgb; Z_depth; Z_cap; Z_fov]                       (multimodal prefix, eq. 1)
+    L_plan = - sum_i log p_phi(P_i | Z, P_<i)                (eq. 2, `empire.models.prefix.plan_loss`)
+    H_plan = [h_i] over the plan span                        (final-layer hidden states, Stage II's condition)
+
+Sequence layout, the same in training, generation and re-encoding (so that a KV-cached
+generation and a re-encode see identical positions):
+
+    [pad ... pad | rgb (N_img) | depth (N_depth) | <bos> caption "\\n" | fov | plan ... </cot> <eos> | pad ...]
+                  '------------------ prefix Z, bidirectional ---------------' '--- causal ----'
+
+Prefixes are left-padded so that every row's plan starts at the same column `P`; plans are
+right-padded. Padding is masked out of attention and skipped by the position ids, so a row's
+result does not depend on what it is batched with.
+
+The decoder is called directly with `inputs_embeds` and a 4D additive mask (the prefix-LM mask):
+the stock `PaliGemmaForConditionalGeneration.generate` accepts neither our depth/FoV tokens nor
+`inputs_embeds`, and a hand-written greedy loop is what lets the plan-span hidden states be kept
+while generating (one pass) instead of re-encoding prefix + plan afterwards (two passes).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from empire.config.schema import PlannerConfig
+from empire.models.prefix import DepthMapper, FovEncoder, plan_loss, prefix_lm_mask
+
+logger = logging.getLogger(__name__)
+
+PLAN_OPEN, PLAN_CLOSE = "<cot>", "</cot>"  # the plan delimiters; the span ends at PLAN_CLOSE
+BUNDLE_FORMAT, BUNDLE_VERSION = "empire-planner", 1
+SIGLIP_MEAN = SIGLIP_STD = (0.5, 0.5, 0.5)  # PaliGemma's image normalisation
+
+
+# --------------------------------------------------------------------------- processor
+class PlannerProcessor:
+    """Window rows -> planner tensors: SigLIP pixels, depth features, FoV, caption and plan ids.
+
+    The caption enters as `<bos> caption "\\n"` (PaliGemma's prefix convention); a plan target
+    is its tokens then `<eos>`, at most `max_plan_tokens` plan tokens.
+    """
+
+    def __init__(self, tokenizer, image_size: int, max_plan_tokens: int,
+                 image_mean=SIGLIP_MEAN, image_std=SIGLIP_STD):
+        self.tokenizer = tokenizer
+        self.image_size = int(image_size)
+        self.max_plan_tokens = int(max_plan_tokens)
+        self.image_mean = np.asarray(image_mean, dtype=np.float32)
+        self.image_std = np.asarray(image_std, dtype=np.float32)
+
+    # ---- pieces
+    def pixel_values(self, images: list) -> torch.Tensor:
+        """RGB uint8 arrays or JPEG bytes -> (B, 3, S, S), resized (bicubic) and normalised."""
+        import cv2
+
+        from empire.data.build import decode_jpeg
+
+        out = []
+        for image in images:
+            rgb = decode_jpeg(image) if isinstance(image, (bytes, bytearray)) else np.asarray(image)
+            rgb = cv2.resize(rgb, (self.image_size, self.image_size), interpolation=cv2.INTER_CUBIC)
+            out.append((rgb.astype(np.float32) / 255.0 - self.image_mean) / self.image_std)
+        return torch.from_numpy(np.stack(out)).permute(0, 3, 1, 2).contiguous()
+
+    def caption_ids(self, caption: str) -> list[int]:
+        return [self.tokenizer.bos_token_id, *self.tokenizer.encode(caption + "\n", add_special_tokens=False)]
+
+    def plan_ids(self, plan: str) -> list[int]:
+        ids = self.tokenizer.encode(plan, add_special_tokens=False)
+        if len(ids) > self.max_plan_tokens:  # a truncated plan has no <eos>: it never ended
+            return ids[: self.max_plan_tokens]
+        return [*ids, self.tokenizer.eos_token_id]
+
+    def decode(self, ids) -> str:
+        return self.tokenizer.decode(list(ids), skip_special_tokens=True)
+
+    def may_close(self, ids: torch.Tensor) -> torch.Tensor:
+        """True for token ids whose text holds PLAN_CLOSE's last character (cheap pre-check)."""
+        if getattr(self, "_closers", None) is None:
+            vocab = self.tokenizer.convert_ids_to_tokens(list(range(len(self.tokenizer))))
+            self._closers = torch.tensor([PLAN_CLOSE[-1] in (t or "") for t in vocab])
+        return self._closers.to(ids.device)[ids.clamp(max=len(self._closers) - 1)]
+
+    # ---- batches
+    def __call__(self, rows: list[dict], with_plans: bool = True) -> dict[str, torch.Tensor]:
+        """Rows with image_jpeg, depth_features (tokens, dim), fov, caption (and plan)."""
+        pad = self.tokenizer.pad_token_id
+        batch = {
+            "pixel_values": self.pixel_values([r["image_jpeg"] for r in rows]),
+            "depth_features": torch.from_numpy(np.stack([np.asarray(r["depth_features"], np.float32) for r in rows])),
+            "fov": torch.from_numpy(np.stack([np.asarray(r["fov"], np.float32) for r in rows])),
+        }
+        batch["caption_ids"], batch["caption_lengths"] = _pad([self.caption_ids(r["caption"]) for r in rows], pad)
+        if with_plans:
+            batch["plan_ids"], batch["plan_lengths"] = _pad([self.plan_ids(r["plan"]) for r in rows], pad)
+        return batch
+
+    # ---- persistence
+    def save_pretrained(self, out: Path | str) -> None:
+        out = Path(out)
+        self.tokenizer.save_pretrained(out / "tokenizer")
+        (out / "processor.json").write_text(json.dumps({
+            "image_size": self.image_size, "max_plan_tokens": self.max_plan_tokens,
+            "image_mean": self.image_mean.tolist(), "image_std": self.image_std.tolist(),
+            "caption_template": "<bos>{caption}\\n", "plan_delimiters": [PLAN_OPEN, PLAN_CLOSE]}, indent=2))
+
+    @classmethod
+    def from_pretrained(cls, path: Path | str) -> PlannerProcessor:
+        from transformers import AutoTokenizer
+
+        path = Path(path)
+        meta = json.loads((path / "processor.json").read_text())
+        return cls(AutoTokenizer.from_pretrained(path / "tokenizer"), meta["image_size"], meta["max_plan_tokens"],
+                   meta["image_mean"], meta["image_std"])
+
+
+def _pad(sequences: list[list[int]], pad: int) -> tuple[torch.Tensor, torch.Tensor]:
+    lengths = torch.tensor([len(s) for s in sequences])
+    out = torch.full((len(sequences), int(lengths.max())), pad, dtype=torch.long)
+    for i, s in enumerate(sequences):
+        out[i, : len(s)] = torch.tensor(s, dtype=torch.long)
+    return out, lengths
+
+
+# --------------------------------------------------------------------------- model
+def vlm_config(cfg: PlannerConfig, tokenizer):
+    """PaliGemma config from the planner config's architecture fields (random initialisation)."""
+    from transformers import PaliGemmaConfig
+
+    from empire.models.tokenizer import IMAGE_TOKEN
+
+    if cfg.image_size % cfg.patch_size or (cfg.image_size // cfg.patch_size) ** 2 != cfg.num_image_tokens:
+        raise ValueError(f"planner.image_size {cfg.image_size} / patch_size {cfg.patch_size} does not give "
+                         f"planner.num_image_tokens {cfg.num_image_tokens}")
+    image_token = tokenizer.convert_tokens_to_ids(IMAGE_TOKEN)
+    if image_token is None or image_token == tokenizer.unk_token_id:
+        image_token = len(tokenizer) - 1
+    special = {"pad_token_id": tokenizer.pad_token_id, "bos_token_id": tokenizer.bos_token_id,
+               "eos_token_id": tokenizer.eos_token_id}
+    config = PaliGemmaConfig(
+        text_config={"model_type": "gemma2", "vocab_size": cfg.vocab_size, "hidden_size": cfg.text_hidden_size,
+                     "intermediate_size": cfg.text_intermediate_size, "num_hidden_layers": cfg.text_layers,
+                     "num_attention_heads": cfg.text_heads, "num_key_value_heads": cfg.text_kv_heads,
+                     "head_dim": cfg.text_head_dim, "query_pre_attn_scalar": cfg.text_head_dim,
+                     "max_position_embeddings": 8192, "sliding_window": 4096, **special},
+        vision_config={"model_type": "siglip_vision_model", "hidden_size": cfg.vision_hidden_size,
+                       "intermediate_size": cfg.vision_intermediate_size, "num_hidden_layers": cfg.vision_layers,
+                       "num_attention_heads": cfg.vision_heads, "image_size": cfg.image_size,
+                       "patch_size": cfg.patch_size, "num_image_tokens": cfg.num_image_tokens,
+                       "projection_dim": cfg.text_hidden_size, "vision_use_head": False},
+        image_token_index=image_token, projection_dim=cfg.text_hidden_size, **special)
+    if len(tokenizer) > cfg.vocab_size:
+        raise ValueError(f"tokenizer has {len(tokenizer)} tokens, planner.vocab_size is {cfg.vocab_size}")
+    return config
+
+
+@dataclass
+class PlanOutput:
+    """Greedy plans of a batch; `hidden[i]` is (len(token_ids[i]), d): the plan span's H_plan."""
+
+    text: list[str]
+    token_ids: list[torch.Tensor]
+    hidden: list[torch.Tensor] | None
+    closed: list[bool]  # the plan reached PLAN_CLOSE (else EOS or the token limit ended it)
+
+
+class Planner(nn.Module):
+    """PaliGemma-2 + depth mapper + FoV encoder. SigLIP is frozen; the rest trains (appendix table)."""
+
+    def __init__(self, vlm, cfg: PlannerConfig):
+        super().__init__()
+        self.vlm = vlm
+        self.cfg = cfg
+        width = vlm.config.text_config.hidden_size
+        self.depth_mapper = DepthMapper(cfg.depth_feature_dim, cfg.depth_mapper_hidden, width)
+        self.fov_encoder = FovEncoder(width)
+        self.vlm.model.vision_tower.requires_grad_(False)
+        text = vlm.config.text_config
+        self.softcap = getattr(text, "final_logit_softcapping", None)
+        self.pad_id = text.pad_token_id if text.pad_token_id is not None else vlm.config.pad_token_id
+        self.eos_id = text.eos_token_id if text.eos_token_id is not None else vlm.config.eos_token_id
+
+    # ---- construction
+    @classmethod
+    def from_config(cls, cfg: PlannerConfig, tokenizer) -> Planner:
+        """Random initialisation from the architecture fields (tiny presets; meta-device counts)."""
+        from transformers import PaliGemmaForConditionalGeneration
+
+        return cls(PaliGemmaForConditionalGeneration(vlm_config(cfg, tokenizer)), cfg)
+
+    @classmethod
+    def from_base(cls, path_or_id: str, cfg: PlannerConfig, dtype: torch.dtype | None = None) -> tuple[Planner, PlannerProcessor]:
+        """Stage I's starting point: a PaliGemma checkpoint (hub id or folder) and new adapters."""
+        from transformers import AutoTokenizer, PaliGemmaForConditionalGeneration
+
+        vlm = PaliGemmaForConditionalGeneration.from_pretrained(path_or_id, dtype=dtype)
+        tokenizer = AutoTokenizer.from_pretrained(path_or_id)
+        if vlm.config.vision_config.image_size != cfg.image_size:
+            raise ValueError(f"{path_or_id} takes {vlm.config.vision_config.image_size} px images; "
+                             f"planner.image_size is {cfg.image_size}")
+        mean, std = SIGLIP_MEAN, SIGLIP_STD
+        preprocessor = Path(path_or_id) / "preprocessor_config.json"
+        if preprocessor.exists():
+            meta = json.loads(preprocessor.read_text())
+            mean, std = meta.get("image_mean", mean), meta.get("image_std", std)
+        return cls(vlm, cfg), PlannerProcessor(tokenizer, cfg.image_size, cfg.max_plan_tokens, mean, std)
+
+    # ---- pieces of the prefix
+    @property
+    def decoder(self):
+        return self.vlm.model.language_model
+
+    def embed(self, ids: torch.Tensor) -> torch.Tensor:
+        return self.vlm.get_input_embeddings()(ids)  # Gemma scales by sqrt(d) inside
+
+    def logits(self, hidden: torch.Tensor) -> torch.Tensor:
+        logits = self.vlm.lm_head(hidden)
+        if self.softcap:  # Gemma-2's final logit soft-capping, as PaliGemma applies it
+            logits = torch.tanh(logits / self.softcap) * self.softcap
+        return logits
+
+    def prefixes(self, batch: dict) -> list[torch.Tensor]:
+        """Z per row, (|Z_i|, d): [rgb; depth; caption; fov] (eq. 1)."""
+        dtype = self.vlm.lm_head.weight.dtype
+        with torch.no_grad():  # SigLIP is frozen
+            vision = self.vlm.model.vision_tower(batch["pixel_values"].to(dtype)).last_hidden_state
+        rgb = self.vlm.model.multi_modal_projector(vision)
+        depth = self.depth_mapper(batch["depth_features"].to(dtype))
+        fov = self.fov_encoder(batch["fov"].to(dtype))
+        caption = self.embed(batch["caption_ids"])
+        return [torch.cat([rgb[i], depth[i], caption[i, : int(n)], fov[i]])
+                for i, n in enumerate(batch["caption_lengths"])]
+
+    def layout(self, prefixes: list[torch.Tensor], plan_ids: torch.Tensor | None = None,
+               plan_lengths: torch.Tensor | None = None):
+        """Left-padded prefixes + right-padded plans -> embeddings, validity, positions, P.
+
+        Returns (embeds (B, L, d), valid (B, L) bool, positions (B, L), P, ids (B, L)), where
+        `ids` holds the plan token ids at columns >= P (pad elsewhere) for the loss.
+        """
+        batch, width = len(prefixes), prefixes[0].shape[-1]
+        P = max(p.shape[0] for p in prefixes)
+        n_plan = 0 if plan_ids is None else plan_ids.shape[1]
+        device, dtype = prefixes[0].device, prefixes[0].dtype
+        embeds = torch.zeros(batch, P + n_plan, width, device=device, dtype=dtype)
+        valid = torch.zeros(batch, P + n_plan, dtype=torch.bool, device=device)
+        ids = torch.full((batch, P + n_plan), self.pad_id, dtype=torch.long, device=device)
+        rows = []
+        for i, prefix in enumerate(prefixes):
+            rows.append(torch.cat([prefix.new_zeros(P - prefix.shape[0], width), prefix]))
+            valid[i, P - prefix.shape[0]: P] = True
+        embeds = torch.stack(rows)
+        if n_plan:
+            embeds = torch.cat([embeds, self.embed(plan_ids.to(device))], dim=1)
+            plan_valid = torch.arange(n_plan, device=device)[None] < plan_lengths.to(device)[:, None]
+            valid[:, P:] = plan_valid
+            ids[:, P:] = torch.where(plan_valid, plan_ids.to(device), self.pad_id)
+        positions = (valid.long().cumsum(1) - 1).clamp(min=0)
+        return embeds, valid, positions, P, ids
+
+    def run_decoder(self, embeds: torch.Tensor, mask: torch.Tensor, positions: torch.Tensor, cache=None):
+        """The Gemma-2 decoder on embeddings with a boolean (B, 1, q, k) mask; final-layer states."""
+        additive = torch.zeros(mask.shape, dtype=embeds.dtype, device=embeds.device)
+        additive = additive.masked_fill(~mask, torch.finfo(embeds.dtype).min)
+        masks = {"full_attention": additive, "sliding_attention": additive}  # sliding window > sequence
+        out = self.decoder(inputs_embeds=embeds, attention_mask=masks, position_ids=positions,
+                           cache=cache, use_cache=cache is not None)
+        return out.last_hidden_state
+
+    # ---- Stage I objective
+    def forward(self, pixel_values, depth_features, fov, caption_ids, caption_lengths, plan_ids, plan_lengths):
+        """L_plan over a batch (next-token cross-entropy on plan tokens only, eq. 2)."""
+        batch = {"pixel_values": pixel_values, "depth_features": depth_features, "fov": fov,
+                 "caption_ids": caption_ids, "caption_lengths": caption_lengths}
+        embeds, valid, positions, P, ids = self.layout(self.prefixes(batch), plan_ids, plan_lengths)
+        hidden = self.run_decoder(embeds, prefix_lm_mask(torch.full_like(plan_lengths, P), valid), positions)
+        # Only columns P-1 .. L-1 predict plan tokens: no (B, |Z|, vocab) logits for the prefix.
+        plan_mask = valid & _plan_columns(ids.shape[1], P, ids.device)[None]
+        return plan_loss(self.logits(hidden[:, P - 1:]), ids[:, P - 1:], plan_mask[:, P - 1:])
+
+    # ---- plan generation (deployment, plan cache)
+    @torch.no_grad()
+    def generate(self, batch: dict, processor: PlannerProcessor, max_new_tokens: int | None = None,
+                 keep_hidden: bool = True, use_cache: bool = True) -> PlanOutput:
+        """Greedy plans, stopping at PLAN_CLOSE or EOS, at most `max_new_tokens` (96) tokens.
+
+        With `keep_hidden`, the final-layer hidden state of every plan token is kept as it is
+        computed (one pass): the state at the column where the token is the input, from the
+        first plan token through PLAN_CLOSE (EOS excluded). `use_cache=False` recomputes the
+        whole sequence at every step (the benchmark's baseline).
+        """
+        limit = max_new_tokens or self.cfg.max_plan_tokens
+        prefixes = self.prefixes(batch)
+        embeds, valid, positions, P, _ = self.layout(prefixes)
+        B, device = embeds.shape[0], embeds.device
+        cache = None
+        if use_cache:
+            from transformers import DynamicCache
+
+            cache = DynamicCache(config=self.decoder.config)
+        hidden = self.run_decoder(embeds, prefix_lm_mask(torch.full((B,), P, device=device), valid), positions, cache)
+        next_token = self.logits(hidden[:, -1]).argmax(-1)
+        tokens, states = [], []
+        done = torch.zeros(B, dtype=torch.bool, device=device)
+        closed = [False] * B
+        lengths = torch.zeros(B, dtype=torch.long, device=device)  # span length per row
+        for step in range(limit):
+            done |= next_token == self.eos_id
+            if bool(done.all()):
+                break
+            next_token = torch.where(done, torch.full_like(next_token, self.pad_id), next_token)
+            tokens.append(next_token)
+            lengths += (~done).long()
+            valid = torch.cat([valid, torch.ones(B, 1, dtype=torch.bool, device=device)], dim=1)
+            positions = (valid.long().cumsum(1) - 1)[:, -1:]
+            if use_cache:
+                h = self.run_decoder(self.embed(next_token[:, None]), valid[:, None, None, :], positions, cache)[:, -1]
+            else:
+                seq = torch.stack(tokens, 1)
+                full, full_valid, full_pos, _, _ = self.layout(prefixes, seq, torch.full((B,), seq.shape[1]))
+                mask = prefix_lm_mask(torch.full((B,), P, device=device), full_valid)
+                h = self.run_decoder(full, mask, full_pos)[:, -1]
+            states.append(h)
+            # Stop a row at the closing delimiter; only a token with its last character can end it.
+            for i in torch.nonzero(~done & processor.may_close(next_token)).flatten().tolist():
+                tail = processor.tokenizer.decode(torch.stack(tokens[-8:], 1)[i].tolist())
+                if PLAN_CLOSE in tail:
+                    closed[i] = True
+                    done[i] = True
+            next_token = self.logits(h).argmax(-1)
+        if not tokens:
+            empty = torch.zeros(0, dtype=torch.long)
+            return PlanOutput([""] * B, [empty] * B, [hidden.new_zeros(0, hidden.shape[-1])] * B if keep_hidden else None,
+                              closed)
+        seq = torch.stack(tokens, 1).cpu()
+        ids = [seq[i, : int(lengths[i])] for i in range(B)]
+        text = [processor.decode(t) for t in ids]
+        span = None
+        if keep_hidden:
+            h = torch.stack(states, 1)
+            span = [h[i, : int(lengths[i])] for i in range(B)]
+        return PlanOutput(text, ids, span, closed)
+
+    @torch.no_grad()
+    def encode_plan(self, batch: dict, plan_ids: list[torch.Tensor]) -> list[torch.Tensor]:
+        """H_plan by re-encoding prefix + plan (the second pass; Stage II's view of a cached plan)."""
+        prefixes = self.prefixes(batch)
+        padded, lengths = _pad([t.tolist() for t in plan_ids], self.pad_id) if any(len(t) for t in plan_ids) else (None, None)
+        if padded is None:
+            return [prefixes[0].new_zeros(0, prefixes[0].shape[-1]) for _ in plan_ids]
+        embeds, valid, positions, P, _ = self.layout(prefixes, padded, lengths)
+        hidden = self.run_decoder(embeds, prefix_lm_mask(torch.full((len(prefixes),), P), valid), positions)
+        return [hidden[i, P: P + int(n)] for i, n in enumerate(lengths)]
+
+    # ---- the checkpoint bundle (docs/CHECKPOINTS.md)
+    def save_pretrained(self, out: Path | str, processor: PlannerProcessor, statistics: dict | None = None,
+                        config: dict | None = None, extra: dict | None = None) -> Path:
+        from safetensors.torch import save_file
+
+        from empire.config import config_to_dict
+
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        self.vlm.save_pretrained(out / "vlm")
+        adapters = {f"depth_mapper.{k}": v for k, v in self.depth_mapper.state_dict().items()}
+        adapters.update({f"fov_encoder.{k}": v for k, v in self.fov_encoder.state_dict().items()})
+        save_file({k: v.detach().contiguous().cpu() for k, v in adapters.items()}, str(out / "adapters.safetensors"))
+        processor.save_pretrained(out)
+        (out / "statistics.json").write_text(json.dumps(statistics or {}, indent=2))
+        meta = {"format": BUNDLE_FORMAT, "version": BUNDLE_VERSION, "planner": config_to_dict(self.cfg),
+                "config": config or {}, **(extra or {})}
+        (out / "planner.json").write_text(json.dumps(meta, indent=2))
+        return out
+
+    @classmethod
+    def from_pretrained(cls, path: Path | str, dtype: torch.dtype | None = None,
+                        device: str | torch.device = "cpu") -> tuple[Planner, PlannerProcessor, dict]:
+        """A saved planner bundle -> (planner, processor, statistics). Needs nothing else."""
+        from safetensors.torch import load_file
+        from transformers import PaliGemmaForConditionalGeneration
+
+        from empire.config.loader import build_dataclass
+
+        path = Path(path)
+        meta_file = path / "planner.json"
+        if not meta_file.exists():
+            raise FileNotFoundError(f"{path} is not a planner checkpoint (no planner.json); a PaliGemma base "
+                                    f"checkpoint loads with Planner.from_base")
+        meta = json.loads(meta_file.read_text())
+        if meta.get("format") != BUNDLE_FORMAT or meta.get("version") != BUNDLE_VERSION:
+            raise ValueError(f"{meta_file}: format {meta.get('format')} v{meta.get('version')}, "
+                             f"expected {BUNDLE_FORMAT} v{BUNDLE_VERSION}")
+        cfg = build_dataclass(PlannerConfig, meta["planner"], "planner")
+        vlm = PaliGemmaForConditionalGeneration.from_pretrained(path / "vlm", dtype=dtype)
+        planner = cls(vlm, cfg)
+        adapters = load_file(str(path / "adapters.safetensors"))
+        planner.depth_mapper.load_state_dict({k[len("depth_mapper."):]: v for k, v in adapters.items()
+                                              if k.startswith("depth_mapper.")})
+        planner.fov_encoder.load_state_dict({k[len("fov_encoder."):]: v for k, v in adapters.items()
+                                             if k.startswith("fov_encoder.")})
+        if dtype is not None:
+            planner.depth_mapper.to(dtype)
+            planner.fov_encoder.to(dtype)
+        statistics = json.loads((path / "statistics.json").read_text())
+        return planner.to(device).eval(), PlannerProcessor.from_pretrained(path), statistics
+
+
+def _plan_columns(length: int, P: int, device) -> torch.Tensor:
+    return torch.arange(length, device=device) >= P
+
+
+def trainable_parameters(planner: Planner) -> list[nn.Parameter]:
+    return [p for p in planner.parameters() if p.requires_grad]
+
+
+def parameter_counts(planner: Planner) -> dict[str, int]:
+    """Parameters per part (works on the meta device)."""
+    count = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
+    model = planner.vlm.model
+    return {"vision_tower": count(model.vision_tower), "multi_modal_projector": count(model.multi_modal_projector),
+            "language_model": count(model.language_model), "depth_mapper": count(planner.depth_mapper),
+            "fov_encoder": count(planner.fov_encoder), "vlm": count(planner.vlm),
+            "trainable": sum(p.numel() for p in trainable_parameters(planner)), "total": count(planner)}

@@ -1,0 +1,1 @@
+"""Training pieces shared by the Stage I and Stage II jobs (DeepSpeed config, checkpoints)."""

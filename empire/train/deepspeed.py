@@ -1,0 +1,40 @@
+"""The DeepSpeed configuration of a training stage, from `TrainConfig`.
+
+Global batch = micro batch x gradient accumulation x workers (the paper's Stage I: 2 x 4 x 8 =
+64); a global batch the product cannot reach is an error, not a silent change. bf16 on GPU,
+fp32 on CPU (CPU bf16 matmuls are slow and gloo is the backend there). The optimizer is a
+torch AdamW built by the caller: DeepSpeed's fused/CPU Adam would compile an extension op at
+start-up and adds nothing at this scale (REFERENCE.md section 5).
+"""
+
+from __future__ import annotations
+
+from empire.config.schema import TrainConfig
+
+
+def gradient_accumulation(global_batch: int, micro_batch: int, workers: int) -> int:
+    per_step = micro_batch * workers
+    if global_batch % per_step:
+        raise ValueError(f"train.global_batch_size {global_batch} is not a multiple of micro batch {micro_batch} "
+                         f"x {workers} workers; change one of them")
+    return global_batch // per_step
+
+
+def deepspeed_config(train: TrainConfig, micro_batch: int, workers: int, on_gpu: bool) -> dict:
+    if train.zero_stage not in (0, 1, 2, 3):
+        raise ValueError(f"train.zero_stage must be 0, 1, 2 or 3, got {train.zero_stage}")
+    config = {
+        "train_micro_batch_size_per_gpu": micro_batch,
+        "gradient_accumulation_steps": gradient_accumulation(train.global_batch_size, micro_batch, workers),
+        "train_batch_size": train.global_batch_size,
+        "gradient_clipping": train.grad_clip,
+        "zero_optimization": {"stage": train.zero_stage},
+        "zero_allow_untested_optimizer": True,  # the torch AdamW above
+        "bf16": {"enabled": bool(on_gpu and train.bf16)},
+        "steps_per_print": 10**9,  # progress goes to MLflow and the job log instead
+        "wall_clock_breakdown": False,
+    }
+    if train.zero_stage == 3:
+        # The export gathers full weights itself (deepspeed.zero.GatheredParameters).
+        config["zero_optimization"].update({"stage3_gather_16bit_weights_on_model_save": False})
+    return config

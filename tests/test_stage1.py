@@ -1,0 +1,79 @@
+"""Stage I by `ray job submit` against a real `ray start --head`: DeepSpeed ZeRO-3 on 2 CPU
+workers, interrupted with `ray job stop` after its first checkpoint, resubmitted, resumed."""
+
+import json
+import re
+import subprocess
+import time
+
+import pytest
+
+from conftest import REPO
+from empire.config import load_config
+from empire.train.deepspeed import deepspeed_config, gradient_accumulation
+
+
+def test_deepspeed_config_follows_the_train_config():
+    paper = load_config("paper").train
+    config = deepspeed_config(paper, paper.stage1_micro_batch, paper.num_workers, on_gpu=True)
+    assert config["gradient_accumulation_steps"] == 4  # 2 x 4 x 8 = 64, the appendix table
+    assert config["bf16"]["enabled"] and config["gradient_clipping"] == 1.0
+    assert config["zero_optimization"]["stage"] == 2
+    assert not deepspeed_config(paper, 2, 8, on_gpu=False)["bf16"]["enabled"]  # fp32 on CPU
+    with pytest.raises(ValueError, match="not a multiple"):
+        gradient_accumulation(64, 3, 8)
+
+
+def _submit(ray_cli, address, out, dataset, *extra, wait=True):
+    cmd = [ray_cli, "job", "submit", "--address", address, "--working-dir", str(REPO)]
+    cmd += [] if wait else ["--no-wait"]
+    cmd += ["--", "python", "jobs/stage1.py", "--config", "tiny", "--dataset", str(dataset), "--out", str(out),
+            "train.zero_stage=3", "train.max_steps=12", "train.checkpoint_every_steps=4", "train.eval_every_steps=4",
+            "train.log_every_steps=2", "data.test_splits=[part1]", *extra]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
+
+
+def test_stage1_job_is_interrupted_and_resumes(tmp_path, annotated_dataset, ray_head):
+    ray_cli, address = ray_head
+    out = tmp_path / "stage1"
+    started = _submit(ray_cli, address, out, annotated_dataset, wait=False)
+    assert started.returncode == 0, started.stdout + started.stderr
+    job_id = re.search(r"raysubmit_\w+", started.stdout + started.stderr).group(0)
+    snapshot = out / "ray" / "stage1" / "checkpoint_manager_snapshot.json"
+    deadline = time.time() + 600
+    while not snapshot.exists() and time.time() < deadline:  # the first registered checkpoint
+        time.sleep(1)
+    assert snapshot.exists(), subprocess.run([ray_cli, "job", "logs", "--address", address, job_id],
+                                             capture_output=True, text=True).stdout[-3000:]
+    subprocess.run([ray_cli, "job", "stop", "--address", address, job_id], capture_output=True, timeout=120)
+    interrupted = json.loads(snapshot.read_text())["latest_checkpoint_result"]["metrics"]["step"]
+    assert 4 <= interrupted < 12
+    assert not (out / "planner").exists()
+
+    done = _submit(ray_cli, address, out, annotated_dataset)
+    log = done.stdout + done.stderr
+    assert done.returncode == 0 and "succeeded" in log.lower(), log[-4000:]
+    assert f"at step {interrupted}" in log  # the workers loaded the checkpoint, not step 0
+    final = json.loads(snapshot.read_text())["latest_checkpoint_result"]["metrics"]
+    assert final["step"] == 12 and final["final"]
+
+    # The exported bundle loads with nothing else and decodes plans.
+    from empire.models.planner import Planner
+
+    planner, processor, statistics = Planner.from_pretrained(out / "planner")
+    assert "state" in statistics and json.loads((out / "planner" / "planner.json").read_text())["stage"] == "stage1"
+    evaluation = json.loads((out / "eval.json").read_text())
+    assert evaluation["planner"]["windows"] > 0 and "template" in evaluation["chance"]
+
+    # One MLflow run across both submissions: losses from both sides of the interruption.
+    import mlflow
+
+    mlflow.set_tracking_uri(f"sqlite:///{out / 'mlflow.db'}")
+    run_id = json.loads((out / "mlflow_run.json").read_text())["run_id"]
+    client = mlflow.MlflowClient()
+    steps = [m.step for m in client.get_metric_history(run_id, "loss")]
+    assert min(steps) < interrupted < max(steps) == 12
+    assert [m.value for m in client.get_metric_history(run_id, "resumed_at_step")] == [0, interrupted]
+    run = client.get_run(run_id)
+    assert run.data.params["train.zero_stage"] == "3" and "eval.planner.template" in run.data.metrics
+    assert any(a.path.startswith("plans") for a in client.list_artifacts(run_id))
