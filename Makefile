@@ -6,12 +6,14 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml Makefile
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	# The CPU build of torch first (pinned; an unpinned torch pulls a multi-GB CUDA build).
 	$(PY) -m pip install -q torch==2.13.0
 	$(PY) -m pip install -q -e '.[test]'
+	# Depth Anything 3 (the paper's depth encoder) without its declared dependencies (pyproject.toml).
+	$(PY) -m pip install -q --no-deps depth-anything-3==0.1.1
 	touch $(STAMP)
 
 demo: $(STAMP)

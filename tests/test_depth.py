@@ -23,7 +23,7 @@ def test_other_models_are_refused(tmp_path):
 
     Dinov2Model(Dinov2Config(hidden_size=16, num_hidden_layers=1, num_attention_heads=2, intermediate_size=32)).save_pretrained(
         tmp_path / "dino")
-    with pytest.raises(ValueError, match="expected a transformers DepthAnything checkpoint"):
+    with pytest.raises(ValueError, match="neither a Depth Anything 3 checkpoint"):
         DepthFeatureEncoder(str(tmp_path / "dino"), grid=4)
 
 
@@ -42,3 +42,46 @@ def test_paper_scale_gives_16x16_tokens_of_1024(tmp_path):
         out = model.backbone(torch.empty(1, 3, 224, 224), output_hidden_states=True)
     assert out.hidden_states[-1].shape == (1, 1 + 16 * 16, 1024)
     assert 330e6 < sum(p.numel() for p in model.parameters()) < 345e6  # Depth Anything V2 Large: 335M
+
+
+def test_depth_anything_3_checkpoint_round_trip_on_real_frames(tmp_path, sample_root):
+    """The paper's encoder family: a random DA3-small in the hub layout, loaded by path, fed
+    real EgoDex frames; the features are the backbone's normalised patch tokens."""
+    import torch
+
+    from empire.data import read_recording
+    from empire.depth import save_tiny_da3
+
+    path = save_tiny_da3(tmp_path / "da3-small")
+    encoder = DepthFeatureEncoder(str(path), grid=16)
+    assert encoder.backend == "depth_anything_3"
+    with read_recording(sample_root / "open_close" / "1.hdf5") as rec:
+        frames = np.stack([rec.frame(0), rec.frame(100)])
+    features = encoder(frames)
+    assert features.shape == (2, 256, encoder.feature_dim) and encoder.feature_dim == 768  # ViT-S, cat token
+    assert np.isfinite(features).all() and not np.allclose(features[0], features[1])
+    np.testing.assert_allclose(encoder(frames[1:]), features[1:], rtol=1e-4, atol=1e-4)
+    # The same network, built directly, gives the same tokens (nothing lost in save/load).
+    from depth_anything_3.cfg import create_object, load_config
+    from depth_anything_3.registry import MODEL_REGISTRY
+
+    torch.manual_seed(0)
+    net = create_object(load_config(MODEL_REGISTRY["da3-small"])).eval()
+    with torch.no_grad():
+        feats, _ = net.backbone(encoder.preprocess(frames)[:, None], cam_token=None, export_feat_layers=[])
+    np.testing.assert_allclose(feats[-1][0][:, 0].numpy(), features, rtol=1e-4, atol=1e-4)
+
+
+def test_paper_da3_metric_large_gives_16x16_tokens_of_1024():
+    import torch
+
+    from empire.config import load_config
+    from empire.depth.encoder import _da3_network
+
+    cfg = load_config("paper").planner
+    assert cfg.depth_encoder == "depth-anything/DA3METRIC-LARGE" and cfg.depth_feature_dim == 1024
+    with torch.device("meta"):
+        net = _da3_network("da3metric-large")
+        feats, _ = net.backbone(torch.empty(1, 1, 3, 224, 224), cam_token=None, export_feat_layers=[])
+    assert feats[-1][0].shape == (1, 1, 16 * 16, 1024)
+    assert 300e6 < sum(p.numel() for p in net.backbone.parameters()) < 310e6  # ViT-L/14

@@ -99,9 +99,10 @@ class PlannerConfig:
     pretrained: str = "google/paligemma2-3b-mix-224"
     image_size: int = 224
     num_image_tokens: int = 256
-    # The paper uses Depth Anything 3 (metric, large); the transformers backend loads Depth
-    # Anything V2 checkpoints of the same ViT-L/14 shape (16 x 16 x 1024 tokens at 224 px).
-    depth_encoder: str = "depth-anything/Depth-Anything-V2-Metric-Indoor-Large-hf"
+    # The paper's Depth Anything 3 (metric, large); transformers' Depth Anything V1/V2
+    # checkpoints load too (e.g. depth-anything/Depth-Anything-V2-Metric-Indoor-Large-hf, the
+    # same ViT-L/14 shape: 16 x 16 x 1024 tokens at 224 px).
+    depth_encoder: str = "depth-anything/DA3METRIC-LARGE"
     depth_feature_dim: int = 1024
     depth_grid: int = 16
     depth_layer: int = -1  # backbone layer whose patch tokens are the depth features

@@ -1,14 +1,23 @@
 """Depth features of an observation image (paper, Stage I: Z_depth).
 
-Backend: transformers' `DepthAnythingForDepthEstimation` (Depth Anything V1/V2, metric or
-relative), loaded by `from_pretrained(path_or_id)`. The features are the patch tokens of one
-layer of its DINOv2 backbone (CLS dropped): a `grid x grid` token map, 16 x 16 x 1024 at paper
-scale (ViT-L, patch 14, 224 px input), the shape the paper takes from Depth Anything 3
-(metric-large). The Depth Anything 3 package itself (`depth-anything-3`) is not wired in yet.
+Two backends, chosen from the checkpoint itself (`from_pretrained`-style paths or hub ids):
+- Depth Anything 3 (the paper's: `depth-anything/DA3METRIC-LARGE`), the `depth-anything-3`
+  package's network; a checkpoint is its hub layout, `config.json` with `model_name` (e.g.
+  `da3metric-large`) and `model.safetensors` with the network under `model.`. The features
+  are the normalised patch tokens of one of the DINOv2 backbone's exported layers.
+- transformers' `DepthAnythingForDepthEstimation` (Depth Anything V1/V2): the patch tokens of one
+  layer of its DINOv2 backbone.
+Either way the result is a `grid x grid` token map, 16 x 16 x 1024 at paper scale (ViT-L,
+patch 14, 224 px input), CLS and camera tokens dropped.
+
+The `depth-anything-3` package is installed without its declared dependencies (they pin
+numpy<2 and pull xformers, open3d and a web app that its network does not use); its network
+needs only torch, einops, addict and omegaconf (README, GPU clusters).
 """
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -16,26 +25,66 @@ import torch
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
+PATCH_SIZE = 14  # both backends: DINOv2 /14
+
+
+def _local(path_or_id: str) -> Path:
+    path = Path(path_or_id)
+    if path.exists():
+        return path
+    from huggingface_hub import snapshot_download  # a hub id: the local cache, or a download
+
+    return Path(snapshot_download(path_or_id))
+
+
+def _da3_network(model_name: str):
+    from depth_anything_3.cfg import create_object, load_config
+    from depth_anything_3.registry import MODEL_REGISTRY
+
+    if model_name not in MODEL_REGISTRY:
+        raise ValueError(f"unknown Depth Anything 3 model '{model_name}'; known: {', '.join(MODEL_REGISTRY)}")
+    return create_object(load_config(MODEL_REGISTRY[model_name]))
 
 
 class DepthFeatureEncoder:
     """Frozen encoder: RGB uint8 images (N, H, W, 3) -> features (N, grid * grid, dim) float32."""
 
     def __init__(self, path_or_id: str, grid: int, layer: int = -1, device: str | torch.device = "cpu"):
-        from transformers import AutoConfig, DepthAnythingForDepthEstimation
-
-        config = AutoConfig.from_pretrained(path_or_id)
-        if config.model_type != "depth_anything":
-            raise ValueError(f"depth encoder {path_or_id} is a '{config.model_type}' model; expected a "
-                             f"transformers DepthAnything checkpoint (model_type 'depth_anything')")
-        self.model = DepthAnythingForDepthEstimation.from_pretrained(path_or_id).to(device).eval()
-        self.model.requires_grad_(False)
         self.device = torch.device(device)
         self.layer = layer
         self.grid = grid
-        self.patch_size = int(config.backbone_config.patch_size)
-        self.feature_dim = int(config.backbone_config.hidden_size)
-        self.input_size = grid * self.patch_size
+        self.input_size = grid * PATCH_SIZE
+        folder = _local(str(path_or_id))
+        meta = json.loads((folder / "config.json").read_text())
+        if "model_name" in meta and str(meta["model_name"]).startswith("da3"):
+            self.backend = "depth_anything_3"
+            self.model = self._load_da3(folder, meta["model_name"])
+        elif meta.get("model_type") == "depth_anything":
+            from transformers import DepthAnythingForDepthEstimation
+
+            self.backend = "transformers"
+            self.model = DepthAnythingForDepthEstimation.from_pretrained(folder)
+            if int(self.model.config.backbone_config.patch_size) != PATCH_SIZE:
+                raise ValueError(f"depth encoder {path_or_id} has patch size "
+                                 f"{self.model.config.backbone_config.patch_size}, expected {PATCH_SIZE}")
+        else:
+            raise ValueError(f"depth encoder {path_or_id} is neither a Depth Anything 3 checkpoint (config.json with "
+                             f"model_name da3...) nor a transformers DepthAnything one (model_type 'depth_anything'); "
+                             f"its config.json has {sorted(meta)[:8]}")
+        self.model = self.model.to(self.device).eval()
+        self.model.requires_grad_(False)
+        self.feature_dim = int(self(np.zeros((1, 8, 8, 3), np.uint8)).shape[-1])
+
+    @staticmethod
+    def _load_da3(folder: Path, model_name: str):
+        from safetensors.torch import load_model
+
+        wrapper = _Da3Checkpoint(_da3_network(model_name))  # the hub layout: the network under `model.`
+        missing, unexpected = load_model(wrapper, str(folder / "model.safetensors"), strict=False)
+        if missing or unexpected:
+            raise ValueError(f"{folder}: weights do not match {model_name} (missing {sorted(missing)[:3]}, "
+                             f"unexpected {sorted(unexpected)[:3]})")
+        return wrapper.model
 
     def preprocess(self, images: np.ndarray) -> torch.Tensor:
         import cv2
@@ -48,11 +97,36 @@ class DepthFeatureEncoder:
     @torch.no_grad()
     def __call__(self, images: np.ndarray) -> np.ndarray:
         pixel_values = self.preprocess(np.asarray(images))
-        out = self.model.backbone(pixel_values, output_hidden_states=True)
-        tokens = out.hidden_states[self.layer][:, 1:]  # drop CLS
+        if self.backend == "depth_anything_3":
+            # (B, views=1, 3, H, W) -> per exported layer (patch tokens (B, 1, HW, C), camera token)
+            feats, _ = self.model.backbone(pixel_values[:, None], cam_token=None, export_feat_layers=[])
+            tokens = feats[self.layer][0][:, 0]
+        else:
+            out = self.model.backbone(pixel_values, output_hidden_states=True)
+            tokens = out.hidden_states[self.layer][:, 1:]  # drop CLS
         if tokens.shape[1] != self.grid * self.grid:
             raise ValueError(f"depth encoder gave {tokens.shape[1]} patch tokens, expected {self.grid}^2")
         return tokens.float().cpu().numpy()
+
+
+class _Da3Checkpoint(torch.nn.Module):
+    """What `depth_anything_3.api.DepthAnything3` saves: its network as the `model` attribute."""
+
+    def __init__(self, network):
+        super().__init__()
+        self.model = network
+
+
+def save_tiny_da3(out: Path | str, model_name: str = "da3-small", seed: int = 0) -> Path:
+    """A random-initialised Depth Anything 3 network in the hub layout (tests)."""
+    from safetensors.torch import save_model
+
+    torch.manual_seed(seed)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    save_model(_Da3Checkpoint(_da3_network(model_name)), str(out / "model.safetensors"))  # shared heads dedup'd
+    (out / "config.json").write_text(json.dumps({"model_name": model_name}))
+    return out
 
 
 def save_tiny_depth_encoder(out: Path | str, feature_dim: int, grid: int, seed: int = 0) -> Path:

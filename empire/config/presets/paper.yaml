@@ -22,7 +22,7 @@ planner:
   pretrained: google/paligemma2-3b-mix-224
   image_size: 224
   num_image_tokens: 256
-  depth_encoder: depth-anything/Depth-Anything-V2-Metric-Indoor-Large-hf  # paper: DA3 metric-large (not wired in yet)
+  depth_encoder: depth-anything/DA3METRIC-LARGE     # Depth Anything 3, metric, large
   depth_feature_dim: 1024
   depth_grid: 16
   max_plan_tokens: 96
