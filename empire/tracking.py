@@ -2,7 +2,9 @@
 
 Precedence for the tracking URI: the `MLFLOW_TRACKING_URI` environment variable (a server),
 then `tracking.tracking_uri` in the config, then `sqlite:///<run_dir>/mlflow.db`. MLflow 3
-refuses the plain file store, so the local default is SQLite (REFERENCE.md section 5).
+refuses the plain file store, so the local default is SQLite (REFERENCE.md section 5). With a
+SQLite store MLflow would put artifacts in `./mlruns` of whatever the working directory is; an
+experiment created here keeps them beside its database instead (`<db folder>/mlartifacts`).
 """
 
 from __future__ import annotations
@@ -35,6 +37,20 @@ def flatten(tree: dict, prefix: str = "") -> dict[str, Any]:
     return out
 
 
+def use_experiment(cfg: EmpireConfig, run_dir: Path | str) -> str:
+    """Point MLflow at the run's store and experiment (created if needed); returns the URI."""
+    import mlflow
+
+    uri = tracking_uri(cfg, run_dir)
+    mlflow.set_tracking_uri(uri)
+    name = cfg.tracking.experiment
+    if uri.startswith("sqlite:///") and mlflow.get_experiment_by_name(name) is None:
+        artifacts = Path(uri[len("sqlite:///"):]).parent / "mlartifacts"
+        mlflow.create_experiment(name, artifact_location=artifacts.resolve().as_uri())
+    mlflow.set_experiment(name)
+    return uri
+
+
 @contextlib.contextmanager
 def mlflow_run(cfg: EmpireConfig, run_dir: Path | str, run_name: str) -> Iterator[Any]:
     """Start an MLflow run with the resolved config logged as params and as an artifact."""
@@ -42,8 +58,7 @@ def mlflow_run(cfg: EmpireConfig, run_dir: Path | str, run_name: str) -> Iterato
 
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    mlflow.set_tracking_uri(tracking_uri(cfg, run_dir))
-    mlflow.set_experiment(cfg.tracking.experiment)
+    use_experiment(cfg, run_dir)
     with mlflow.start_run(run_name=run_name) as run:
         mlflow.log_params({k: str(v)[:500] for k, v in flatten(config_to_dict(cfg)).items()})
         mlflow.log_artifact(str(save_config(cfg, run_dir / "config.yaml")))

@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> dict:
 
         if summary["annotation"]["windows_written"]:
             result = stage1(ann_cfg, args.out / "annotated", args.out / "stage1")
-            summary["stage1"] = {"planner": str(args.out / "stage1" / "planner"),
+            summary["stage1"] = {"bundle": str(args.out / "stage1" / "planner"),
                                  **{k: result[k] for k in ("planner", "chance") if k in result}}
 
     with mlflow_run(cfg, args.out, run_name="demo") as run:
@@ -143,7 +143,7 @@ def main(argv: list[str] | None = None) -> dict:
               f"{a['windows_written']} windows under {args.out / 'annotated'}")
     if "stage1" in summary:
         s1 = summary["stage1"]
-        line = f"Stage I planner: {s1['planner']}"
+        line = f"Stage I planner: {s1['bundle']}"
         if "planner" in s1:
             line += "; held-out plans " + ", ".join(
                 f"{k} {s1['planner'][k]:.2f} (chance {s1['chance'][k]:.2f})"

@@ -32,7 +32,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
 from empire.config import config_to_dict, load_config, save_config  # noqa: E402
-from empire.tracking import tracking_uri  # noqa: E402
+from empire.tracking import use_experiment  # noqa: E402
 
 logger = logging.getLogger("empire.stage1")
 TRAIN_COLUMNS = ["window_id", "split", "image_jpeg", "fov", "depth_features", "depth_shape", "caption", "plan"]
@@ -81,7 +81,8 @@ def train_loop_per_worker(loop: dict) -> None:
     device = torch.device("cuda", ctx.get_local_rank()) if on_gpu else torch.device("cpu")
     torch.manual_seed(train.seed)
 
-    planner, processor = Planner.from_base(loop["base"], cfg.planner)
+    dtype = torch.bfloat16 if on_gpu and train.bf16 else None  # half the host memory per worker at 3B
+    planner, processor = Planner.from_base(loop["base"], cfg.planner, dtype=dtype)
     if on_gpu and train.activation_checkpointing:
         planner.vlm.gradient_checkpointing_enable()
     optimizer = torch.optim.AdamW(trainable_parameters(planner), lr=train.stage1_lr, betas=tuple(train.betas),
@@ -306,9 +307,7 @@ def stage1(cfg, dataset: Path, out: Path, base: str | None = None) -> dict:
 
     # One MLflow run for the whole training, across resumptions.
     run_file = out / "mlflow_run.json"
-    uri = tracking_uri(cfg, out)
-    mlflow.set_tracking_uri(uri)
-    mlflow.set_experiment(cfg.tracking.experiment)
+    uri = use_experiment(cfg, out)
     if run_file.exists():
         run_id = json.loads(run_file.read_text())["run_id"]
     else:

@@ -71,6 +71,23 @@ def test_prefix_layout_and_loss_only_on_plan_tokens(planner, windows):
     assert model.vlm.model.multi_modal_projector.linear.weight.grad.abs().sum() > 0
 
 
+def test_activation_checkpointing_gives_the_same_loss_and_gradients(planner, windows):
+    """What the GPU runs use (train.activation_checkpointing): recomputation, not a new model."""
+    model, processor = planner
+    batch = processor(windows[:2])
+    model.train()
+    loss = model(**batch)
+    loss.backward()
+    reference = [p.grad.clone() for p in model.parameters() if p.requires_grad]
+    model.zero_grad()
+    model.vlm.gradient_checkpointing_enable()
+    checkpointed = model(**batch)
+    checkpointed.backward()
+    torch.testing.assert_close(checkpointed, loss)
+    for a, b in zip(reference, [p.grad for p in model.parameters() if p.requires_grad]):
+        torch.testing.assert_close(a, b)
+
+
 def test_one_pass_plan_hidden_states_equal_the_re_encode(planner, windows):
     model, processor = planner
     rows = windows[:4]

@@ -77,3 +77,4 @@ def test_stage1_job_is_interrupted_and_resumes(tmp_path, annotated_dataset, ray_
     run = client.get_run(run_id)
     assert run.data.params["train.zero_stage"] == "3" and "eval.planner.template" in run.data.metrics
     assert any(a.path.startswith("plans") for a in client.list_artifacts(run_id))
+    assert run.info.artifact_uri.startswith((out / "mlartifacts").resolve().as_uri())  # beside its database

@@ -285,7 +285,8 @@ class Planner(nn.Module):
         hidden = self.run_decoder(embeds, prefix_lm_mask(torch.full_like(plan_lengths, P), valid), positions)
         # Only columns P-1 .. L-1 predict plan tokens: no (B, |Z|, vocab) logits for the prefix.
         plan_mask = valid & _plan_columns(ids.shape[1], P, ids.device)[None]
-        return plan_loss(self.logits(hidden[:, P - 1:]), ids[:, P - 1:], plan_mask[:, P - 1:])
+        logits = self.logits(hidden[:, P - 1:]).float()  # the cross-entropy in fp32 under bf16 training
+        return plan_loss(logits, ids[:, P - 1:], plan_mask[:, P - 1:])
 
     # ---- plan generation (deployment, plan cache)
     @torch.no_grad()
