@@ -10,7 +10,8 @@ preset builds a random one under OUT/base). Ray Data streams the train splits to
 stage `train.zero_stage`, AdamW, constant lr, clipping). Writes under OUT:
   ray/stage1/checkpoint_*/  DeepSpeed state + trainer_state.json, every train.checkpoint_every_steps
   planner/                  the final planner bundle (docs/CHECKPOINTS.md), loadable with nothing else
-  eval.json                 decoded held-out plans scored against the ground truth and a chance baseline
+  eval.json                 train.final_eval_windows held-out windows (0 = all), decoded on the workers,
+                            scored against the ground truth beside a chance baseline
   config.yaml, mlflow_run.json
 MLflow (rank 0): params, loss, lr, windows/s, and every train.eval_every_steps the decoded plans of
 train.eval_windows held-out windows beside their ground truth. A rerun resumes from the newest
@@ -123,18 +124,24 @@ def train_loop_per_worker(loop: dict) -> None:
                 (Path(tmp) / STATE_FILE).write_text(json.dumps(state))
             ray.train.report(metrics, checkpoint=ray.train.Checkpoint.from_directory(tmp))
 
-    def decode_held_out() -> None:
-        # Every rank decodes (under ZeRO-3 the forward needs all of them); rank 0 logs.
+    def decode(rows: list[dict]) -> list[str]:
+        # Every rank decodes the same rows in step (under ZeRO-3 each forward needs all ranks).
         engine.module.eval()
-        batch = {k: v.to(device) for k, v in processor(eval_rows, with_plans=False).items()}
-        out = engine.module.generate(batch, processor, keep_hidden=False)
+        text = []
+        for start in range(0, len(rows), 16):
+            batch = {k: v.to(device) for k, v in processor(rows[start:start + 16], with_plans=False).items()}
+            text += engine.module.generate(batch, processor, keep_hidden=False).text
         engine.module.train()
+        return text
+
+    def decode_held_out() -> None:
+        predicted = decode(eval_rows)
         if rank == 0:
             truth = [r["plan"] for r in eval_rows]
-            scores = plan_scores(out.text, truth)
+            scores = plan_scores(predicted, truth)
             mlflow.log_metrics({f"heldout.{k}": v for k, v in scores.items()}, step=state["global_step"])
             mlflow.log_text("\n\n".join(f"## {r['window_id']}\ncaption: {r['caption']}\npredicted: {p}\ntruth:     {t}"
-                                        for r, p, t in zip(eval_rows, out.text, truth)),
+                                        for r, p, t in zip(eval_rows, predicted, truth)),
                             f"plans/step-{state['global_step']:07d}.md")
 
     done = max_steps is not None and state["global_step"] >= max_steps
@@ -186,6 +193,13 @@ def train_loop_per_worker(loop: dict) -> None:
         decode_held_out()
     save(final=True)
     export_planner(engine, processor, loop, rank, train.zero_stage)
+    # The held-out evaluation runs here, on the workers' devices, not on the driver.
+    dataset = Path(loop["dataset"])
+    final_rows = held_out_rows(dataset, cfg, train.final_eval_windows or None)
+    predicted = decode(final_rows) if final_rows else []
+    if rank == 0:  # written even when there is nothing held out: it also marks the run finished
+        result = score_plans(predicted, final_rows, dataset, cfg) if final_rows else {}
+        (Path(loop["out"]) / "eval.json").write_text(json.dumps(result, indent=2))
     if tracking is not None:
         mlflow.end_run()
 
@@ -245,44 +259,38 @@ def base_checkpoint(cfg, out: Path, base: str | None) -> str:
     return str(save_tiny_paligemma(out / "base", cfg.planner, seed=cfg.train.seed))
 
 
-def evaluate(out: Path, dataset: Path, cfg) -> dict:
-    """Decode every held-out window with the exported planner; score against the ground truth
-    and against the chance baseline (a random training plan), side by side."""
-    import torch
+def is_synthetic(dataset: Path) -> bool:
+    """Whether the windows come from the synthetic generator (its plans form a known catalogue)."""
+    manifest = dataset / "manifest.json"
+    if not manifest.exists():
+        return False
+    meta = json.loads(manifest.read_text())
+    if "data_root" not in meta and meta.get("dataset"):  # an annotated dataset: look at its source
+        return is_synthetic(Path(meta["dataset"]))
+    root = meta.get("data_root")
+    return bool(root) and (Path(root) / "synthetic.json").exists()
 
+
+def score_plans(predicted: list[str], rows: list[dict], dataset: Path, cfg) -> dict:
+    """Decoded held-out plans against the ground truth, beside the chance baseline (each window
+    gets a random training plan); template and slot accuracy where the data are synthetic."""
     from empire.data.schema import load_windows
     from empire.eval.plans import chance_plans, plan_scores
-    from empire.models.planner import Planner
 
-    planner, processor, _ = Planner.from_pretrained(out / "planner")
-    rows = held_out_rows(dataset, cfg)
-    if not rows:
-        return {}
-    catalogue = None
-    synthetic = json.loads((dataset / "manifest.json").read_text()).get("synthetic", False) if (
-        dataset / "manifest.json").exists() else False
     truth = [r["plan"] for r in rows]
-    if synthetic or all(t.startswith("<cot>1. First, the") for t in truth):
+    catalogue = None
+    if is_synthetic(dataset):
         from empire.data.synthetic import plan_catalogue
 
         catalogue = plan_catalogue()
-        if not all(t in catalogue for t in truth):
-            catalogue = None
-    predicted = []
-    with torch.no_grad():
-        for start in range(0, len(rows), 16):
-            chunk = rows[start:start + 16]
-            predicted += planner.generate(processor(chunk, with_plans=False), processor, keep_hidden=False).text
     train_plans = [r["plan"] for s in cfg.data.train_splits if (dataset / "windows" / s).exists()
                    for r in load_windows(dataset, split=s, columns=["plan"])]
-    result = {"planner": plan_scores(predicted, truth, catalogue),
-              "chance": plan_scores(chance_plans(train_plans, len(truth), cfg.train.seed), truth, catalogue),
-              "measures": "exact match; word-level similarity; with the synthetic plan catalogue, template = a valid "
-                          "plan of the right task, slots = share of the variant's slots right",
-              "examples": [{"window_id": r["window_id"], "predicted": p, "truth": t}
-                           for r, p, t in list(zip(rows, predicted, truth))[:8]]}
-    (out / "eval.json").write_text(json.dumps(result, indent=2))
-    return result
+    return {"planner": plan_scores(predicted, truth, catalogue),
+            "chance": plan_scores(chance_plans(train_plans, len(truth), cfg.train.seed), truth, catalogue),
+            "measures": "exact match; word-level similarity; on synthetic data, template = a valid plan of the "
+                        "right task and slots = share of the variant's slots right",
+            "examples": [{"window_id": r["window_id"], "predicted": p, "truth": t}
+                         for r, p, t in list(zip(rows, predicted, truth))[:8]]}
 
 
 def stage1(cfg, dataset: Path, out: Path, base: str | None = None) -> dict:
@@ -328,7 +336,7 @@ def stage1(cfg, dataset: Path, out: Path, base: str | None = None) -> dict:
     resume = latest_checkpoint(storage / "stage1")
     if resume:
         logger.info("resuming from %s", resume)
-    loop = {"cfg": cfg, "base": base, "out": str(out), "statistics": statistics, "config_dict": config_to_dict(cfg),
+    loop = {"cfg": cfg, "base": base, "out": str(out), "dataset": str(dataset), "statistics": statistics, "config_dict": config_to_dict(cfg),
             "tracking_uri": uri, "mlflow_run_id": run_id, "resume_from": str(resume) if resume else None,
             "eval_rows": held_out_rows(dataset, cfg, cfg.train.eval_windows)}
     on_gpu = cfg.train.use_gpu
@@ -343,7 +351,7 @@ def stage1(cfg, dataset: Path, out: Path, base: str | None = None) -> dict:
     result = trainer.fit()
     if result.error:
         raise result.error
-    evaluation = evaluate(out, dataset, cfg)
+    evaluation = json.loads((out / "eval.json").read_text()) if (out / "eval.json").exists() else {}
     with mlflow.start_run(run_id=run_id):
         if evaluation:
             for who in ("planner", "chance"):

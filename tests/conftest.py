@@ -25,6 +25,18 @@ SAMPLE_RECORDINGS = {
 }
 
 
+@pytest.fixture(autouse=True)
+def _no_leaked_tracking_uri():
+    """`mlflow.set_tracking_uri` in a test also sets MLFLOW_TRACKING_URI for every later child
+    process (jobs, `ray start`); put the environment back after each test."""
+    before = os.environ.get("MLFLOW_TRACKING_URI")
+    yield
+    if before is None:
+        os.environ.pop("MLFLOW_TRACKING_URI", None)
+    else:
+        os.environ["MLFLOW_TRACKING_URI"] = before
+
+
 @pytest.fixture(scope="session")
 def sample_root() -> Path:
     if not (SAMPLE_ROOT / "open_close" / "1.hdf5").exists():
@@ -139,6 +151,7 @@ def ray_head():
     # As with an activated virtual environment: `python` in a job's entrypoint is this one.
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0",
            "PATH": os.path.dirname(sys.executable) + os.pathsep + os.environ.get("PATH", "")}
+    env.pop("MLFLOW_TRACKING_URI", None)  # jobs on this cluster keep their runs in their own --out
     subprocess.run([ray_cli, "start", "--head", "--port", str(port), "--dashboard-port", str(dashboard),
                     "--num-cpus", "2", "--include-dashboard", "true", "--disable-usage-stats"],
                    check=True, capture_output=True, timeout=180, env=env)

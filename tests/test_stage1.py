@@ -68,9 +68,10 @@ def test_stage1_job_is_interrupted_and_resumes(tmp_path, annotated_dataset, ray_
     # One MLflow run across both submissions: losses from both sides of the interruption.
     import mlflow
 
-    mlflow.set_tracking_uri(f"sqlite:///{out / 'mlflow.db'}")
-    run_id = json.loads((out / "mlflow_run.json").read_text())["run_id"]
-    client = mlflow.MlflowClient()
+    tracking = json.loads((out / "mlflow_run.json").read_text())
+    assert tracking["tracking_uri"] == f"sqlite:///{out.resolve() / 'mlflow.db'}"  # the default: beside the run
+    run_id = tracking["run_id"]
+    client = mlflow.MlflowClient(tracking_uri=tracking["tracking_uri"])
     steps = [m.step for m in client.get_metric_history(run_id, "loss")]
     assert min(steps) < interrupted < max(steps) == 12
     assert [m.value for m in client.get_metric_history(run_id, "resumed_at_step")] == [0, interrupted]

@@ -164,6 +164,8 @@ class TrainConfig:
     # Every eval_every_steps, the plans of eval_windows held-out windows are decoded and logged.
     eval_every_steps: int = 500
     eval_windows: int = 4
+    # At the end of Stage I the workers decode this many held-out windows (0 = all) for eval.json.
+    final_eval_windows: int = 256
     # Small datasets (tiny): each worker reads its shard once and runs later epochs from memory,
     # instead of one Ray Data execution (seconds of start-up) per epoch.
     cache_shard: bool = False

@@ -67,6 +67,7 @@ train:
   log_every_steps: 10
   eval_every_steps: 500
   eval_windows: 4
+  final_eval_windows: 256
   cache_shard: false
   max_failures: 3          # recover from worker failures from the latest checkpoint
 eval:

@@ -55,6 +55,7 @@ train:
   log_every_steps: 10
   eval_every_steps: 100
   eval_windows: 4
+  final_eval_windows: 0
   cache_shard: true
 eval:
   num_samples: 4
