@@ -85,7 +85,7 @@ def train_loop_per_worker(loop: dict) -> None:
     dtype = torch.bfloat16 if on_gpu and train.bf16 else None  # half the host memory per worker at 3B
     planner, processor = Planner.from_base(loop["base"], cfg.planner, dtype=dtype)
     if on_gpu and train.activation_checkpointing:
-        planner.vlm.gradient_checkpointing_enable()
+        planner.enable_activation_checkpointing()
     optimizer = torch.optim.AdamW(trainable_parameters(planner), lr=train.stage1_lr, betas=tuple(train.betas),
                                   weight_decay=train.weight_decay)
     ds_config = deepspeed_config(train, train.stage1_micro_batch, world, on_gpu)

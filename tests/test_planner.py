@@ -80,7 +80,7 @@ def test_activation_checkpointing_gives_the_same_loss_and_gradients(planner, win
     loss.backward()
     reference = [p.grad.clone() for p in model.parameters() if p.requires_grad]
     model.zero_grad()
-    model.vlm.gradient_checkpointing_enable()
+    model.enable_activation_checkpointing()
     checkpointed = model(**batch)
     checkpointed.backward()
     torch.testing.assert_close(checkpointed, loss)

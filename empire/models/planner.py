@@ -214,6 +214,11 @@ class Planner(nn.Module):
             mean, std = meta.get("image_mean", mean), meta.get("image_std", std)
         return cls(vlm, cfg), PlannerProcessor(tokenizer, cfg.image_size, cfg.max_plan_tokens, mean, std)
 
+    def enable_activation_checkpointing(self) -> None:
+        """Recompute the decoder's activations in the backward pass (GPU training)."""
+        enable = getattr(self.vlm, "activation_checkpointing_enable", None) or self.vlm.gradient_checkpointing_enable
+        enable()
+
     # ---- pieces of the prefix
     @property
     def decoder(self):
@@ -250,15 +255,12 @@ class Planner(nn.Module):
         batch, width = len(prefixes), prefixes[0].shape[-1]
         P = max(p.shape[0] for p in prefixes)
         n_plan = 0 if plan_ids is None else plan_ids.shape[1]
-        device, dtype = prefixes[0].device, prefixes[0].dtype
-        embeds = torch.zeros(batch, P + n_plan, width, device=device, dtype=dtype)
+        device = prefixes[0].device
         valid = torch.zeros(batch, P + n_plan, dtype=torch.bool, device=device)
         ids = torch.full((batch, P + n_plan), self.pad_id, dtype=torch.long, device=device)
-        rows = []
         for i, prefix in enumerate(prefixes):
-            rows.append(torch.cat([prefix.new_zeros(P - prefix.shape[0], width), prefix]))
             valid[i, P - prefix.shape[0]: P] = True
-        embeds = torch.stack(rows)
+        embeds = torch.stack([torch.cat([p.new_zeros(P - p.shape[0], width), p]) for p in prefixes])
         if n_plan:
             embeds = torch.cat([embeds, self.embed(plan_ids.to(device))], dim=1)
             plan_valid = torch.arange(n_plan, device=device)[None] < plan_lengths.to(device)[:, None]
