@@ -52,13 +52,18 @@ def use_experiment(cfg: EmpireConfig, run_dir: Path | str) -> str:
 
 
 @contextlib.contextmanager
-def mlflow_run(cfg: EmpireConfig, run_dir: Path | str, run_name: str) -> Iterator[Any]:
-    """Start an MLflow run with the resolved config logged as params and as an artifact."""
+def mlflow_run(cfg: EmpireConfig, run_dir: Path | str, run_name: str, run_id: str | None = None) -> Iterator[Any]:
+    """Start an MLflow run with the resolved config logged as params and as an artifact, or,
+    given `run_id`, continue that run (a resumed job) without logging them again."""
     import mlflow
 
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     use_experiment(cfg, run_dir)
+    if run_id is not None:
+        with mlflow.start_run(run_id=run_id) as run:
+            yield run
+        return
     with mlflow.start_run(run_name=run_name) as run:
         mlflow.log_params({k: str(v)[:500] for k, v in flatten(config_to_dict(cfg)).items()})
         mlflow.log_artifact(str(save_config(cfg, run_dir / "config.yaml")))

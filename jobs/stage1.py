@@ -33,7 +33,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
 from empire.config import config_to_dict, load_config, save_config  # noqa: E402
-from empire.tracking import use_experiment  # noqa: E402
+from empire.tracking import mlflow_run, tracking_uri  # noqa: E402
 
 logger = logging.getLogger("empire.stage1")
 TRAIN_COLUMNS = ["window_id", "split", "image_jpeg", "fov", "depth_features", "depth_shape", "caption", "plan"]
@@ -315,18 +315,13 @@ def stage1(cfg, dataset: Path, out: Path, base: str | None = None) -> dict:
 
     # One MLflow run for the whole training, across resumptions.
     run_file = out / "mlflow_run.json"
-    uri = use_experiment(cfg, out)
     if run_file.exists():
         run_id = json.loads(run_file.read_text())["run_id"]
     else:
-        from empire.tracking import flatten
-
-        with mlflow.start_run(run_name="stage1") as run:
-            mlflow.log_params({k: str(v)[:500] for k, v in flatten(config_to_dict(cfg)).items()})
+        with mlflow_run(cfg, out, run_name="stage1") as run:
             mlflow.log_params({"base": base, "dataset": str(dataset), "train_files": len(files)})
-            mlflow.log_artifact(str(out / "config.yaml"))
             run_id = run.info.run_id
-        run_file.write_text(json.dumps({"run_id": run_id, "tracking_uri": uri}))
+        run_file.write_text(json.dumps({"run_id": run_id, "tracking_uri": tracking_uri(cfg, out)}))
 
     if not ray.is_initialized():
         ray.init(log_to_driver=True)
@@ -337,7 +332,7 @@ def stage1(cfg, dataset: Path, out: Path, base: str | None = None) -> dict:
     if resume:
         logger.info("resuming from %s", resume)
     loop = {"cfg": cfg, "base": base, "out": str(out), "dataset": str(dataset), "statistics": statistics, "config_dict": config_to_dict(cfg),
-            "tracking_uri": uri, "mlflow_run_id": run_id, "resume_from": str(resume) if resume else None,
+            "tracking_uri": tracking_uri(cfg, out), "mlflow_run_id": run_id, "resume_from": str(resume) if resume else None,
             "eval_rows": held_out_rows(dataset, cfg, cfg.train.eval_windows)}
     on_gpu = cfg.train.use_gpu
     trainer = TorchTrainer(
@@ -352,7 +347,7 @@ def stage1(cfg, dataset: Path, out: Path, base: str | None = None) -> dict:
     if result.error:
         raise result.error
     evaluation = json.loads((out / "eval.json").read_text()) if (out / "eval.json").exists() else {}
-    with mlflow.start_run(run_id=run_id):
+    with mlflow_run(cfg, out, "stage1", run_id=run_id):
         if evaluation:
             for who in ("planner", "chance"):
                 mlflow.log_metrics({f"eval.{who}.{k}": v for k, v in evaluation[who].items()})

@@ -56,6 +56,7 @@ class PlannerProcessor:
         self.max_plan_tokens = int(max_plan_tokens)
         self.image_mean = np.asarray(image_mean, dtype=np.float32)
         self.image_std = np.asarray(image_std, dtype=np.float32)
+        self._closers: torch.Tensor | None = None  # built on first use from the vocabulary
 
     # ---- pieces
     def pixel_values(self, images: list) -> torch.Tensor:
@@ -85,7 +86,7 @@ class PlannerProcessor:
 
     def may_close(self, ids: torch.Tensor) -> torch.Tensor:
         """True for token ids whose text holds PLAN_CLOSE's last character (cheap pre-check)."""
-        if getattr(self, "_closers", None) is None:
+        if self._closers is None:
             vocab = self.tokenizer.convert_ids_to_tokens(list(range(len(self.tokenizer))))
             self._closers = torch.tensor([PLAN_CLOSE[-1] in (t or "") for t in vocab])
         return self._closers.to(ids.device)[ids.clamp(max=len(self._closers) - 1)]
@@ -286,7 +287,7 @@ class Planner(nn.Module):
         embeds, valid, positions, P, ids = self.layout(self.prefixes(batch), plan_ids, plan_lengths)
         hidden = self.run_decoder(embeds, prefix_lm_mask(torch.full_like(plan_lengths, P), valid), positions)
         # Only columns P-1 .. L-1 predict plan tokens: no (B, |Z|, vocab) logits for the prefix.
-        plan_mask = valid & _plan_columns(ids.shape[1], P, ids.device)[None]
+        plan_mask = valid & (torch.arange(ids.shape[1], device=ids.device) >= P)[None]
         logits = self.logits(hidden[:, P - 1:]).float()  # the cross-entropy in fp32 under bf16 training
         return plan_loss(logits, ids[:, P - 1:], plan_mask[:, P - 1:])
 
@@ -316,7 +317,7 @@ class Planner(nn.Module):
         done = torch.zeros(B, dtype=torch.bool, device=device)
         closed = [False] * B
         lengths = torch.zeros(B, dtype=torch.long, device=device)  # span length per row
-        for step in range(limit):
+        for _ in range(limit):
             done |= next_token == self.eos_id
             if bool(done.all()):
                 break
@@ -415,10 +416,6 @@ class Planner(nn.Module):
             planner.fov_encoder.to(dtype)
         statistics = json.loads((path / "statistics.json").read_text())
         return planner.to(device).eval(), PlannerProcessor.from_pretrained(path), statistics
-
-
-def _plan_columns(length: int, P: int, device) -> torch.Tensor:
-    return torch.arange(length, device=device) >= P
 
 
 def trainable_parameters(planner: Planner) -> list[nn.Parameter]:
