@@ -1,13 +1,15 @@
 """Joints-only MANO vs smplx, and the whole sequence fit through each.
 
-    python benchmarks/bench_mano.py [--mano-dir DIR] [--windows 16] [--smplx-windows 1]
+    python benchmarks/bench_mano.py [--mano-dir DIR] [--windows 32] [--smplx-windows 1] [--egodex DIR]
 
 Measures, side by side in one run, on this machine's threads:
   1. forward (and forward+backward) time of the 21 joints for a batch of hand poses:
      empire.hands.kinematics.ManoJoints vs smplx.MANO (778 vertices, then joints + tips);
   2. the paper's fit (151 frames x 2 hands x 500 Adam iterations per window, same objective):
      empire.hands.fit.HandFitter vs the same loop with smplx as the hand model;
-     reported as seconds per window, windows per second and the ratio.
+     reported as seconds per window, windows per second and the ratio;
+  3. the same fit on every window of the real EgoDex recordings in --egodex (default: the
+     shared sample), with the mean and 95th-percentile joint error per hand (mm).
 Without --mano-dir it uses the project's MANO-format stand-in (same shapes as MANO).
 """
 
@@ -25,7 +27,8 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from empire.config import load_config  # noqa: E402
-from empire.hands.fit import HandFitter  # noqa: E402
+from empire.data.windows import windows_from_recording  # noqa: E402
+from empire.hands.fit import HandFitter, window_fit_inputs  # noqa: E402
 from empire.hands.kinematics import ManoJoints  # noqa: E402
 from empire.hands.mano import FINGERTIP_VERTICES, MANO_TO_OPENPOSE, load_mano  # noqa: E402
 
@@ -43,7 +46,7 @@ def smplx_joints(model, rotvec, pca):
     return torch.cat([out.joints, out.vertices[:, list(FINGERTIP_VERTICES)]], 1)[:, list(MANO_TO_OPENPOSE)]
 
 
-def smplx_fit(models, targets, mask, cfg):
+def smplx_fit(models, targets, mask, cfg, iterations=None):
     """The HandFitter objective and optimiser, with smplx computing the joints."""
     n, _, t, _, _ = targets.shape
     x = torch.as_tensor(targets, dtype=torch.float32)
@@ -51,7 +54,7 @@ def smplx_fit(models, targets, mask, cfg):
     rotvec = torch.zeros(n, 2, 3, requires_grad=True)
     pca = torch.zeros(n, 2, t, cfg.num_pca_comps, requires_grad=True)
     optimiser = torch.optim.Adam([rotvec, pca], lr=cfg.fit_lr)
-    for _ in range(cfg.fit_iterations):
+    for _ in range(cfg.fit_iterations if iterations is None else iterations):
         optimiser.zero_grad()
         total = 0.0
         for h, model in enumerate(models):
@@ -71,8 +74,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--mano-dir", type=Path)
     parser.add_argument("--batch", type=int, default=4832, help="hand poses for the forward benchmark")
-    parser.add_argument("--windows", type=int, default=16, help="windows fitted at once by HandFitter")
+    parser.add_argument("--windows", type=int, default=32,
+                        help="windows fitted at once by HandFitter (the dataset build's data.fit_batch_windows)")
     parser.add_argument("--smplx-windows", type=int, default=1, help="windows fitted through smplx (slow)")
+    parser.add_argument("--egodex", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "egodex-sample",
+                        help="EgoDex recordings (<task>/<i>.hdf5) for the real-data fit errors")
     args = parser.parse_args()
     torch.manual_seed(0)
     mano_dir = args.mano_dir
@@ -81,7 +87,8 @@ def main() -> None:
 
         mano_dir = Path(tempfile.mkdtemp()) / "mano"
         write_synthetic_mano(mano_dir)
-    cfg = load_config("paper").hands
+    paper = load_config("paper")
+    cfg = paper.hands
     print(f"threads: {torch.get_num_threads()}; MANO: {mano_dir}")
 
     # 1. Forward pass of one hand's 21 joints.
@@ -103,18 +110,22 @@ def main() -> None:
     # 2. The whole fit, 151 frames x 2 hands x 500 iterations per window.
     models = {s: load_mano(mano_dir, s) for s in ("left", "right")}
     fitter = HandFitter(models, cfg)
+    smplx_models = [smplx.MANO(str(mano_dir), is_rhand=s == "right", use_pca=True, num_pca_comps=cfg.num_pca_comps)
+                    for s in ("left", "right")]
     rng = np.random.default_rng(0)
     t = 151
     rotation = torch.tensor(rng.normal(size=(args.windows, 2, 3)), dtype=torch.float32)
     pca_true = torch.tensor(rng.normal(0, 0.5, size=(args.windows, 2, 1, 15)) * np.ones((1, 1, t, 1)), dtype=torch.float32)
     with torch.no_grad():
-        targets = fitter._local_joints(rotation, pca_true).numpy()
+        targets = fitter.local_joints(rotation, pca_true).numpy()
     mask = np.ones(targets.shape[:-1], dtype=bool)
+    # Warm-up, as in a fit actor that has already fitted a batch: the first Adam of a process
+    # imports torch._dynamo (about 1.5 s here), a one-off per actor, not per window.
+    fitter.fit(targets[:1], mask[:1], iterations=1)
+    smplx_fit(smplx_models, targets[:1], mask[:1], cfg, iterations=1)
     start = time.perf_counter()
     fitter.fit(targets, mask)
     per_window_ours = (time.perf_counter() - start) / args.windows
-    smplx_models = [smplx.MANO(str(mano_dir), is_rhand=s == "right", use_pca=True, num_pca_comps=cfg.num_pca_comps)
-                    for s in ("left", "right")]
     start = time.perf_counter()
     smplx_fit(smplx_models, targets[: args.smplx_windows], mask[: args.smplx_windows], cfg)
     per_window_smplx = (time.perf_counter() - start) / args.smplx_windows
@@ -122,6 +133,24 @@ def main() -> None:
           f"HandFitter ({args.windows} windows per batch) {per_window_ours:.2f} s/window = "
           f"{1 / per_window_ours:.2f} windows/s; smplx ({args.smplx_windows} per batch) {per_window_smplx:.2f} s/window; "
           f"ratio {per_window_smplx / per_window_ours:.1f}x (targets: >= 50x, >= 2 windows/s)")
+
+    # 3. Real recordings: every window the dataset build would make, fitted in one batch.
+    paths = sorted(args.egodex.glob("**/*.hdf5")) if args.egodex.is_dir() else []
+    windows = [w for p in paths for w in windows_from_recording(p, paper.data).windows]
+    if not windows:
+        print(f"[real fit] no EgoDex windows under {args.egodex}; skipped")
+        return
+    inputs = [window_fit_inputs(w.source_joints, w.source_wrist, w.source_valid, w.source_confidence,
+                                cfg.min_joint_confidence) for w in windows]
+    targets, mask = (np.stack(a) for a in zip(*inputs))
+    start = time.perf_counter()
+    result = fitter.fit(targets, mask)
+    elapsed = time.perf_counter() - start
+    error_mm = result.error * 1000
+    summary = "; ".join(f"{side} mean {np.nanmean(error_mm[:, h]):.2f} mm, p95 {np.nanpercentile(error_mm[:, h], 95):.2f} mm"
+                        for h, side in enumerate(("left", "right")))
+    print(f"[real fit, {len(windows)} windows of {len(paths)} EgoDex recordings in {args.egodex}] {summary} "
+          f"(a public fitter reports about 8 mm); {len(windows) / elapsed:.2f} windows/s at this batch size")
 
 
 if __name__ == "__main__":

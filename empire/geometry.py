@@ -1,17 +1,13 @@
 """Rotation conversions shared by the data pipeline, the hand model and the metrics.
 
-numpy versions for data processing; torch versions (differentiable) for the models.
+numpy, for data processing; the differentiable torch rotation (Rodrigues, with its written-out
+backward) lives with the hand model, `empire.hands.kinematics.rodrigues`.
 Quaternions are (w, x, y, z); axis-angle vectors have the angle as their norm.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
-
-if TYPE_CHECKING:
-    import torch
 
 def _matrix_to_quaternion(r: np.ndarray) -> np.ndarray:
     """(..., 3, 3) rotation matrices -> (..., 4) unit quaternions (w, x, y, z), w >= 0.
@@ -83,22 +79,3 @@ def matrix_to_axis_angle_np(r: np.ndarray) -> np.ndarray:
     sin_half = np.linalg.norm(vector, axis=-1, keepdims=True)
     angle = 2.0 * np.arctan2(sin_half[..., 0], w)[..., None]
     return np.where(sin_half > 1e-12, vector / np.maximum(sin_half, 1e-12) * angle, 2.0 * vector)
-
-
-def axis_angle_to_matrix(rotvec: torch.Tensor) -> torch.Tensor:
-    """(..., 3) axis-angle -> (..., 3, 3), differentiable at zero (the angle gets +1e-8).
-
-    Written out entry by entry (cos I + sin [a]x + (1 - cos) a a^T): for 3x3 matrices this is
-    much faster on the CPU than batched matrix products.
-    """
-    import torch  # lazily: the data pipeline uses only the numpy functions
-
-    angle = torch.linalg.norm(rotvec + 1e-8, dim=-1, keepdim=True)
-    x, y, z = (rotvec / angle).unbind(-1)
-    c, s = torch.cos(angle[..., 0]), torch.sin(angle[..., 0])
-    v = 1 - c
-    return torch.stack([
-        c + v * x * x, v * x * y - s * z, v * x * z + s * y,
-        v * x * y + s * z, c + v * y * y, v * y * z - s * x,
-        v * x * z - s * y, v * y * z + s * x, c + v * z * z,
-    ], dim=-1).reshape(*rotvec.shape[:-1], 3, 3)

@@ -125,6 +125,55 @@ def test_joints_only_forward_equals_smplx(mano_dir, side):
     assert (stacked[:, h] - mine).abs().max().item() < 1e-6
 
 
+@pytest.fixture(scope="module")
+def dense_skinning_mano_dir(mano_dir, tmp_path_factory):
+    """The asset with every fingertip skinned to several joints, the root among them.
+
+    The stand-in skins each tip to its last joint only; MANO's weights may spread wider, and
+    the hand-written skinning (and its backward) must handle any weights, the root's included.
+    """
+    out = tmp_path_factory.mktemp("dense_mano")
+    rng = np.random.default_rng(3)
+    for name in ("MANO_RIGHT.pkl", "MANO_LEFT.pkl"):
+        with open(mano_dir / name, "rb") as f:
+            raw = pickle.load(f, encoding="latin1")
+        weights = raw["weights"].copy()
+        for v in FINGERTIP_VERTICES:
+            row = weights[v] + rng.uniform(0.0, 0.3, size=16) * (rng.uniform(size=16) < 0.4)
+            row[0] += 0.1
+            weights[v] = row / row.sum()
+        with open(out / name, "wb") as f:
+            pickle.dump({**raw, "weights": weights}, f, protocol=2)
+    return out
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_joints_only_forward_equals_smplx_with_dense_tip_skinning(dense_skinning_mano_dir, side):
+    smplx = pytest.importorskip("smplx")
+    model = smplx.MANO(str(dense_skinning_mano_dir), is_rhand=side == "right", use_pca=True, num_pca_comps=15,
+                       flat_hand_mean=False)
+    ours = ManoJoints(load_mano(dense_skinning_mano_dir, side), num_pca_comps=15)
+    assert 0 in ours.skin_list and len(ours.skin_list) > 5
+    torch.manual_seed(1)
+    g, pca = torch.randn(128, 3), torch.randn(128, 15)
+    out = model(betas=torch.zeros(128, 10), global_orient=g, hand_pose=pca)
+    reference = torch.cat([out.joints, out.vertices[:, list(FINGERTIP_VERTICES)]], 1)[:, list(MANO_TO_OPENPOSE)]
+    assert (ours.forward_pca(g, pca) - reference).abs().max().item() < 1e-5
+
+
+@pytest.mark.parametrize("skinning", ["asset", "dense"])
+def test_hand_written_backward_matches_finite_differences(mano_dir, dense_skinning_mano_dir, skinning):
+    folder = mano_dir if skinning == "asset" else dense_skinning_mano_dir
+    both = ManoJoints([load_mano(folder, "left"), load_mano(folder, "right")], dtype=torch.float64)
+    torch.manual_seed(0)
+    pose = (torch.randn(3, 2, 45, dtype=torch.float64) * 0.7).requires_grad_(True)
+    orient = torch.randn(3, 2, 3, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda p, g: both(g, p), (pose, orient))
+    # At the zero pose every angle is at Rodrigues' +1e-8 guard.
+    zero = torch.zeros(2, 2, 45, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda p: both(None, p), (zero,))
+
+
 def _arkit_bone_lengths(sample_root):
     lengths = []
     for relative in SAMPLE_RECORDINGS:
@@ -163,7 +212,7 @@ def test_fit_recovers_mano_generated_sequences(mano_dir):
     rotation = torch.tensor(rng.normal(size=(n, 2, 3)), dtype=torch.float32)
     pca = torch.tensor(_smooth_pca_sequences(rng, n, t), dtype=torch.float32)
     with torch.no_grad():
-        targets = fitter._local_joints(rotation, pca).numpy()
+        targets = fitter.local_joints(rotation, pca).numpy()
     mask = np.ones(targets.shape[:-1], dtype=bool)
     mask[0, 0, 40:60] = False  # an untracked stretch: bridged by the smoothness term
     result = fitter.fit(targets, mask)

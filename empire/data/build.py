@@ -121,18 +121,16 @@ class FitStage:
     def __call__(self, batch: dict) -> dict:
         import torch
 
-        from empire.hands.fit import wrist_frame_targets
+        from empire.hands.fit import window_fit_inputs
         from empire.hands.state import hand_state, sample_states, state_to_joints
 
         batch = _as_lists(batch)
         keep, windows = _split_batch(batch)
         if not windows:
             return _as_arrays(batch)
-        targets = np.stack([np.moveaxis(wrist_frame_targets(w["source_joints"], w["source_wrist"]), 1, 0)
-                            for w in windows])
-        mask = np.stack([np.moveaxis(w["source_valid"][..., None]
-                                     & (w["source_confidence"] >= self.cfg.min_joint_confidence), 1, 0)
-                         for w in windows])
+        inputs = [window_fit_inputs(w["source_joints"], w["source_wrist"], w["source_valid"], w["source_confidence"],
+                                    self.cfg.min_joint_confidence) for w in windows]
+        targets, mask = (np.stack(a) for a in zip(*inputs))
         result = self.fitter.fit(targets, mask)
         for n, (index, w) in enumerate(zip(keep, windows)):
             source_states = hand_state(w["source_wrist"], result.wrist_to_mano[n], np.moveaxis(result.hand_pose[n], 0, 1))

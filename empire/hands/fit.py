@@ -22,8 +22,8 @@ import numpy as np
 import torch
 
 from empire.config import HandsConfig
-from empire.geometry import axis_angle_to_matrix, axis_angle_to_matrix_np, matrix_to_axis_angle_np
-from empire.hands.kinematics import ManoJoints
+from empire.geometry import axis_angle_to_matrix_np, matrix_to_axis_angle_np
+from empire.hands.kinematics import NATIVE_ORDER, OPENPOSE_ORDER, ManoJoints, rodrigues, rotate
 from empire.hands.mano import FINGERTIP_VERTICES, MANO_TO_OPENPOSE, ManoModel
 
 SIDES = ("left", "right")
@@ -46,6 +46,16 @@ def wrist_frame_targets(joints: np.ndarray, wrist: np.ndarray) -> np.ndarray:
     """Joints (..., 21, 3) expressed in their wrist frame (..., 4, 4): inv(T_wrist) @ x."""
     rotation, origin = wrist[..., :3, :3], wrist[..., :3, 3]
     return np.einsum("...ji,...kj->...ki", rotation, joints - origin[..., None, :])
+
+
+def window_fit_inputs(joints: np.ndarray, wrist: np.ndarray, valid: np.ndarray, confidence: np.ndarray,
+                      min_joint_confidence: float) -> tuple[np.ndarray, np.ndarray]:
+    """One window's fit targets (2, T, 21, 3) in each hand's wrist frame and mask (2, T, 21),
+    from its source-rate joints (T, 2, 21, 3), wrists (T, 2, 4, 4), valid frames (T, 2) and
+    joint confidences (T, 2, 21)."""
+    targets = np.moveaxis(wrist_frame_targets(joints, wrist), 1, 0)
+    mask = np.moveaxis(valid[..., None] & (confidence >= min_joint_confidence), 1, 0)
+    return targets, mask
 
 
 def _kabsch(source: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
@@ -83,16 +93,18 @@ class HandFitter:
         self.models = models
         self.hands = ManoJoints([models[side] for side in SIDES], cfg.num_pca_comps).to(self.device)
 
-    def _local_joints(self, rotvec: torch.Tensor, pca: torch.Tensor) -> torch.Tensor:
-        """Root-centred joints (N, 2, T, 21, 3) for per-sequence rotations (N, 2, 3) and pca (N, 2, T, k).
+    def local_joints(self, rotvec: torch.Tensor, pca: torch.Tensor) -> torch.Tensor:
+        """Root-centred joints R (J - J_root) (N, 2, T, 21, 3), OpenPose order, for per-sequence
+        rotations (N, 2, 3) and pca (N, 2, T, k).
 
         MANO's global rotation turns every joint about the root, so the constant rotation is
         applied once per sequence after an unrotated forward pass of both hands together.
         """
-        pose = self.hands.full_hand_pose(pca.transpose(1, 2))  # (N, T, 2, 45)
-        joints = self.hands(None, pose).transpose(1, 2)  # (N, 2, T, 21, 3)
-        joints = joints - joints[..., :1, :]
-        return torch.einsum("nhij,nhtkj->nhtki", axis_angle_to_matrix(rotvec), joints)
+        n, h, t, k = pca.shape
+        fingers = self.hands.full_hand_pose_batch_last(pca.permute(1, 3, 0, 2).reshape(h, k, n * t))
+        joints = self.hands.joints_batch_last(fingers)[:, list(OPENPOSE_ORDER)] - self.hands.rest_joints[:, :1, :, None]
+        rotation = rodrigues(rotvec.permute(1, 2, 0)).repeat_interleave(t, dim=-1)  # (2, 3, 3, N * T)
+        return rotate(rotation[:, None], joints).view(h, 21, 3, n, t).permute(3, 0, 4, 1, 2)
 
     def _initial_pca(self, side: str, rotation: np.ndarray, targets: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """PCA coefficients (N, T, k) from inverse kinematics on the target skeleton.
@@ -131,12 +143,24 @@ class HandFitter:
         return (theta - model.hands_mean) @ components.T
 
     def _objective(self, rotvec: torch.Tensor, pca: torch.Tensor, x: torch.Tensor, m: torch.Tensor,
-                   valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-sequence, per-hand loss (N, 2) and the predicted joints."""
-        pred = self._local_joints(rotvec, pca)
-        joint = (((pred - x) ** 2).sum(-1) * m).sum(dim=(2, 3)) / valid
-        smooth = ((pca[:, :, 1:] - pca[:, :, :-1]) ** 2).sum(-1).mean(-1) if pca.shape[2] > 1 else torch.zeros_like(joint)
-        return self.cfg.weight_joint * joint + self.cfg.weight_smooth * smooth, pred
+                   valid: torch.Tensor) -> torch.Tensor:
+        """Per-hand, per-sequence loss (2, N), all batch-last: rotvec (2, 3, N), pca (2, k, N, T),
+        targets x (2, 21, 3, N * T) and mask m (2, 21, 1, N * T), joints in `NATIVE_ORDER`.
+
+        Batch-last in the native order is the layout of `ManoJoints.joints_batch_last`: no copies
+        between the hand model and the loss.
+
+        |R (J - J_root) - x| = |J - (R^T x + J_root)|: the targets are turned into the MANO frame
+        instead of the joints out of it, which spares the backward a rotation of every joint's
+        gradient (the rotation's own gradient comes from the targets).
+        """
+        h, k, n, t = pca.shape
+        joints = self.hands.joints_batch_last(self.hands.full_hand_pose_batch_last(pca.reshape(h, k, n * t)))
+        rotation = rodrigues(rotvec).repeat_interleave(t, dim=-1)  # (2, 3, 3, N * T)
+        target = rotate(rotation.transpose(-3, -2)[:, None], x) + self.hands.rest_joints[:, :1, :, None]
+        joint = (((joints - target) ** 2) * m).sum(dim=(1, 2)).view(h, n, t).sum(-1) / valid
+        smooth = ((pca[..., 1:] - pca[..., :-1]) ** 2).sum(1).mean(-1) if t > 1 else torch.zeros_like(joint)
+        return self.cfg.weight_joint * joint + self.cfg.weight_smooth * smooth
 
     def fit(self, targets: np.ndarray, mask: np.ndarray, iterations: int | None = None) -> FitResult:
         """`targets` (N, 2, T, 21, 3) in each hand's ARKit wrist frame; `mask` (N, 2, T, 21) bool."""
@@ -149,7 +173,7 @@ class HandFitter:
 
         rotvec = torch.zeros(n, 2, 3, device=self.device)
         with torch.no_grad():  # start from the rotation that aligns the mean-pose palm
-            mean_pose = self._local_joints(torch.zeros(1, 2, 3, device=self.device),
+            mean_pose = self.local_joints(torch.zeros(1, 2, 3, device=self.device),
                                            torch.zeros(1, 2, 1, k, device=self.device))[0, :, 0]
             for h in range(2):
                 rest = mean_pose[h, list(PALM_JOINTS)]
@@ -157,30 +181,37 @@ class HandFitter:
                 target = (x[:, h][:, :, list(PALM_JOINTS)] * w[..., None]).sum(1) / w.sum(1).clamp(min=1)[..., None]
                 weight = (w.sum(1) > 0).float()
                 rotvec[:, h] = _matrix_to_axis_angle(_kabsch(rest.expand(n, -1, -1), target, weight))
-        rotation = axis_angle_to_matrix(rotvec.double()).cpu().numpy()
+        rotation = axis_angle_to_matrix_np(rotvec.double().cpu().numpy())
         pca0 = np.stack([self._initial_pca(side, rotation[:, h], targets[:, h], mask[:, h])
                          for h, side in enumerate(SIDES)], 1)
-        rotvec.requires_grad_(True)
-        pca = torch.tensor(pca0, dtype=torch.float32, device=self.device, requires_grad=True)
+        # Batch-last and in the hand model's native joint order from here on (see `_objective`).
+        rotvec = rotvec.permute(1, 2, 0).contiguous().requires_grad_(True)  # (2, 3, N)
+        pca = torch.tensor(pca0.transpose(1, 3, 0, 2), dtype=torch.float32, device=self.device,
+                           requires_grad=True)  # (2, k, N, T)
+        native = list(NATIVE_ORDER)
+        x_bl = x.permute(1, 3, 4, 0, 2)[:, native].reshape(2, 21, 3, n * t)
+        m_bl = m.permute(1, 3, 0, 2)[:, native].reshape(2, 21, 1, n * t)
+        valid = m.sum(dim=(2, 3)).T.clamp(min=1.0)  # (2, N)
         optimiser = torch.optim.Adam([rotvec, pca], lr=cfg.fit_lr)
-        valid = m.sum(dim=(2, 3)).clamp(min=1.0)  # (N, 2)
 
         for _ in range(iterations):
             optimiser.zero_grad(set_to_none=True)
-            loss, _ = self._objective(rotvec, pca, x, m, valid)
+            loss = self._objective(rotvec, pca, x_bl, m_bl, valid)
             loss.sum().backward()  # sequences are independent: the sum keeps each one's gradient
             optimiser.step()
 
         with torch.no_grad():
-            loss, pred = self._objective(rotvec, pca, x, m, valid)
+            loss = self._objective(rotvec, pca, x_bl, m_bl, valid)
+            pred = self.local_joints(rotvec.permute(2, 0, 1), pca.permute(2, 0, 3, 1))  # (N, 2, T, 21, 3)
             error = torch.linalg.norm(pred - x, dim=-1)
             error = torch.where(m > 0, error, torch.full_like(error, float("nan")))
+            pca = pca.detach().permute(2, 0, 3, 1)  # (N, 2, T, k)
             hand_pose = self.hands.full_hand_pose(pca.transpose(1, 2)).transpose(1, 2)
         return FitResult(
-            wrist_to_mano=rotvec.detach().cpu().numpy(),
-            pca=pca.detach().cpu().numpy(),
+            wrist_to_mano=rotvec.detach().permute(2, 0, 1).cpu().numpy(),
+            pca=pca.cpu().numpy(),
             hand_pose=hand_pose.cpu().numpy(),
             joints=pred.cpu().numpy(),
             error=error.cpu().numpy(),
-            final_loss=loss.cpu().numpy(),
+            final_loss=loss.T.cpu().numpy(),
         )
