@@ -14,8 +14,10 @@ Steps (each resumable: a rerun reuses what is already written):
   5. Stage I (jobs/stage1.py): the planner trained on the annotated windows by Ray Train +
      DeepSpeed ZeRO on local workers, exported under OUT/stage1/planner, its decoded held-out
      plans scored against a chance baseline (OUT/stage1/eval.json);
-  6. a summary (`summary.json`) and an MLflow run with the counts.
-Later stages (plan cache, Stage II, evaluation, serving) extend this job.
+  6. the plan cache (jobs/plan_cache.py): the frozen planner's own plan (and H_plan) for every
+     training window, Stage II's condition, under OUT/plan_cache;
+  7. a summary (`summary.json`) and an MLflow run with the counts.
+Later stages (Stage II, evaluation, serving) extend this job.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from empire.data.windows import iter_windows, summarize
 from empire.tracking import mlflow_run
 from annotate import annotate  # jobs/ is this script's folder
 from build_dataset import build
+from plan_cache import plan_cache
 from stage1 import stage1
 
 logger = logging.getLogger("empire.demo")
@@ -113,6 +116,8 @@ def main(argv: list[str] | None = None) -> dict:
             result = stage1(ann_cfg, args.out / "annotated", args.out / "stage1")
             summary["stage1"] = {"bundle": str(args.out / "stage1" / "planner"),
                                  **{k: result[k] for k in ("planner", "chance") if k in result}}
+            cached = plan_cache(ann_cfg, args.out / "annotated", args.out / "stage1" / "planner", args.out / "plan_cache")
+            summary["plan_cache"] = {"path": str(args.out / "plan_cache"), **cached["counts"]}
 
     with mlflow_run(cfg, args.out, run_name="demo") as run:
         import mlflow
@@ -120,8 +125,9 @@ def main(argv: list[str] | None = None) -> dict:
         mlflow.log_metrics({k: summary[k] for k in ("recordings_seen", "recordings_used", "episodes",
                                                     "windows", "recordings_skipped", "windows_skipped")})
         mlflow.log_metrics({f"dataset.{k}": v for k, v in manifest["counts"].items() if isinstance(v, int)})
-        if "annotation" in summary:
-            mlflow.log_metrics({f"annotation.{k}": v for k, v in summary["annotation"].items() if isinstance(v, int)})
+        for stage in ("annotation", "plan_cache"):
+            if stage in summary:
+                mlflow.log_metrics({f"{stage}.{k}": v for k, v in summary[stage].items() if isinstance(v, (int, float))})
         for side, stats in manifest["fit_error_mm"].items():
             if stats["mean"] is not None:
                 mlflow.log_metrics({f"fit_error_mm.{side}.mean": stats["mean"], f"fit_error_mm.{side}.p95": stats["p95"]})
@@ -149,6 +155,10 @@ def main(argv: list[str] | None = None) -> dict:
                 f"{k} {s1['planner'][k]:.2f} (chance {s1['chance'][k]:.2f})"
                 for k in ("template", "slots", "word_similarity", "exact") if k in s1["planner"])
         print(line)
+    if "plan_cache" in summary:
+        p = summary["plan_cache"]
+        print(f"plan cache {p['path']}: {p['plans_written']} plans of {p['windows_in']} training windows "
+              f"({p['closed']} closed, {p['mean_plan_tokens']:.1f} tokens on average), {p['windows_quarantined']} quarantined")
     print(f"summary: {args.out / 'summary.json'}; MLflow run {summary['mlflow_run_id']}")
     return summary
 

@@ -33,6 +33,9 @@ def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     assert (tmp_path / "stage1" / "planner" / "planner.json").exists()
     assert stage1["planner"]["windows"] == summary["dataset"]["windows_by_split"]["test"]
     assert "Stage I planner:" in done.stdout and "chance" in done.stdout
+    cache = summary["plan_cache"]
+    assert cache["plans_written"] == cache["windows_in"] == summary["dataset"]["windows_by_split"]["part1"]
+    assert "plan cache" in done.stdout
 
     import mlflow
 
@@ -41,6 +44,7 @@ def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     assert run.data.metrics["windows"] == summary["windows"]
     assert run.data.metrics["dataset.windows_written"] == summary["windows"]
     assert run.data.metrics["fit_error_mm.right.mean"] > 0
+    assert run.data.metrics["plan_cache.plans_written"] == cache["plans_written"]
     assert run.data.params["data.window_frames"] == "150"
 
     mp4 = next((tmp_path / "egodex").rglob("*.mp4"))
@@ -50,6 +54,7 @@ def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     assert "already written; skipped" in done.stderr
     assert mp4.stat().st_mtime_ns == before
     assert "Stage I already finished" in done.stderr
+    assert "already cached; skipped" in done.stderr
     stage1_run = json.loads((tmp_path / "stage1" / "mlflow_run.json").read_text())["run_id"]
     assert mlflow.get_run(stage1_run).data.metrics["eval.planner.windows"] == stage1["planner"]["windows"]
 

@@ -14,6 +14,7 @@ from empire.config.schema import (
     EmpireConfig,
     EvalConfig,
     HandsConfig,
+    PlanCacheConfig,
     PlannerConfig,
     ServeConfig,
     SyntheticConfig,
@@ -23,6 +24,6 @@ from empire.config.schema import (
 
 __all__ = [
     "ActorConfig", "AnnotateConfig", "ConfigError", "DataConfig", "EmpireConfig", "EvalConfig", "HandsConfig",
-    "PlannerConfig", "ServeConfig", "SyntheticConfig", "TrackingConfig", "TrainConfig",
+    "PlanCacheConfig", "PlannerConfig", "ServeConfig", "SyntheticConfig", "TrackingConfig", "TrainConfig",
     "available_presets", "config_to_dict", "load_config", "save_config",
 ]

@@ -174,6 +174,21 @@ class TrainConfig:
 
 
 @dataclass(frozen=True)
+class PlanCacheConfig:
+    """The frozen Stage-I planner's predicted plan per window, Stage II's condition (jobs/plan_cache.py)."""
+
+    splits: tuple[str, ...] = ()  # empty: data.train_splits (the windows Stage II trains on)
+    workers: int = 8  # planner actors in the Ray Data pool (one GPU each with use_gpu)
+    use_gpu: bool = True
+    bf16: bool = True  # on GPU
+    cpus_per_actor: float = 1.0
+    batch_size: int = 32  # windows per generate call
+    # Also cache H_plan (float16, up to 440 KB a window at paper scale); without it Stage II
+    # re-encodes prefix + cached plan with the frozen planner, as the paper writes H.
+    keep_hidden: bool = False
+
+
+@dataclass(frozen=True)
 class ServeConfig:
     """Ray Serve deployments of planner and actor."""
 
@@ -232,6 +247,7 @@ class EmpireConfig:
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     actor: ActorConfig = field(default_factory=ActorConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    plan_cache: PlanCacheConfig = field(default_factory=PlanCacheConfig)
     serve: ServeConfig = field(default_factory=ServeConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     annotate: AnnotateConfig = field(default_factory=AnnotateConfig)

@@ -82,6 +82,9 @@ def decode_row(row: dict) -> dict:
             continue
         array = np.asarray(value, dtype=c.dtype)
         shape = c.shape if c.shape is not None else tuple(row["depth_shape"])
+        if array.size != int(np.prod(shape)):
+            raise ValueError(f"column {name} of {row.get('window_id', '?')} has {array.size} values, "
+                             f"expected shape {shape}")
         out[name] = array.reshape(shape)
     return out
 

@@ -70,6 +70,14 @@ train:
   final_eval_windows: 256
   cache_shard: false
   max_failures: 3          # recover from worker failures from the latest checkpoint
+plan_cache:                # the frozen planner's plan for every training window (Stage II's condition)
+  splits: []               # = data.train_splits
+  workers: 8               # one planner per A40
+  use_gpu: true
+  bf16: true
+  cpus_per_actor: 1.0
+  batch_size: 32
+  keep_hidden: false       # Stage II re-encodes prefix + cached plan (the paper's H)
 eval:
   num_samples: 8            # best-of-K
   euler_steps: 4

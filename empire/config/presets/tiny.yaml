@@ -57,6 +57,12 @@ train:
   eval_windows: 4
   final_eval_windows: 0
   cache_shard: true
+plan_cache:
+  workers: 1
+  use_gpu: false
+  cpus_per_actor: 0.5
+  batch_size: 8
+  keep_hidden: true
 eval:
   num_samples: 4
 annotate:

@@ -1,0 +1,149 @@
+"""The plan cache (paper, Stage II): the frozen Stage-I planner's predicted plan per window.
+
+"Before Actor training, the Stage-I Planner generates a predicted plan for each training window
+which is cached offline as the planning condition": Stage II conditions on these predictions,
+never on the annotated plans, so that training sees what deployment sees. `jobs/plan_cache.py`
+runs `PlanStage` over the dataset as a Ray Data actor pool; the format is in
+docs/PLAN_CACHE.md. One schema here for the writer and `load_plans`.
+
+Each cached plan holds its text, its token ids (Stage II re-encodes prefix + plan with the
+frozen planner to get H_plan, the paper's equation for H) and, optionally, H_plan itself as
+float16 (the planner's one-pass states; it spares Stage II the frozen forward at the cost of
+disk: 2304 x 2 bytes a plan token at paper scale, up to 440 KB a window).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+PLAN_SCHEMA_VERSION = 1
+# The window columns the planner reads (its prefix: image, depth tokens, FoV, caption).
+INPUT_COLUMNS = ["window_id", "image_jpeg", "fov", "depth_features", "depth_shape", "caption"]
+
+PLAN_SCHEMA = pa.schema(
+    [
+        pa.field("window_id", pa.string()),
+        pa.field("plan", pa.string()),  # the decoded plan, `<cot>` ... `</cot>` when closed
+        pa.field("token_ids", pa.list_(pa.int32())),  # the plan tokens as generated (EOS excluded)
+        pa.field("closed", pa.bool_()),  # generation reached `</cot>` (else EOS or the token limit)
+        pa.field("hidden", pa.list_(pa.float16())),  # H_plan flattened (len(token_ids), hidden_dim), or null
+        pa.field("hidden_dim", pa.int32()),
+    ],
+    metadata={b"empire_plan_schema_version": str(PLAN_SCHEMA_VERSION).encode()},
+)
+# PlanStage's output: the cached columns plus `error` ("" = ok), which the job turns into the
+# quarantine; quarantined rows are not written to the cache.
+STAGE_SCHEMA = PLAN_SCHEMA.append(pa.field("error", pa.string()))
+
+
+def planner_fingerprint(bundle: Path | str) -> str:
+    """Identifies a planner bundle: its metadata and the size and head of each weight file.
+
+    A cache is only ever extended with plans of the same planner (the job refuses to mix).
+    """
+    bundle = Path(bundle)
+    digest = hashlib.sha256((bundle / "planner.json").read_bytes())
+    for path in sorted(bundle.rglob("*.safetensors")):
+        with open(path, "rb") as f:
+            digest.update(f"{path.relative_to(bundle)}:{path.stat().st_size}".encode())
+            digest.update(f.read(1 << 20))
+    return digest.hexdigest()[:16]
+
+
+class PlanStage:
+    """A Ray Data actor (or a plain callable): window rows (pyarrow) -> predicted plans.
+
+    Loads the planner bundle once; each batch is decoded greedily in one `generate` call.
+    A batch that fails is retried row by row, so one bad window (an undecodable image, depth
+    tokens of the wrong size) is quarantined with its reason and the others still get plans.
+    """
+
+    def __init__(self, bundle: str, keep_hidden: bool = False, use_gpu: bool = False, bf16: bool = True,
+                 threads: int = 0, max_new_tokens: int | None = None):
+        import torch
+
+        from empire.models.planner import Planner
+
+        if threads:
+            torch.set_num_threads(threads)
+        self.device = torch.device("cuda" if use_gpu and torch.cuda.is_available() else "cpu")
+        dtype = torch.bfloat16 if bf16 and self.device.type == "cuda" else None
+        self.planner, self.processor, _ = Planner.from_pretrained(bundle, dtype=dtype, device=self.device)
+        self.keep_hidden = keep_hidden
+        self.max_new_tokens = max_new_tokens
+
+    def predict(self, rows: list[dict]) -> list[dict]:
+        """Plans for decoded window rows (`empire.data.schema.decode_row`); raises on bad input."""
+        import torch
+
+        with torch.no_grad():
+            batch = {k: v.to(self.device) for k, v in self.processor(rows, with_plans=False).items()}
+            out = self.planner.generate(batch, self.processor, max_new_tokens=self.max_new_tokens,
+                                        keep_hidden=self.keep_hidden)
+        records = []
+        for i, row in enumerate(rows):
+            hidden = None
+            if out.hidden is not None:
+                hidden = out.hidden[i].float().cpu().numpy().astype(np.float16)
+            records.append({"window_id": row["window_id"], "plan": out.text[i],
+                            "token_ids": out.token_ids[i].to(torch.int32).numpy(), "closed": bool(out.closed[i]),
+                            "hidden": hidden, "hidden_dim": int(hidden.shape[1]) if hidden is not None else 0,
+                            "error": ""})
+        return records
+
+    def __call__(self, table: pa.Table) -> pa.Table:
+        from empire.data.schema import decode_row
+
+        raw = table.to_pylist()
+        try:
+            records = self.predict([decode_row(r) for r in raw])
+        except Exception:  # noqa: BLE001 - find the bad rows one by one
+            records = []
+            for r in raw:
+                try:
+                    records += self.predict([decode_row(r)])
+                except Exception as e:  # noqa: BLE001 - quarantined with its reason
+                    records.append({"window_id": r.get("window_id", ""), "plan": "", "token_ids": np.zeros(0, np.int32),
+                                    "closed": False, "hidden": None, "hidden_dim": 0,
+                                    "error": f"{type(e).__name__}: {e}"})
+        return records_to_table(records, STAGE_SCHEMA)
+
+
+def records_to_table(records: list[dict], schema: pa.Schema = PLAN_SCHEMA) -> pa.Table:
+    columns = {}
+    for field in schema:
+        values = [r[field.name] for r in records]
+        if field.name == "hidden":
+            values = [None if v is None else np.asarray(v, np.float16).reshape(-1) for v in values]
+        columns[field.name] = pa.array(values, type=field.type)
+    return pa.table(columns, schema=schema)
+
+
+def load_plans(path: Path | str, split: str | None = None, hidden: bool = True) -> Iterator[dict]:
+    """Cached plans of a plan-cache folder (or one of its Parquet files) as dicts:
+    window_id, plan, token_ids (int32 array), closed and, when cached, hidden (len, d) float16."""
+    path = Path(path)
+    files = [path] if path.is_file() else sorted(path.glob("plans/*/*.parquet"))
+    if not files:
+        raise FileNotFoundError(f"no plan shards under {path} (expected {path}/plans/<split>/*.parquet)")
+    columns = None if hidden else [f.name for f in PLAN_SCHEMA if f.name not in ("hidden", "hidden_dim")]
+    for file in files:
+        if split is not None and file.parent.name != split:
+            continue
+        table = pq.read_table(file, columns=columns)
+        version = (pq.read_schema(file).metadata or {}).get(b"empire_plan_schema_version", b"?").decode()
+        if version != str(PLAN_SCHEMA_VERSION):
+            raise ValueError(f"{file} has plan schema version {version}; this code reads {PLAN_SCHEMA_VERSION}")
+        for row in table.to_pylist():
+            row["token_ids"] = np.asarray(row["token_ids"], np.int32)
+            if hidden:
+                h = row.pop("hidden")
+                d = row.pop("hidden_dim")
+                row["hidden"] = None if h is None else np.asarray(h, np.float16).reshape(-1, d)
+            yield row

@@ -1,0 +1,110 @@
+"""The plan cache by `ray job submit` against a real `ray start --head`: every training window
+gets the frozen planner's own plan (equal to decoding it directly), a corrupt window is
+quarantined with its reason, a rerun is a no-op, and another planner is refused."""
+
+import json
+import shutil
+import subprocess
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+from conftest import REPO
+from empire.data.plan_cache import INPUT_COLUMNS, PlanStage, load_plans
+from empire.data.schema import load_windows, write_table
+
+
+@pytest.fixture(scope="module")
+def planner_bundle(tmp_path_factory, tiny_base, tiny_config, annotated_dataset):
+    from empire.models.planner import Planner
+
+    planner, processor = Planner.from_base(str(tiny_base), tiny_config.planner)
+    statistics = json.loads((annotated_dataset / "statistics.json").read_text())
+    return planner.save_pretrained(tmp_path_factory.mktemp("bundle") / "planner", processor, statistics)
+
+
+@pytest.fixture(scope="module")
+def dataset_with_a_corrupt_window(tmp_path_factory, annotated_dataset):
+    """The annotated dataset with the first training window's image replaced by junk bytes."""
+    out = tmp_path_factory.mktemp("corrupt") / "dataset"
+    shutil.copytree(annotated_dataset, out)
+    shard = sorted((out / "windows" / "part1").glob("*.parquet"))[0]
+    table = pq.read_table(shard)
+    images = table.column("image_jpeg").to_pylist()
+    images[0] = b"not a jpeg"
+    table = table.set_column(table.schema.get_field_index("image_jpeg"), "image_jpeg", pa.array(images, pa.binary()))
+    write_table(table, shard)
+    return out, table.column("window_id")[0].as_py()
+
+
+def _submit(ray_cli, address, dataset, bundle, out):
+    cmd = [ray_cli, "job", "submit", "--address", address, "--working-dir", str(REPO), "--",
+           "python", "jobs/plan_cache.py", "--config", "tiny", "--dataset", str(dataset), "--planner", str(bundle),
+           "--out", str(out)]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
+
+
+def test_plan_cache_job_caches_the_planners_own_plans(tmp_path, ray_head, planner_bundle,
+                                                      dataset_with_a_corrupt_window):
+    ray_cli, address = ray_head
+    dataset, corrupt_id = dataset_with_a_corrupt_window
+    out = tmp_path / "plans"
+    done = _submit(ray_cli, address, dataset, planner_bundle, out)
+    log = done.stdout + done.stderr
+    assert done.returncode == 0 and "succeeded" in log.lower(), log[-4000:]
+
+    manifest = json.loads((out / "manifest.json").read_text())
+    counts = manifest["counts"]
+    windows = list(load_windows(dataset, split="part1", columns=INPUT_COLUMNS))
+    assert counts["windows_in"] == len(windows) == counts["plans_written"] + counts["windows_quarantined"]
+    assert [q["window_id"] for q in manifest["quarantined"]] == [corrupt_id]
+    assert "image" in manifest["quarantined"][0]["reason"].lower()
+    assert set(counts["plans_by_split"]) == {"part1"}  # the training split only (data.train_splits)
+
+    # Each cached plan is what the frozen planner decodes for that window, with its H_plan.
+    cached = {p["window_id"]: p for p in load_plans(out)}
+    assert corrupt_id not in cached and len(cached) == counts["plans_written"]
+    stage = PlanStage(str(planner_bundle), keep_hidden=True)
+    good = [w for w in windows if w["window_id"] != corrupt_id]
+    for start in range(0, len(good), 8):
+        for expected in stage.predict(good[start:start + 8]):
+            plan = cached[expected["window_id"]]
+            assert plan["plan"] == expected["plan"] and plan["closed"] == expected["closed"]
+            np.testing.assert_array_equal(plan["token_ids"], expected["token_ids"])
+            assert plan["hidden"].shape == (len(plan["token_ids"]), stage.planner.cfg.text_hidden_size)
+            np.testing.assert_allclose(plan["hidden"].astype(np.float32), expected["hidden"].astype(np.float32),
+                                       rtol=1e-2, atol=1e-2)
+
+    # A rerun finds every shard cached and rewrites nothing.
+    files = {p: p.stat().st_mtime_ns for p in (out / "plans").rglob("*.parquet")}
+    again = _submit(ray_cli, address, dataset, planner_bundle, out)
+    assert again.returncode == 0 and "already cached" in again.stdout + again.stderr
+    assert {p: p.stat().st_mtime_ns for p in (out / "plans").rglob("*.parquet")} == files
+
+    # Plans of another planner are never mixed into this cache.
+    from empire.models.planner import Planner
+
+    planner, processor, statistics = Planner.from_pretrained(planner_bundle)
+    with torch.no_grad():
+        planner.fov_encoder.mlp[0].weight.add_(1.0)
+    other = planner.save_pretrained(tmp_path / "other", processor, statistics)
+    refused = _submit(ray_cli, address, dataset, other, out)
+    assert refused.returncode != 0 and "use a new --out" in refused.stdout + refused.stderr
+
+
+def test_plan_stage_quarantines_only_the_bad_rows(planner_bundle, annotated_dataset):
+    from empire.data.plan_cache import STAGE_SCHEMA
+
+    table = pq.read_table(sorted((annotated_dataset / "windows" / "part1").glob("*.parquet"))[0], columns=INPUT_COLUMNS)
+    depth = table.column("depth_features").to_pylist()
+    depth[1] = depth[1][:-3]  # depth tokens of the wrong size
+    table = table.set_column(table.schema.get_field_index("depth_features"), "depth_features",
+                             pa.array(depth, table.schema.field("depth_features").type))
+    out = PlanStage(str(planner_bundle))(table)
+    assert out.schema.equals(STAGE_SCHEMA, check_metadata=False) and out.num_rows == table.num_rows
+    errors = out.column("error").to_pylist()
+    assert errors[1] and all(not e for i, e in enumerate(errors) if i != 1)
+    assert out.column("window_id").to_pylist() == table.column("window_id").to_pylist()
