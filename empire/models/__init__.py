@@ -1,1 +1,1 @@
-"""Models: the Stage I planner's modality adapters so far (Stage I, II and the actor come next)."""
+"""Models: the Stage I planner (planner.py, prefix.py), the Stage II actor (actor.py), their bundles."""

@@ -394,15 +394,11 @@ class Planner(nn.Module):
 
         from empire.config.loader import build_dataclass
 
+        from empire.models.bundle import read_bundle_meta
+
         path = Path(path)
-        meta_file = path / "planner.json"
-        if not meta_file.exists():
-            raise FileNotFoundError(f"{path} is not a planner checkpoint (no planner.json); a PaliGemma base "
-                                    f"checkpoint loads with Planner.from_base")
-        meta = json.loads(meta_file.read_text())
-        if meta.get("format") != BUNDLE_FORMAT or meta.get("version") != BUNDLE_VERSION:
-            raise ValueError(f"{meta_file}: format {meta.get('format')} v{meta.get('version')}, "
-                             f"expected {BUNDLE_FORMAT} v{BUNDLE_VERSION}")
+        meta = read_bundle_meta(path, "planner", BUNDLE_FORMAT, BUNDLE_VERSION,
+                                "a PaliGemma base checkpoint loads with Planner.from_base")
         cfg = build_dataclass(PlannerConfig, meta["planner"], "planner")
         vlm = PaliGemmaForConditionalGeneration.from_pretrained(path / "vlm", dtype=dtype)
         planner = cls(vlm, cfg)

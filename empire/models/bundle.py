@@ -1,0 +1,19 @@
+"""What every model bundle shares: a JSON file naming its format and version (docs/CHECKPOINTS.md)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def read_bundle_meta(path: Path, what: str, fmt: str, version: int, hint: str = "") -> dict:
+    """`path/<what>.json` parsed, after checking that it exists and holds format `fmt` v`version`."""
+    name = f"{what}.json"
+    meta_file = Path(path) / name
+    if not meta_file.exists():
+        raise FileNotFoundError(f"{path} is not a{'n' if what[0] in 'aeiou' else ''} {what} checkpoint (no {name})"
+                                f"{'; ' + hint if hint else ''}")
+    meta = json.loads(meta_file.read_text())
+    if meta.get("format") != fmt or meta.get("version") != version:
+        raise ValueError(f"{meta_file}: format {meta.get('format')} v{meta.get('version')}, expected {fmt} v{version}")
+    return meta

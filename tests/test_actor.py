@@ -1,0 +1,141 @@
+"""The Stage II actor: paper-scale size, causality, plan masking, and that flow matching learns
+plan-conditioned trajectories that its 4-step Euler sampler reproduces."""
+
+from dataclasses import replace
+
+import numpy as np
+
+import pytest
+import torch
+
+from empire.config import load_config
+from empire.models.actor import ACTION_DIM, HORIZON, Actor, actor_parameters
+
+
+@pytest.mark.parametrize("size, expected", [((12, 768, 12), 182e6), ((12, 384, 6), 46e6), ((24, 1024, 16), 637e6)])
+def test_dit_sizes_match_the_paper_on_meta(size, expected):
+    """DiT-B (the paper preset) 182M; the ablation's DiT-M 46M and DiT-L 637M."""
+    cfg = load_config("paper")
+    depth, width, heads = size
+    actor_cfg = replace(cfg.actor, depth=depth, width=width, heads=heads)
+    if size == (12, 768, 12):
+        assert actor_cfg == cfg.actor
+    with torch.device("meta"):
+        actor = Actor(actor_cfg, plan_dim=cfg.planner.text_hidden_size)
+    assert abs(actor_parameters(actor) - expected) / expected < 0.01, actor_parameters(actor)
+
+
+def _actor(seed=0, plan_dim=16):
+    torch.manual_seed(seed)
+    actor = Actor(load_config("tiny").actor, plan_dim=plan_dim)
+    with torch.no_grad():  # leave adaLN-Zero's identity start: every path must carry signal
+        for p in actor.parameters():
+            if (p == 0).all():
+                p.normal_(0, 0.05)
+    return actor.eval()
+
+
+def _inputs(b=3, length=5, plan_dim=16):
+    torch.manual_seed(1)
+    return (torch.randn(b, HORIZON, ACTION_DIM), torch.ones(b, HORIZON, ACTION_DIM), torch.rand(b),
+            torch.randn(b, ACTION_DIM), torch.randn(b, length, plan_dim), torch.ones(b, length, dtype=torch.bool))
+
+
+def test_a_frame_sees_the_state_and_earlier_frames_only():
+    actor = _actor()
+    noisy, mask, tau, state, hidden, plan_mask = _inputs()
+    plan, padding = actor.condition(hidden, plan_mask)
+    before = actor(noisy, mask, tau, state, plan, padding)
+    changed = noisy.clone()
+    changed[:, 30] += 1.0
+    after = actor(changed, mask, tau, state, plan, padding)
+    assert torch.allclose(before[:, :30], after[:, :30], atol=1e-6)
+    assert not torch.allclose(before[:, 30:], after[:, 30:], atol=1e-3)
+    other_state = actor(noisy, mask, tau, state + 1.0, plan, padding)
+    assert not torch.allclose(before[:, 0], other_state[:, 0], atol=1e-3)
+
+
+def test_padding_and_dropped_plans():
+    actor = _actor()
+    noisy, mask, tau, state, hidden, plan_mask = _inputs()
+    plan, padding = actor.condition(hidden, plan_mask)
+    reference = actor(noisy, mask, tau, state, plan, padding)
+    # Padded plan tokens (any content) change nothing.
+    longer = torch.cat([hidden, torch.randn(3, 4, 16) * 100], 1)
+    longer_mask = torch.cat([plan_mask, torch.zeros(3, 4, dtype=torch.bool)], 1)
+    plan2, padding2 = actor.condition(longer, longer_mask)
+    assert torch.allclose(actor(noisy, mask, tau, state, plan2, padding2), reference, atol=1e-5)
+    # A dropped condition is the learned null token whatever the plan, and differs from the plan's.
+    drop = torch.ones(3, dtype=torch.bool)
+    nulls = [actor(noisy, mask, tau, state, *actor.condition(h, plan_mask, drop)) for h in (hidden, hidden * 3)]
+    assert torch.allclose(nulls[0], nulls[1], atol=1e-6) and not torch.allclose(nulls[0], reference, atol=1e-3)
+    # A window without any plan token gets the null condition too.
+    empty = actor(noisy, mask, tau, state, *actor.condition(hidden, torch.zeros_like(plan_mask)))
+    assert torch.allclose(empty, nulls[0], atol=1e-6)
+
+
+def test_flow_matching_learns_plan_conditioned_motion():
+    """Two plans, two target trajectories from the same state: after training, 4-step Euler
+    samples follow the trajectory of the plan they are given (a short, narrow actor for speed)."""
+    torch.manual_seed(0)
+    horizon, dim = 12, 6
+    actor = Actor(load_config("tiny").actor, plan_dim=16, horizon=horizon, action_dim=dim)
+    t = torch.linspace(0, 1, horizon)[:, None]
+    targets = torch.stack([torch.sin(3 * t + torch.arange(dim)), -torch.cos(2 * t + torch.arange(dim) * 0.5)])
+    plans = torch.randn(2, 6, 16)
+    state = torch.zeros(2, dim)
+    mask, plan_mask = torch.ones_like(targets), torch.ones(2, 6, dtype=torch.bool)
+    optimiser = torch.optim.AdamW(actor.parameters(), lr=3e-3)
+    generator = torch.Generator().manual_seed(0)
+    actor.train()
+    losses = []
+    for _ in range(STEPS):
+        rows = torch.randint(0, 2, (32,), generator=generator)
+        loss = actor.loss(targets[rows], mask[rows], state[rows], plans[rows], plan_mask[rows],
+                          drop=torch.zeros(32, dtype=torch.bool), generator=generator)
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        losses.append(loss.item())
+    first, last = sum(losses[:20]) / 20, sum(losses[-20:]) / 20
+    actor.eval()
+    samples = actor.sample(state, plans, plan_mask, num_samples=4, generator=torch.Generator().manual_seed(1))
+    assert samples.shape == (2, 4, horizon, dim)
+    error = (samples[:, :, None] - targets[None, None]).abs().mean(dim=(-1, -2))  # (plan, sample, target)
+    print(f"flow-matching loss {first:.3f} -> {last:.3f}; mean |error| (plan, sample, target) {error}")
+    assert last < 0.5 * first, (first, last)
+    assert (error[0, :, 0] < error[0, :, 1]).all() and (error[1, :, 1] < error[1, :, 0]).all()
+    assert error[0, :, 0].mean() < 0.15 and error[1, :, 1].mean() < 0.15, error
+    again = actor.sample(state, plans, plan_mask, num_samples=4, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(samples, again)
+
+
+STEPS = 400
+
+
+def test_actor_bundle_round_trip_and_normalisation(tmp_path, annotated_dataset):
+    import json
+
+    from empire.models.actor import load_actor, save_actor
+
+    statistics = json.loads((annotated_dataset / "statistics.json").read_text())
+    actor = _actor()
+    bundle = save_actor(actor, tmp_path / "actor", statistics, config={"stage": "stage2"})
+    loaded, normaliser = load_actor(bundle)
+    noisy, mask, tau, state, hidden, plan_mask = _inputs()
+    plan, padding = actor.condition(hidden, plan_mask)
+    assert torch.equal(loaded(noisy, mask, tau, state, *loaded.condition(hidden, plan_mask)),
+                       actor(noisy, mask, tau, state, plan, padding))
+    # Normalised actions of the training windows have zero mean and unit spread where valid.
+    from empire.data.schema import load_windows
+
+    rows = list(load_windows(annotated_dataset, split="part1", columns=["states", "valid"]))
+    actions = torch.tensor(np.stack([r["states"][1:] for r in rows]))  # (N, 60, 2, 51)
+    valid = np.stack([r["valid"][1:] for r in rows])
+    z = normaliser.normalise(actions, "action").reshape(-1, 2, 51)[torch.from_numpy(valid.reshape(-1, 2))[:, 1]][:, 1]
+    varying = torch.tensor(statistics["action"]["std"])[1] > 1e-5  # constant dimensions stay at 0
+    assert z.mean(0).abs().max() < 1e-3 and (z.std(0, unbiased=False)[varying] - 1).abs().max() < 1e-2
+    assert varying.sum() >= 30  # the synthetic hands keep some twist axes fixed
+    assert torch.allclose(normaliser.denormalise(normaliser.normalise(actions, "action")), actions, atol=1e-5)
+    with pytest.raises(FileNotFoundError, match="no actor.json"):
+        load_actor(tmp_path)
