@@ -54,12 +54,12 @@ def _run_shard(shard: Path, cfg, bundle: str) -> pa.Table:
     import ray
 
     opts = cfg.plan_cache
+    threads = 0 if opts.use_gpu else max(1, int(opts.cpus_per_actor))  # on CPU: the actor's CPUs
+    stage = {"bundle": bundle, "keep_hidden": opts.keep_hidden, "use_gpu": opts.use_gpu, "bf16": opts.bf16,
+             "threads": threads}
     ds = ray.data.read_parquet(str(shard), columns=INPUT_COLUMNS)
-    ds = ds.map_batches(PlanStage, fn_constructor_kwargs={"bundle": bundle, "keep_hidden": opts.keep_hidden,
-                                                          "use_gpu": opts.use_gpu, "bf16": opts.bf16,
-                                                          "threads": 0 if opts.use_gpu else 1},
-                        batch_size=opts.batch_size, concurrency=opts.workers, num_cpus=opts.cpus_per_actor,
-                        num_gpus=1 if opts.use_gpu else 0, batch_format="pyarrow")
+    ds = ds.map_batches(PlanStage, fn_constructor_kwargs=stage, batch_size=opts.batch_size, concurrency=opts.workers,
+                        num_cpus=opts.cpus_per_actor, num_gpus=1 if opts.use_gpu else 0, batch_format="pyarrow")
     tables = [ray.get(ref) for ref in ds.to_arrow_refs()]
     return pa.concat_tables([t.cast(STAGE_SCHEMA) for t in tables]) if tables else records_to_table([], STAGE_SCHEMA)
 
