@@ -1,0 +1,147 @@
+"""Paper-scale shapes in bf16 on one accelerator: the planner (3.0B) and the actor (DiT-B, 183M).
+
+    python benchmarks/device_check.py [--config paper] [key=value ...]
+
+Random-initialised at the preset's architecture (no checkpoint is needed). Measures, in one run:
+  1. a Stage I step: the plan loss, forward + backward, at train.stage1_micro_batch windows with
+     a full 96-token plan (bf16 and activation checkpointing on GPU);
+  2. plan generation: 96 greedy tokens with the KV cache, H_plan kept in the same pass;
+  3. a Stage II step: the actor's flow-matching loss, forward + backward, at
+     train.stage2_micro_batch windows conditioned on that H_plan;
+  4. deployment: eval.num_samples trajectories of eval.euler_steps Euler steps sharing one plan
+     condition.
+Prints every shape, parameter count, time and the peak accelerator memory. On a machine
+without a GPU it runs on the CPU in fp32 (`--config tiny`: seconds; a test does that).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from empire.config import load_config  # noqa: E402
+from empire.data.synthetic import text_corpus  # noqa: E402
+from empire.models.actor import ACTION_DIM, HORIZON, Actor, actor_parameters  # noqa: E402
+from empire.models.planner import Planner, PlannerProcessor, parameter_counts  # noqa: E402
+from empire.models.tokenizer import build_plan_tokenizer  # noqa: E402
+
+
+def timed(device: torch.device, fn):
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+        torch.cuda.reset_peak_memory_stats()
+    start = time.perf_counter()
+    out = fn()
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    peak = f", peak {torch.cuda.max_memory_allocated() / 2**30:.1f} GiB" if device.type == "cuda" else ""
+    return out, f"{time.perf_counter() - start:.2f} s{peak}"
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--config", default="paper")
+    parser.add_argument("overrides", nargs="*")
+    args = parser.parse_args(argv)
+    cfg = load_config(args.config, args.overrides)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dtype = torch.bfloat16 if device.type == "cuda" and cfg.train.bf16 else torch.float32
+    print(f"device {device} ({torch.cuda.get_device_name() if device.type == 'cuda' else 'no GPU'}), {dtype}, "
+          f"preset {cfg.preset}")
+    torch.manual_seed(0)
+
+    # The planner at the preset's architecture, built directly on the device in its dtype.
+    tokenizer = build_plan_tokenizer(text_corpus(), min(cfg.planner.vocab_size, 1024))
+    default = torch.get_default_dtype()
+    torch.set_default_dtype(dtype)
+    with torch.device(device):
+        (planner, built) = timed(device, lambda: Planner.from_config(cfg.planner, tokenizer))
+    torch.set_default_dtype(default)
+    counts = parameter_counts(planner)
+    print(f"planner built in {built}: " + ", ".join(f"{k} {v / 1e6:.1f}M" for k, v in counts.items()))
+    processor = PlannerProcessor(tokenizer, cfg.planner.image_size, cfg.planner.max_plan_tokens)
+    rng = np.random.default_rng(0)
+    plan = " ".join(t for t in text_corpus(40) if t.startswith("<cot>"))  # longer than 96 tokens: truncated
+    captions = [t for t in text_corpus(4) if not t.startswith("<cot>")]
+    grid = cfg.planner.depth_grid ** 2
+
+    def rows(n: int) -> list[dict]:
+        return [{"image_jpeg": rng.integers(0, 255, (360, 640, 3), dtype=np.uint8),
+                 "depth_features": rng.standard_normal((grid, cfg.planner.depth_feature_dim)).astype(np.float32),
+                 "fov": np.array([1.9, 1.3], np.float32), "caption": captions[i % len(captions)], "plan": plan}
+                for i in range(n)]
+
+    def to_device(batch: dict) -> dict:
+        return {k: v.to(device, dtype) if v.is_floating_point() else v.to(device) for k, v in batch.items()}
+
+    # 1. A Stage I step.
+    micro = cfg.train.stage1_micro_batch
+    batch = to_device(processor(rows(micro)))
+    if device.type == "cuda" and cfg.train.activation_checkpointing:
+        planner.enable_activation_checkpointing()
+    planner.train()
+
+    def stage1_step():
+        loss = planner(**batch)
+        loss.backward()
+        return loss
+
+    loss, took = timed(device, stage1_step)
+    prefix = len(planner.prefixes(batch)[0])
+    print(f"1. Stage I step, micro batch {micro}: prefix {prefix} tokens + plan {tuple(batch['plan_ids'].shape)}, "
+          f"loss {loss.item():.3f}, forward + backward {took}")
+    planner.zero_grad(set_to_none=True)
+
+    # 2. Plan generation with H_plan in one pass.
+    planner.eval()
+    with torch.no_grad():
+        out, took = timed(device, lambda: planner.generate(to_device(processor(rows(micro), with_plans=False)),
+                                                           processor))
+    lengths = [len(t) for t in out.token_ids]
+    print(f"2. generation, batch {micro}: plans of {lengths} tokens, H_plan {tuple(out.hidden[0].shape)} "
+          f"{out.hidden[0].dtype}, {took}")
+
+    # 3. A Stage II step, conditioned on those plan spans.
+    actor = Actor(cfg.actor, plan_dim=out.hidden[0].shape[-1]).to(device)
+    print(f"actor: {actor_parameters(actor) / 1e6:.1f}M parameters (depth {cfg.actor.depth}, width {cfg.actor.width})")
+    b2 = cfg.train.stage2_micro_batch
+    spans = [out.hidden[i % len(out.hidden)] for i in range(b2)]
+    length = max(1, max(len(s) for s in spans))
+    hidden = torch.zeros(b2, length, spans[0].shape[-1], device=device)
+    plan_mask = torch.zeros(b2, length, dtype=torch.bool, device=device)
+    for i, s in enumerate(spans):
+        hidden[i, : len(s)], plan_mask[i, : len(s)] = s.float(), True
+    actions = torch.randn(b2, HORIZON, ACTION_DIM, device=device)
+    state = torch.randn(b2, ACTION_DIM, device=device)
+    mask = torch.ones_like(actions)
+    actor.train()
+
+    def stage2_step():
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
+            loss = actor.loss(actions, mask, state, hidden, plan_mask)
+        loss.backward()
+        return loss
+
+    loss, took = timed(device, stage2_step)
+    print(f"3. Stage II step, micro batch {b2}: actions {tuple(actions.shape)}, plan span {tuple(hidden.shape)}, "
+          f"loss {loss.item():.3f}, forward + backward {took}")
+
+    # 4. Deployment: K samples from one plan condition.
+    actor.eval()
+    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
+        samples, took = timed(device, lambda: actor.sample(state[:1], hidden[:1], plan_mask[:1],
+                                                           num_samples=cfg.eval.num_samples,
+                                                           steps=cfg.eval.euler_steps))
+    print(f"4. deployment: {cfg.eval.num_samples} samples x {cfg.eval.euler_steps} Euler steps -> "
+          f"{tuple(samples.shape)}, {took}")
+
+
+if __name__ == "__main__":
+    main()
