@@ -80,8 +80,10 @@ def test_paper_da3_metric_large_gives_16x16_tokens_of_1024():
 
     cfg = load_config("paper").planner
     assert cfg.depth_encoder == "depth-anything/DA3METRIC-LARGE" and cfg.depth_feature_dim == 1024
-    with torch.device("meta"):
-        net = _da3_network("da3metric-large")
-        feats, _ = net.backbone(torch.empty(1, 1, 3, 224, 224), cam_token=None, export_feat_layers=[])
+    # Built for real on the CPU (random weights, ~3 s): DA3's constructor calls .item() on a
+    # tensor it creates, which the meta device refuses depending on what ran before in the process.
+    net = _da3_network("da3metric-large")
+    with torch.no_grad():
+        feats, _ = net.backbone(torch.zeros(1, 1, 3, 224, 224), cam_token=None, export_feat_layers=[])
     assert feats[-1][0].shape == (1, 1, 16 * 16, 1024)
     assert 300e6 < sum(p.numel() for p in net.backbone.parameters()) < 310e6  # ViT-L/14
