@@ -79,7 +79,7 @@ def annotate(cfg, dataset: Path, out: Path, data_root: Path | None = None) -> di
     status = Counter(r["status"] for r in records)
     rejected = Counter(r["reject_reason"].split(":")[0] for r in records if r["status"] == "rejected")
     manifest = {
-        "dataset": str(dataset),
+        "dataset": str(dataset.resolve()),  # absolute: read from other working directories (Ray workers)
         "backend": cfg.annotate.backend,
         "models": backend.model_ids,
         "prompt_versions": records[0]["prompt_versions"] if records else "",

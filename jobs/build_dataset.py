@@ -119,7 +119,7 @@ def _write_manifest(cfg, data_root: Path, out: Path, paths: list[Path], num_shar
     manifest = {
         "schema_version": SCHEMA_VERSION,
         "config": config_to_dict(cfg),
-        "data_root": str(data_root),
+        "data_root": str(data_root.resolve()),  # absolute: read from other working directories
         "source_files": source_files(paths, data_root),
         "counts": {
             "recordings_seen": len(paths),

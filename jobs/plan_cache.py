@@ -123,7 +123,7 @@ def _write_manifest(cfg, dataset: Path, bundle: Path, fingerprint: str, out: Pat
         by_split[split] = by_split.get(split, 0) + s["plans_written"]
     manifest = {
         "plan_schema_version": PLAN_SCHEMA_VERSION,
-        "dataset": str(dataset),
+        "dataset": str(dataset.resolve()),  # absolute: read from other working directories (Ray workers)
         "planner": str(bundle),
         "planner_fingerprint": fingerprint,
         "hidden": cfg.plan_cache.keep_hidden,

@@ -8,38 +8,41 @@ from conftest import REPO
 
 
 def _run_demo(out, *extra):
-    cmd = [sys.executable, str(REPO / "jobs" / "demo.py"), "--config", "tiny", "--out", str(out), *extra]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=REPO)
+    """As `make demo` does: a relative --out, from the folder it is relative to."""
+    cmd = [sys.executable, str(REPO / "jobs" / "demo.py"), "--config", "tiny", "--out", out.name, *extra]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=out.parent)
     assert done.returncode == 0, done.stdout + done.stderr
     return done
 
 
 def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
+    out = tmp_path / "demo"
     overrides = ["data.synthetic.recordings=2", "data.synthetic.width=96", "data.synthetic.height=54",
                  "train.max_steps=10"]  # learning is tested in test_planner; here the chain runs
-    done = _run_demo(tmp_path, *overrides)
-    summary = json.loads((tmp_path / "summary.json").read_text())
+    done = _run_demo(out, *overrides)
+    summary = json.loads((out / "summary.json").read_text())
     assert summary["recordings_seen"] == 2 and summary["windows"] >= 2
     assert summary["annotated_windows_missing"] == [] and summary["unannotated_windows"] == []
     assert f"{summary['windows']} windows" in done.stdout
-    assert (tmp_path / "config.yaml").exists()
+    assert (out / "config.yaml").exists()
     dataset = summary["dataset"]
     assert dataset["windows_written"] == summary["windows"]
-    assert (tmp_path / "dataset" / "manifest.json").exists() and (tmp_path / "dataset" / "statistics.json").exists()
+    assert (out / "dataset" / "manifest.json").exists() and (out / "dataset" / "statistics.json").exists()
     assert "MANO fit error (mm)" in done.stdout
     assert summary["annotation"]["consistent"] == summary["windows"] == summary["annotation"]["windows_written"]
 
     stage1 = summary["stage1"]
-    assert (tmp_path / "stage1" / "planner" / "planner.json").exists()
+    assert (out / "stage1" / "planner" / "planner.json").exists()
     assert stage1["planner"]["windows"] == summary["dataset"]["windows_by_split"]["test"]
     assert "Stage I planner:" in done.stdout and "chance" in done.stdout
+    assert {"template", "slots"} <= set(stage1["planner"])  # synthetic data recognised from the relative --out
     cache = summary["plan_cache"]
     assert cache["plans_written"] == cache["windows_in"] == summary["dataset"]["windows_by_split"]["part1"]
     assert "plan cache" in done.stdout
 
     import mlflow
 
-    mlflow.set_tracking_uri(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    mlflow.set_tracking_uri(f"sqlite:///{out / 'mlflow.db'}")
     run = mlflow.get_run(summary["mlflow_run_id"])
     assert run.data.metrics["windows"] == summary["windows"]
     assert run.data.metrics["dataset.windows_written"] == summary["windows"]
@@ -47,21 +50,22 @@ def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     assert run.data.metrics["plan_cache.plans_written"] == cache["plans_written"]
     assert run.data.params["data.window_frames"] == "150"
 
-    mp4 = next((tmp_path / "egodex").rglob("*.mp4"))
+    mp4 = next((out / "egodex").rglob("*.mp4"))
     before = mp4.stat().st_mtime_ns
-    done = _run_demo(tmp_path, *overrides)
+    done = _run_demo(out, *overrides)
     assert "synthetic data already in" in done.stderr
     assert "already written; skipped" in done.stderr
     assert mp4.stat().st_mtime_ns == before
     assert "Stage I already finished" in done.stderr
     assert "already cached; skipped" in done.stderr
-    stage1_run = json.loads((tmp_path / "stage1" / "mlflow_run.json").read_text())["run_id"]
+    stage1_run = json.loads((out / "stage1" / "mlflow_run.json").read_text())["run_id"]
     assert mlflow.get_run(stage1_run).data.metrics["eval.planner.windows"] == stage1["planner"]["windows"]
 
 
 def test_demo_on_the_real_sample(tmp_path, sample_root):
-    done = _run_demo(tmp_path, "--data-root", str(sample_root))
-    summary = json.loads((tmp_path / "summary.json").read_text())
+    out = tmp_path / "demo"
+    done = _run_demo(out, "--data-root", str(sample_root))
+    summary = json.loads((out / "summary.json").read_text())
     assert summary["windows"] == 2 and summary["recordings_skipped"] == 4
     assert summary["dataset"]["windows_written"] == 2
     assert "has no video (1.mp4 is missing)" in done.stdout
