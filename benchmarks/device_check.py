@@ -3,11 +3,11 @@
     python benchmarks/device_check.py [--config paper] [key=value ...]
 
 Random-initialised at the preset's architecture (no checkpoint is needed). Measures, in one run:
-  1. a Stage I step: the plan loss, forward + backward, at train.stage1_micro_batch windows with
+  1. a Stage I step: the plan loss, forward + backward, at stage1.micro_batch windows with
      a full 96-token plan (bf16 and activation checkpointing on GPU);
   2. plan generation: 96 greedy tokens with the KV cache, H_plan kept in the same pass;
   3. a Stage II step: the actor's flow-matching loss, forward + backward, at
-     train.stage2_micro_batch windows conditioned on that H_plan;
+     stage2.micro_batch windows conditioned on that H_plan;
   4. deployment: eval.num_samples trajectories of eval.euler_steps Euler steps sharing one plan
      condition.
 Prints every shape, parameter count, time and the peak accelerator memory. On a machine
@@ -28,7 +28,7 @@ import torch  # noqa: E402
 
 from empire.config import load_config  # noqa: E402
 from empire.data.synthetic import text_corpus  # noqa: E402
-from empire.models.actor import ACTION_DIM, HORIZON, Actor, actor_parameters  # noqa: E402
+from empire.models.actor import HORIZON, Actor, actor_parameters  # noqa: E402
 from empire.models.planner import Planner, PlannerProcessor, parameter_counts  # noqa: E402
 from empire.models.tokenizer import build_plan_tokenizer  # noqa: E402
 
@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> None:
         return {k: v.to(device, dtype) if v.is_floating_point() else v.to(device) for k, v in batch.items()}
 
     # 1. A Stage I step.
-    micro = cfg.train.stage1_micro_batch
+    micro = cfg.stage1.micro_batch
     batch = to_device(processor(rows(micro)))
     if device.type == "cuda" and cfg.train.activation_checkpointing:
         planner.enable_activation_checkpointing()
@@ -111,32 +111,33 @@ def main(argv: list[str] | None = None) -> None:
     # 3. A Stage II step, conditioned on those plan spans.
     actor = Actor(cfg.actor, plan_dim=out.hidden[0].shape[-1]).to(device)
     print(f"actor: {actor_parameters(actor) / 1e6:.1f}M parameters (depth {cfg.actor.depth}, width {cfg.actor.width})")
-    b2 = cfg.train.stage2_micro_batch
+    b2 = cfg.stage2.micro_batch
     spans = [out.hidden[i % len(out.hidden)] for i in range(b2)]
     length = max(1, max(len(s) for s in spans))
     hidden = torch.zeros(b2, length, spans[0].shape[-1], device=device)
     plan_mask = torch.zeros(b2, length, dtype=torch.bool, device=device)
     for i, s in enumerate(spans):
         hidden[i, : len(s)], plan_mask[i, : len(s)] = s.float(), True
-    actions = torch.randn(b2, HORIZON, ACTION_DIM, device=device)
-    state = torch.randn(b2, ACTION_DIM, device=device)
-    mask = torch.ones_like(actions)
+    actions = torch.randn(b2, HORIZON, actor.action_dim, device=device)
+    state = torch.randn(b2, actor.action_dim, device=device)
+    mask, state_mask = torch.ones_like(actions), torch.ones_like(state)
     actor.train()
 
     def stage2_step():
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
-            loss = actor.loss(actions, mask, state, hidden, plan_mask)
+            loss = actor.loss(actions, mask, state, state_mask, hidden, plan_mask, repeats=cfg.stage2.repeats,
+                              weighting=cfg.stage2.loss_weighting)
         loss.backward()
         return loss
 
     loss, took = timed(device, stage2_step)
-    print(f"3. Stage II step, micro batch {b2}: actions {tuple(actions.shape)}, plan span {tuple(hidden.shape)}, "
+    print(f"3. Stage II step, micro batch {b2} x {cfg.stage2.repeats} draws: actions {tuple(actions.shape)}, plan span {tuple(hidden.shape)}, "
           f"loss {loss.item():.3f}, forward + backward {took}")
 
     # 4. Deployment: K samples from one plan condition.
     actor.eval()
     with torch.autocast(device.type, dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
-        samples, took = timed(device, lambda: actor.sample(state[:1], hidden[:1], plan_mask[:1],
+        samples, took = timed(device, lambda: actor.sample(state[:1], state_mask[:1], hidden[:1], plan_mask[:1],
                                                            num_samples=cfg.eval.num_samples,
                                                            steps=cfg.eval.euler_steps))
     print(f"4. deployment: {cfg.eval.num_samples} samples x {cfg.eval.euler_steps} Euler steps -> "

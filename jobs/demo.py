@@ -15,9 +15,13 @@ Steps (each resumable: a rerun reuses what is already written):
      DeepSpeed ZeRO on local workers, exported under OUT/stage1/planner, its decoded held-out
      plans scored against a chance baseline (OUT/stage1/eval.json);
   6. the plan cache (jobs/plan_cache.py): the frozen planner's own plan (and H_plan) for every
-     training window, Stage II's condition, under OUT/plan_cache;
-  7. a summary (`summary.json`) and an MLflow run with the counts.
-Later stages (Stage II, evaluation, serving) extend this job.
+     training window (and, in the tiny preset, every held-out one), Stage II's condition, under
+     OUT/plan_cache;
+  7. Stage II (jobs/stage2.py): the actor trained on those plans by Ray Train + DeepSpeed,
+     exported under OUT/stage2/actor, its held-out flow loss and K-sample MPJPE beside the
+     constant pose and the null condition (OUT/stage2/eval.json);
+  8. a summary (`summary.json`) and an MLflow run with the counts.
+Later stages (evaluation, serving) extend this job.
 """
 
 from __future__ import annotations
@@ -40,6 +44,7 @@ from annotate import annotate  # jobs/ is this script's folder
 from build_dataset import build
 from plan_cache import plan_cache
 from stage1 import stage1
+from stage2 import stage2, summary_line
 
 logger = logging.getLogger("empire.demo")
 
@@ -118,6 +123,14 @@ def main(argv: list[str] | None = None) -> dict:
                                  **{k: result[k] for k in ("planner", "chance") if k in result}}
             cached = plan_cache(ann_cfg, args.out / "annotated", args.out / "stage1" / "planner", args.out / "plan_cache")
             summary["plan_cache"] = {"path": str(args.out / "plan_cache"), **cached["counts"]}
+            evaluation = stage2(ann_cfg, args.out / "annotated", args.out / "stage1" / "planner", args.out / "stage2",
+                                args.out / "plan_cache", str(mano_dir))
+            summary["stage2"] = {"bundle": str(args.out / "stage2" / "actor"), "line": summary_line(evaluation),
+                                 **{k: evaluation[k] for k in ("windows", "flow_loss") if k in evaluation}}
+            if "motion" in evaluation:
+                summary["stage2"]["mpjpe_mm"] = {k: evaluation["motion"][k]["all"]["medoid" if k != "constant_pose"
+                                                                                   else "best_of_k"]["mpjpe"]
+                                                 for k in ("plan", "null_condition", "constant_pose")}
 
     with mlflow_run(cfg, args.out, run_name="demo") as run:
         import mlflow
@@ -125,6 +138,8 @@ def main(argv: list[str] | None = None) -> dict:
         mlflow.log_metrics({k: summary[k] for k in ("recordings_seen", "recordings_used", "episodes",
                                                     "windows", "recordings_skipped", "windows_skipped")})
         mlflow.log_metrics({f"dataset.{k}": v for k, v in manifest["counts"].items() if isinstance(v, int)})
+        if "stage2" in summary and "mpjpe_mm" in summary["stage2"]:
+            mlflow.log_metrics({f"stage2.mpjpe_mm.{k}": v for k, v in summary["stage2"]["mpjpe_mm"].items()})
         for stage in ("annotation", "plan_cache"):
             if stage in summary:
                 mlflow.log_metrics({f"{stage}.{k}": v for k, v in summary[stage].items() if isinstance(v, (int, float))})
@@ -159,6 +174,9 @@ def main(argv: list[str] | None = None) -> dict:
         p = summary["plan_cache"]
         print(f"plan cache {p['path']}: {p['plans_written']} plans of {p['windows_in']} training windows "
               f"({p['closed']} closed, {p['mean_plan_tokens']:.1f} tokens on average), {p['windows_quarantined']} quarantined")
+    if "stage2" in summary:
+        print(f"Stage II actor: {summary['stage2']['bundle']}")
+        print(summary["stage2"]["line"])
     print(f"summary: {args.out / 'summary.json'}; MLflow run {summary['mlflow_run_id']}")
     return summary
 

@@ -5,8 +5,8 @@
 
 Stage II conditions on the planner's own predictions, not on the annotated plans (paper,
 Stage II). Per input shard (DATASET/windows/<split>/*.parquet, splits plan_cache.splits or
-data.train_splits): read -> a pool of plan_cache.workers planner actors (batched greedy
-decoding, one GPU each with plan_cache.use_gpu) -> OUT/plans/<split>/<shard>.parquet and a
+data.train_splits): read -> a pool of plan_cache.resources.workers planner actors (batched greedy
+decoding, plan_cache.resources.gpus GPUs and .cpus CPUs each) -> OUT/plans/<split>/<shard>.parquet and a
 marker OUT/shards/<split>/<shard>.json (counts, quarantine). A rerun skips finished shards,
 so a killed job resumes; a different planner bundle in the same OUT is refused. At the end
 OUT/manifest.json counts windows in = plans written + quarantined (docs/PLAN_CACHE.md).
@@ -53,13 +53,13 @@ def input_shards(dataset: Path, splits) -> list[Path]:
 def _run_shard(shard: Path, cfg, bundle: str) -> pa.Table:
     import ray
 
-    opts = cfg.plan_cache
-    threads = 0 if opts.use_gpu else max(1, int(opts.cpus_per_actor))  # on CPU: the actor's CPUs
-    stage = {"bundle": bundle, "keep_hidden": opts.keep_hidden, "use_gpu": opts.use_gpu, "bf16": opts.bf16,
+    opts, resources = cfg.plan_cache, cfg.plan_cache.resources
+    threads = 0 if resources.use_gpu else max(1, int(resources.cpus))  # on CPU: the actor's CPUs
+    stage = {"bundle": bundle, "keep_hidden": opts.keep_hidden, "use_gpu": resources.use_gpu, "bf16": opts.bf16,
              "threads": threads}
     ds = ray.data.read_parquet(str(shard), columns=INPUT_COLUMNS)
-    ds = ds.map_batches(PlanStage, fn_constructor_kwargs=stage, batch_size=opts.batch_size, concurrency=opts.workers,
-                        num_cpus=opts.cpus_per_actor, num_gpus=1 if opts.use_gpu else 0, batch_format="pyarrow")
+    ds = ds.map_batches(PlanStage, fn_constructor_kwargs=stage, batch_size=opts.batch_size, concurrency=resources.workers,
+                        num_cpus=resources.cpus, num_gpus=resources.gpus, batch_format="pyarrow")
     tables = [ray.get(ref) for ref in ds.to_arrow_refs()]
     return pa.concat_tables([t.cast(STAGE_SCHEMA) for t in tables]) if tables else records_to_table([], STAGE_SCHEMA)
 

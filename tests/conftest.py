@@ -132,6 +132,32 @@ def tiny_base(tmp_path_factory, tiny_config) -> Path:
     return save_tiny_paligemma(tmp_path_factory.mktemp("paligemma") / "tiny", tiny_config.planner)
 
 
+@pytest.fixture(scope="session")
+def planner_bundle(tmp_path_factory, tiny_base, tiny_config, annotated_dataset) -> Path:
+    """A random-initialised tiny planner saved as a Stage I bundle (what jobs/stage1.py exports)."""
+    import json
+
+    from empire.models.planner import Planner
+
+    planner, processor = Planner.from_base(str(tiny_base), tiny_config.planner)
+    statistics = json.loads((annotated_dataset / "statistics.json").read_text())
+    return planner.save_pretrained(tmp_path_factory.mktemp("bundle") / "planner", processor, statistics)
+
+
+@pytest.fixture(scope="session")
+def plan_cache(tmp_path_factory, annotated_dataset, planner_bundle) -> Path:
+    """jobs/plan_cache.py (tiny preset: H_plan kept) on the annotated dataset (a subprocess, local Ray)."""
+    import subprocess
+    import sys
+
+    out = tmp_path_factory.mktemp("plan_cache")
+    cmd = [sys.executable, str(REPO / "jobs" / "plan_cache.py"), "--config", "tiny", "--dataset",
+           str(annotated_dataset), "--planner", str(planner_bundle), "--out", str(out)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    return out
+
+
 def _free_port() -> int:
     import socket
 

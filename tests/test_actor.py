@@ -9,7 +9,9 @@ import pytest
 import torch
 
 from empire.config import load_config
-from empire.models.actor import ACTION_DIM, HORIZON, Actor, actor_parameters
+from empire.models.actor import HORIZON, Actor, actor_parameters
+
+ACTION_DIM = 102  # the absolute representation: 2 hands x 51
 
 
 @pytest.mark.parametrize("size, expected", [((12, 768, 12), 182e6), ((12, 384, 6), 46e6), ((24, 1024, 16), 637e6)])
@@ -38,39 +40,41 @@ def _actor(seed=0, plan_dim=16):
 def _inputs(b=3, length=5, plan_dim=16):
     torch.manual_seed(1)
     return (torch.randn(b, HORIZON, ACTION_DIM), torch.ones(b, HORIZON, ACTION_DIM), torch.rand(b),
-            torch.randn(b, ACTION_DIM), torch.randn(b, length, plan_dim), torch.ones(b, length, dtype=torch.bool))
+            torch.randn(b, ACTION_DIM), torch.ones(b, ACTION_DIM), torch.randn(b, length, plan_dim),
+            torch.ones(b, length, dtype=torch.bool))
 
 
 def test_a_frame_sees_the_state_and_earlier_frames_only():
     actor = _actor()
-    noisy, mask, tau, state, hidden, plan_mask = _inputs()
+    noisy, mask, tau, state, state_mask, hidden, plan_mask = _inputs()
     plan, padding = actor.condition(hidden, plan_mask)
-    before = actor(noisy, mask, tau, state, plan, padding)
+    before = actor(noisy, mask, tau, state, state_mask, plan, padding)
     changed = noisy.clone()
     changed[:, 30] += 1.0
-    after = actor(changed, mask, tau, state, plan, padding)
+    after = actor(changed, mask, tau, state, state_mask, plan, padding)
     assert torch.allclose(before[:, :30], after[:, :30], atol=1e-6)
     assert not torch.allclose(before[:, 30:], after[:, 30:], atol=1e-3)
-    other_state = actor(noisy, mask, tau, state + 1.0, plan, padding)
+    other_state = actor(noisy, mask, tau, state + 1.0, state_mask, plan, padding)
     assert not torch.allclose(before[:, 0], other_state[:, 0], atol=1e-3)
 
 
 def test_padding_and_dropped_plans():
     actor = _actor()
-    noisy, mask, tau, state, hidden, plan_mask = _inputs()
+    noisy, mask, tau, state, state_mask, hidden, plan_mask = _inputs()
     plan, padding = actor.condition(hidden, plan_mask)
-    reference = actor(noisy, mask, tau, state, plan, padding)
+    reference = actor(noisy, mask, tau, state, state_mask, plan, padding)
     # Padded plan tokens (any content) change nothing.
     longer = torch.cat([hidden, torch.randn(3, 4, 16) * 100], 1)
     longer_mask = torch.cat([plan_mask, torch.zeros(3, 4, dtype=torch.bool)], 1)
     plan2, padding2 = actor.condition(longer, longer_mask)
-    assert torch.allclose(actor(noisy, mask, tau, state, plan2, padding2), reference, atol=1e-5)
+    assert torch.allclose(actor(noisy, mask, tau, state, state_mask, plan2, padding2), reference, atol=1e-5)
     # A dropped condition is the learned null token whatever the plan, and differs from the plan's.
     drop = torch.ones(3, dtype=torch.bool)
-    nulls = [actor(noisy, mask, tau, state, *actor.condition(h, plan_mask, drop)) for h in (hidden, hidden * 3)]
+    nulls = [actor(noisy, mask, tau, state, state_mask, *actor.condition(h, plan_mask, drop))
+             for h in (hidden, hidden * 3)]
     assert torch.allclose(nulls[0], nulls[1], atol=1e-6) and not torch.allclose(nulls[0], reference, atol=1e-3)
     # A window without any plan token gets the null condition too.
-    empty = actor(noisy, mask, tau, state, *actor.condition(hidden, torch.zeros_like(plan_mask)))
+    empty = actor(noisy, mask, tau, state, state_mask, *actor.condition(hidden, torch.zeros_like(plan_mask)))
     assert torch.allclose(empty, nulls[0], atol=1e-6)
 
 
@@ -91,7 +95,7 @@ def test_flow_matching_learns_plan_conditioned_motion():
     losses = []
     for _ in range(STEPS):
         rows = torch.randint(0, 2, (32,), generator=generator)
-        loss = actor.loss(targets[rows], mask[rows], state[rows], plans[rows], plan_mask[rows],
+        loss = actor.loss(targets[rows], mask[rows], state[rows], torch.ones_like(state[rows]), plans[rows], plan_mask[rows],
                           drop=torch.zeros(32, dtype=torch.bool), generator=generator)
         optimiser.zero_grad()
         loss.backward()
@@ -99,14 +103,14 @@ def test_flow_matching_learns_plan_conditioned_motion():
         losses.append(loss.item())
     first, last = sum(losses[:20]) / 20, sum(losses[-20:]) / 20
     actor.eval()
-    samples = actor.sample(state, plans, plan_mask, num_samples=4, generator=torch.Generator().manual_seed(1))
+    samples = actor.sample(state, torch.ones_like(state), plans, plan_mask, num_samples=4, generator=torch.Generator().manual_seed(1))
     assert samples.shape == (2, 4, horizon, dim)
     error = (samples[:, :, None] - targets[None, None]).abs().mean(dim=(-1, -2))  # (plan, sample, target)
     print(f"flow-matching loss {first:.3f} -> {last:.3f}; mean |error| (plan, sample, target) {error}")
     assert last < 0.5 * first, (first, last)
     assert (error[0, :, 0] < error[0, :, 1]).all() and (error[1, :, 1] < error[1, :, 0]).all()
     assert error[0, :, 0].mean() < 0.15 and error[1, :, 1].mean() < 0.15, error
-    again = actor.sample(state, plans, plan_mask, num_samples=4, generator=torch.Generator().manual_seed(1))
+    again = actor.sample(state, torch.ones_like(state), plans, plan_mask, num_samples=4, generator=torch.Generator().manual_seed(1))
     assert torch.equal(samples, again)
 
 
@@ -122,10 +126,10 @@ def test_actor_bundle_round_trip_and_normalisation(tmp_path, annotated_dataset):
     actor = _actor()
     bundle = save_actor(actor, tmp_path / "actor", statistics, config={"stage": "stage2"})
     loaded, normaliser = load_actor(bundle)
-    noisy, mask, tau, state, hidden, plan_mask = _inputs()
+    noisy, mask, tau, state, state_mask, hidden, plan_mask = _inputs()
     plan, padding = actor.condition(hidden, plan_mask)
-    assert torch.equal(loaded(noisy, mask, tau, state, *loaded.condition(hidden, plan_mask)),
-                       actor(noisy, mask, tau, state, plan, padding))
+    assert torch.equal(loaded(noisy, mask, tau, state, state_mask, *loaded.condition(hidden, plan_mask)),
+                       actor(noisy, mask, tau, state, state_mask, plan, padding))
     # Normalised actions of the training windows have zero mean and unit spread where valid.
     from empire.data.schema import load_windows
 
@@ -139,3 +143,81 @@ def test_actor_bundle_round_trip_and_normalisation(tmp_path, annotated_dataset):
     assert torch.allclose(normaliser.denormalise(normaliser.normalise(actions, "action")), actions, atol=1e-5)
     with pytest.raises(FileNotFoundError, match="no actor.json"):
         load_actor(tmp_path)
+
+
+def test_an_untracked_hand_is_unknown_not_a_pose_at_the_origin():
+    """The state token sees [s_0 * mask, mask]: a hand whose mask is 0 has no influence through
+    its numbers, and differs from a tracked hand at the zero pose (the camera origin)."""
+    actor = _actor()
+    noisy, mask, tau, state, state_mask, hidden, plan_mask = _inputs()
+    plan, padding = actor.condition(hidden, plan_mask)
+    untracked = state_mask.clone()
+    untracked[:, :51] = 0.0  # the left hand was not tracked at the observation
+    reference = actor(noisy, mask, tau, state, untracked, plan, padding)
+    other = state.clone()
+    other[:, :51] = torch.randn(3, 51) * 10
+    assert torch.allclose(actor(noisy, mask, tau, other, untracked, plan, padding), reference, atol=1e-6)
+    at_origin = state.clone()
+    at_origin[:, :51] = 0.0
+    assert not torch.allclose(actor(noisy, mask, tau, at_origin, state_mask, plan, padding), reference, atol=1e-3)
+
+
+def test_per_component_loss_weighs_a_wrist_number_7_5_times_a_finger_number():
+    from empire.models import flow_matching
+
+    actor = _actor()
+    components = actor.loss_components()  # left wrist, left fingers, right wrist, right fingers
+    assert [(c.start, c.stop) for c in components] == [(0, 6), (6, 51), (51, 57), (57, 102)]
+    target, mask = torch.zeros(2, HORIZON, ACTION_DIM), torch.ones(2, HORIZON, ACTION_DIM)
+    wrist, finger = target.clone(), target.clone()
+    wrist[0, 0, 3] = 1.0  # one wrist-rotation number off by 1
+    finger[0, 0, 20] = 1.0  # one finger number off by 1
+    ratio = flow_matching.masked_loss(wrist, target, mask, components) / flow_matching.masked_loss(
+        finger, target, mask, components)
+    assert abs(float(ratio) - 7.5) < 1e-5
+    flat = flow_matching.masked_loss(wrist, target, mask) / flow_matching.masked_loss(finger, target, mask)
+    assert abs(float(flat) - 1.0) < 1e-6
+    # A hand absent from every frame takes no weight: the loss is the other hand's alone.
+    one_hand = mask.clone()
+    one_hand[..., :51] = 0
+    assert torch.allclose(flow_matching.masked_loss(wrist + finger, target, one_hand, components), torch.tensor(0.0))
+
+
+def test_repeated_draws_share_one_plan_encoding():
+    actor = _actor().train()
+    noisy, mask, tau, state, state_mask, hidden, plan_mask = _inputs()
+    calls = []
+    actor.plan_proj.register_forward_hook(lambda module, inputs, output: calls.append(inputs[0].shape[0]))
+    rows = []
+    actor.action_in.register_forward_hook(lambda module, inputs, output: rows.append(inputs[0].shape[0]))
+    loss = actor.loss(noisy, mask, state, state_mask, hidden, plan_mask, repeats=8, weighting="component")
+    assert calls == [3] and rows == [24] and torch.isfinite(loss)  # G_psi once per window, 8 draws each
+    loss.backward()
+    assert actor.plan_proj[0].weight.grad is not None
+
+
+def test_guidance_runs_both_branches_in_one_call_and_combines_them():
+    actor = _actor()
+    _, _, _, state, state_mask, hidden, plan_mask = _inputs()
+    calls = []
+    actor.action_in.register_forward_hook(lambda module, inputs, output: calls.append(inputs[0].shape[0]))
+    s, steps, k = 3.0, 2, 2
+    guided = actor.sample(state, state_mask, hidden, plan_mask, num_samples=k, steps=steps, cfg_scale=s,
+                          generator=torch.Generator().manual_seed(5))
+    assert calls == [2 * 3 * k] * steps  # conditional and null rows together, once per step
+    # The same integration written out: V = V_null + s (V_cond - V_null).
+    plan, padding = actor.condition(hidden, plan_mask)
+    plan, padding = plan.repeat_interleave(k, 0), padding.repeat_interleave(k, 0)
+    rep = lambda x: x.repeat_interleave(k, 0)  # noqa: E731
+    x = torch.randn(3 * k, HORIZON, ACTION_DIM, generator=torch.Generator().manual_seed(5))
+    ones = torch.ones_like(x)
+    with torch.no_grad():
+        for i in range(steps):
+            t = torch.full((3 * k,), i / steps)
+            v_cond = actor(x, ones, t, rep(state), rep(state_mask), plan, padding)
+            v_null = actor(x, ones, t, rep(state), rep(state_mask), plan, actor.null_padding(padding))
+            x = x + (v_null + s * (v_cond - v_null)) / steps
+    assert torch.allclose(guided.reshape(3 * k, HORIZON, ACTION_DIM), x, atol=1e-5)
+    plain = actor.sample(state, state_mask, hidden, plan_mask, num_samples=k, steps=steps, cfg_scale=0.0,
+                         generator=torch.Generator().manual_seed(5))
+    assert not torch.allclose(plain, guided, atol=1e-4)

@@ -12,7 +12,9 @@ def test_presets_exist_and_paper_holds_the_published_settings():
     assert (cfg.data.window_frames, cfg.data.future_frames, cfg.data.source_fps, cfg.data.target_fps) == (150, 60, 30, 12)
     assert (cfg.hands.num_pca_comps, cfg.hands.fit_iterations, cfg.hands.fit_lr) == (15, 500, 0.01)
     assert (cfg.hands.weight_joint, cfg.hands.weight_smooth) == (100.0, 0.2)
-    assert (cfg.train.stage1_lr, cfg.train.global_batch_size, cfg.train.weight_decay) == (1e-5, 64, 0.1)
+    assert (cfg.stage1.lr, cfg.stage1.global_batch_size, cfg.train.weight_decay) == (1e-5, 64, 0.1)
+    assert (cfg.stage2.epochs, cfg.stage2.lr, cfg.stage2.global_batch_size, cfg.stage2.micro_batch) == (4, 1e-4, 64, 4)
+    assert cfg.stage1.resources.workers == cfg.stage2.resources.workers == 8 and cfg.stage2.resources.gpus == 1
     assert (cfg.actor.depth, cfg.actor.width, cfg.actor.heads) == (12, 768, 12)
     assert cfg.eval.num_samples == 8
     assert cfg.data.train_splits == ("part1", "part2", "part3", "part4", "part5")
@@ -22,7 +24,8 @@ def test_tiny_inherits_paper_and_overrides_what_cpu_needs():
     paper, tiny = load_config("paper"), load_config("tiny")
     assert tiny.preset == "tiny"
     assert tiny.data.window_frames == paper.data.window_frames  # inherited
-    assert tiny.train.use_gpu is False and paper.train.use_gpu is True
+    assert not tiny.stage1.resources.use_gpu and paper.stage1.resources.use_gpu
+    assert not tiny.plan_cache.resources.use_gpu and paper.plan_cache.resources.use_gpu
     assert tiny.actor.width < paper.actor.width
 
 

@@ -18,7 +18,7 @@ def _run_demo(out, *extra):
 def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     out = tmp_path / "demo"
     overrides = ["data.synthetic.recordings=2", "data.synthetic.width=96", "data.synthetic.height=54",
-                 "train.max_steps=10"]  # learning is tested in test_planner; here the chain runs
+                 "stage1.max_steps=10"]  # learning is tested in test_planner; here the chain runs
     done = _run_demo(out, *overrides)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["recordings_seen"] == 2 and summary["windows"] >= 2

@@ -18,15 +18,6 @@ from empire.data.schema import load_windows, write_table
 
 
 @pytest.fixture(scope="module")
-def planner_bundle(tmp_path_factory, tiny_base, tiny_config, annotated_dataset):
-    from empire.models.planner import Planner
-
-    planner, processor = Planner.from_base(str(tiny_base), tiny_config.planner)
-    statistics = json.loads((annotated_dataset / "statistics.json").read_text())
-    return planner.save_pretrained(tmp_path_factory.mktemp("bundle") / "planner", processor, statistics)
-
-
-@pytest.fixture(scope="module")
 def dataset_with_a_corrupt_window(tmp_path_factory, annotated_dataset):
     """The annotated dataset with the first training window's image replaced by junk bytes."""
     out = tmp_path_factory.mktemp("corrupt") / "dataset"

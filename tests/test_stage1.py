@@ -14,12 +14,16 @@ from empire.train.deepspeed import deepspeed_config, gradient_accumulation
 
 
 def test_deepspeed_config_follows_the_train_config():
-    paper = load_config("paper").train
-    config = deepspeed_config(paper, paper.stage1_micro_batch, paper.num_workers, on_gpu=True)
+    paper = load_config("paper")
+    stage = paper.stage1
+    config = deepspeed_config(paper.train, stage.global_batch_size, stage.micro_batch, stage.resources.workers,
+                              on_gpu=True)
     assert config["gradient_accumulation_steps"] == 4  # 2 x 4 x 8 = 64, the appendix table
     assert config["bf16"]["enabled"] and config["gradient_clipping"] == 1.0
     assert config["zero_optimization"]["stage"] == 2
-    assert not deepspeed_config(paper, 2, 8, on_gpu=False)["bf16"]["enabled"]  # fp32 on CPU
+    assert not deepspeed_config(paper.train, 64, 2, 8, on_gpu=False)["bf16"]["enabled"]  # fp32 on CPU
+    stage2 = paper.stage2  # 4 x 2 x 8 = 64
+    assert deepspeed_config(paper.train, 64, stage2.micro_batch, 8, on_gpu=True)["gradient_accumulation_steps"] == 2
     with pytest.raises(ValueError, match="not a multiple"):
         gradient_accumulation(64, 3, 8)
 
@@ -28,8 +32,8 @@ def _submit(ray_cli, address, out, dataset, *extra, wait=True):
     cmd = [ray_cli, "job", "submit", "--address", address, "--working-dir", str(REPO)]
     cmd += [] if wait else ["--no-wait"]
     cmd += ["--", "python", "jobs/stage1.py", "--config", "tiny", "--dataset", str(dataset), "--out", str(out),
-            "train.zero_stage=3", "train.max_steps=12", "train.checkpoint_every_steps=4", "train.eval_every_steps=4",
-            "train.log_every_steps=2", "data.test_splits=[part1]", *extra]
+            "train.zero_stage=3", "stage1.max_steps=12", "stage1.checkpoint_every_steps=4", "stage1.eval_every_steps=4",
+            "stage1.log_every_steps=2", "data.test_splits=[part1]", *extra]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
 
 

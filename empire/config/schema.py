@@ -127,50 +127,132 @@ class PlannerConfig:
 
 @dataclass(frozen=True)
 class ActorConfig:
-    """Stage II actor: flow-matching DiT (paper, Method, Stage II; DiT-B)."""
+    """Stage II actor: flow-matching DiT (paper, Method, Stage II; DiT-B) and its sampler."""
 
     depth: int = 12
     width: int = 768
     heads: int = 12
     condition_dropout: float = 0.1
+    # What the actor predicts per hand and frame (empire.hands.representation): `absolute`
+    # (wrist translation + axis-angle, 15 finger axis-angles), `rot6d` (the same rotations as
+    # continuous 6D), `delta_euler` (the public code: step-relative wrist translation and
+    # rotation, XYZ Euler angles, absolute finger Euler angles).
+    representation: str = "absolute"
+    # Sampling: Euler steps (the paper: 4) and classifier-free guidance (0 = off; the public
+    # evaluation script uses 10 steps with guidance 5).
     euler_steps: int = 4
+    cfg_scale: float = 0.0
+
+    def __post_init__(self) -> None:
+        from empire.hands.representation import REPRESENTATIONS  # the one list of names
+
+        if self.representation not in REPRESENTATIONS:
+            raise ValueError(f"actor.representation '{self.representation}' is not one of {sorted(REPRESENTATIONS)}")
+        if self.euler_steps < 1:
+            raise ValueError(f"actor.euler_steps must be at least 1, got {self.euler_steps}")
+
+
+@dataclass(frozen=True)
+class Resources:
+    """What a job asks Ray for: `workers` (training workers, or actors of a pool), each with
+    `cpus` CPUs (fractional on small machines) and `gpus` GPUs (0 = CPU only)."""
+
+    workers: int = 8
+    cpus: float = 1.0
+    gpus: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.workers < 1 or self.cpus < 0 or self.gpus < 0:
+            raise ValueError(f"resources need workers >= 1 and non-negative cpus/gpus, got {self}")
+
+    @property
+    def use_gpu(self) -> bool:
+        return self.gpus > 0
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Optimisation shared by both stages; per-stage values where the paper gives them."""
+    """The training engine both stages share (empire.train.engine): optimiser, DeepSpeed, faults."""
 
-    stage1_epochs: int = 1
-    stage1_lr: float = 1.0e-5
-    stage2_epochs: int = 4
-    stage2_lr: float = 1.0e-4
-    global_batch_size: int = 64
     weight_decay: float = 0.1
     grad_clip: float = 1.0
     betas: tuple[float, float] = (0.9, 0.999)
     zero_stage: int = 2
-    num_workers: int = 8
-    use_gpu: bool = True
-    cpus_per_worker: float = 1.0
-    # Global batch = micro batch x gradient accumulation x workers (paper: 2 x 4 x 8 in Stage I).
-    stage1_micro_batch: int = 2
-    stage2_micro_batch: int = 4
     # bf16 and activation checkpointing apply on GPU; CPU runs train in fp32.
     bf16: bool = True
     activation_checkpointing: bool = True
+    max_failures: int = 0  # worker failures a run recovers from (from its latest checkpoint)
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    """One training stage's schedule, batch, checkpoints and workers (a section per stage)."""
+
+    epochs: int = 1
+    lr: float = 1.0e-5
+    # Global batch = micro batch x gradient accumulation x workers (paper: 64 in both stages).
+    global_batch_size: int = 64
+    micro_batch: int = 2
     max_steps: int = 0  # optimizer steps; 0 = the epochs
     checkpoint_every_steps: int = 500
     log_every_steps: int = 10
-    # Every eval_every_steps, the plans of eval_windows held-out windows are decoded and logged.
+    # Every eval_every_steps, a held-out measure on eval_windows windows (the stage says which).
     eval_every_steps: int = 500
     eval_windows: int = 4
-    # At the end of Stage I the workers decode this many held-out windows (0 = all) for eval.json.
-    final_eval_windows: int = 256
     # Small datasets (tiny): each worker reads its shard once and runs later epochs from memory,
     # instead of one Ray Data execution (seconds of start-up) per epoch.
     cache_shard: bool = False
-    max_failures: int = 0  # worker failures a run recovers from (from its latest checkpoint)
-    seed: int = 0
+    resources: Resources = field(default_factory=Resources)
+
+
+@dataclass(frozen=True)
+class Stage1Config(StageConfig):
+    """Stage I, Learn to Plan (jobs/stage1.py)."""
+
+    # Parameter groups: the depth mapper and FoV encoder at adapter_lr (0 = lr), and with
+    # no_decay_1d no weight decay on biases and 1-D weights (the public code does both).
+    adapter_lr: float = 0.0
+    no_decay_1d: bool = False
+    # At the end the workers decode this many held-out windows (0 = all) for eval.json.
+    final_eval_windows: int = 256
+
+
+@dataclass(frozen=True)
+class Stage2Config(StageConfig):
+    """Stage II, Learn to Act (jobs/stage2.py). Sources of each default: docs/STAGE2.md."""
+
+    epochs: int = 4
+    lr: float = 1.0e-4
+    micro_batch: int = 4
+    # `predicted`: the plan cache's plans (the paper's default); `annotated`: the dataset's
+    # ground-truth plans (the paper's ground-truth-plan row), re-encoded by the frozen planner.
+    plan_source: str = "predicted"
+    # `auto`: the cached H_plan where the cache holds it, else the frozen planner re-encodes
+    # prefix + plan on each worker; `reencode` forces the latter.
+    condition: str = "auto"
+    # The job refuses to start when fewer than this share of the training windows has a plan.
+    min_plan_coverage: float = 0.99
+    # Independent (tau, eps) draws per window sharing one plan encoding (public code: 8).
+    repeats: int = 8
+    # `component`: the mean of each hand's wrist and finger parts, averaged by their counts
+    # (the public code: a wrist number weighs 7.5x a finger number); `flat`: one mean.
+    loss_weighting: str = "component"
+    # The whole current state hidden (both hands; the state token sees a zero mask) with this
+    # probability (public code: 0.1); and the hand-swapping horizontal flip (public code: 0.5).
+    state_mask_prob: float = 0.1
+    flip_prob: float = 0.0
+    # At the end, eval.json: flow loss and K-sample MPJPE on this many held-out windows (0 = all).
+    final_eval_windows: int = 256
+
+    def __post_init__(self) -> None:
+        choices = {"plan_source": ("predicted", "annotated"), "condition": ("auto", "reencode"),
+                   "loss_weighting": ("component", "flat")}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"stage2.{name} '{getattr(self, name)}' is not one of {list(allowed)}")
+        if self.repeats < 1:
+            raise ValueError(f"stage2.repeats must be at least 1, got {self.repeats}")
 
 
 @dataclass(frozen=True)
@@ -178,10 +260,9 @@ class PlanCacheConfig:
     """The frozen Stage-I planner's predicted plan per window, Stage II's condition (jobs/plan_cache.py)."""
 
     splits: tuple[str, ...] = ()  # empty: data.train_splits (the windows Stage II trains on)
-    workers: int = 8  # planner actors in the Ray Data pool (one GPU each with use_gpu)
-    use_gpu: bool = True
+    # Planner actors in the Ray Data pool (one GPU each on GPU nodes).
+    resources: Resources = field(default_factory=Resources)
     bf16: bool = True  # on GPU
-    cpus_per_actor: float = 1.0
     batch_size: int = 32  # windows per generate call
     # Also cache H_plan (float16, up to 440 KB a window at paper scale); without it Stage II
     # re-encodes prefix + cached plan with the frozen planner, as the paper writes H.
@@ -247,6 +328,8 @@ class EmpireConfig:
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     actor: ActorConfig = field(default_factory=ActorConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    stage1: Stage1Config = field(default_factory=Stage1Config)
+    stage2: Stage2Config = field(default_factory=Stage2Config)
     plan_cache: PlanCacheConfig = field(default_factory=PlanCacheConfig)
     serve: ServeConfig = field(default_factory=ServeConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)

@@ -1,20 +1,20 @@
 """Stage II actor: a flow-matching DiT over the future two-hand trajectory (paper, Stage II).
 
-    Z_state = E_state(s_0),   Z_plan = G_psi(H_plan)
-    A_tau   = (1 - tau) eps + tau A*,          eps ~ N(0, I), tau in [0, 1] (1 = data)
-    L_act   = E || V_theta(A_tau, tau, Z_state, Z_plan) - (A* - eps) ||^2     (valid entries)
+    Z_state = E_state([s_0 * m_0, m_0]),   Z_plan = G_psi(H_plan)
+    L_act   = E || V_theta(A_tau, tau, Z_state, Z_plan) - (A* - eps) ||^2      (empire.models.flow_matching)
 
 Architecture (REFERENCE.md section 3, the public implementation): every future frame is a token
 made from its noisy action concatenated with its validity mask (an MLP); the current state is
-one token prepended; learned positional embeddings; causal self-attention. Each block
-cross-attends to the projected plan-span hidden states Z_plan (keys and values) and is
-modulated by adaLN-Zero on time embedding + masked mean of Z_plan. Condition dropout replaces
-the whole plan condition by a learned null token. tau is drawn as 1 - Beta(1.5, 1) (the public
-code's t ~ Beta(1.5, 1) with t = 1 at noise: more weight near the noise end), and sampling
-integrates the velocity with Euler steps from tau = 0 (noise) to 1.
+one token prepended, made from the state times its mask next to the mask, so that a hand not
+tracked at the observation is a zero with "unknown" rather than a pose at the camera origin;
+learned positional embeddings; causal self-attention. Each block cross-attends to the projected
+plan-span hidden states Z_plan (keys and values) and is modulated by adaLN-Zero on time
+embedding + masked mean of Z_plan. Condition dropout replaces the whole plan condition by a
+learned null token (the null branch of classifier-free guidance).
 
-Actions and the state are normalised (dataset statistics) before they reach the actor: it sees
-(B, 60, 102) futures and a (B, 102) state, both hands' 51 numbers each (docs/DATA_SCHEMA.md).
+Actions and the state are in one of the action representations of empire.hands.representation
+(`actor.representation`), normalised with that representation's statistics before they reach
+the actor: it sees (B, 60, 2d) futures and a (B, 2d) state, both hands' d numbers each.
 """
 
 from __future__ import annotations
@@ -28,32 +28,51 @@ import torch
 from torch import nn
 
 from empire.config import ActorConfig
+from empire.hands.representation import Representation, representation
+from empire.models import flow_matching
 
-ACTION_DIM = 102  # 2 hands x 51 (wrist translation 3, wrist rotation 3, 15 finger joints x 3)
 HORIZON = 60  # future frames at 12 fps: 5 s
-BUNDLE_FORMAT, BUNDLE_VERSION = "empire-actor", 1
+BUNDLE_FORMAT, BUNDLE_VERSION = "empire-actor", 2
+
+
+def action_size(cfg: ActorConfig) -> int:
+    """Both hands' numbers per frame in the configured representation (102 for absolute)."""
+    return 2 * representation(cfg.representation).dim
 
 
 class Normaliser:
-    """z = (x - mean) / std per hand and state dimension, from a dataset's statistics.json
-    (`state` for s_0, `action` for the 60 future frames; docs/DATA_SCHEMA.md)."""
+    """z = (x - mean) / std per hand and dimension, from the statistics of one representation
+    (`state` for s_0, `action` for the 60 future frames; the dataset's statistics.json for
+    `absolute`, `Representation.statistics` for any)."""
 
     def __init__(self, statistics: dict):
         self.statistics = statistics
+        self.per_hand = int(np.asarray(statistics["action"]["mean"]).shape[-1])
         self.mean = {k: torch.tensor(np.asarray(statistics[k]["mean"]), dtype=torch.float32).reshape(-1)
                      for k in ("state", "action")}
         self.std = {k: torch.tensor(np.asarray(statistics[k]["std"]), dtype=torch.float32).reshape(-1)
                     for k in ("state", "action")}
 
     def normalise(self, x: torch.Tensor, kind: str) -> torch.Tensor:
-        """(..., 2, 51) states or actions -> (..., 102) normalised."""
-        x = x.reshape(*x.shape[:-2], ACTION_DIM)
+        """(..., 2, d) states or actions -> (..., 2d) normalised."""
+        x = x.reshape(*x.shape[:-2], 2 * self.per_hand)
         return (x - self.mean[kind].to(x)) / self.std[kind].to(x)
 
     def denormalise(self, z: torch.Tensor, kind: str = "action") -> torch.Tensor:
-        """(..., 102) normalised -> (..., 2, 51)."""
+        """(..., 2d) normalised -> (..., 2, d)."""
         x = z * self.std[kind].to(z) + self.mean[kind].to(z)
-        return x.reshape(*x.shape[:-1], 2, 51)
+        return x.reshape(*x.shape[:-1], 2, self.per_hand)
+
+
+class LearnedTokens(nn.Module):
+    """`n` learned tokens (a module of its own, so that ZeRO-3 gathers them where they are used)."""
+
+    def __init__(self, n: int, width: int, std: float = 0.02):
+        super().__init__()
+        self.tokens = nn.Parameter(torch.randn(1, n, width) * std)
+
+    def forward(self, batch: int) -> torch.Tensor:
+        return self.tokens.expand(batch, -1, -1)
 
 
 def _mlp(inputs: int, width: int) -> nn.Sequential:
@@ -101,19 +120,19 @@ class ActorBlock(nn.Module):
 
 
 class Actor(nn.Module):
-    """V_theta(A_tau, tau, Z_state, Z_plan): the velocity of the future trajectory (B, 60, 102)."""
+    """V_theta(A_tau, tau, Z_state, Z_plan): the velocity of the future trajectory (B, 60, 2d)."""
 
-    def __init__(self, cfg: ActorConfig, plan_dim: int, horizon: int = HORIZON, action_dim: int = ACTION_DIM):
+    def __init__(self, cfg: ActorConfig, plan_dim: int, horizon: int = HORIZON, action_dim: int | None = None):
         super().__init__()
+        action_dim = action_dim or action_size(cfg)
         self.cfg, self.horizon, self.action_dim, self.plan_dim = cfg, horizon, action_dim, plan_dim
         width = cfg.width
         self.action_in = _mlp(2 * action_dim, width)  # noisy action ++ its validity mask
-        self.state_in = _mlp(action_dim, width)  # E_state
+        self.state_in = _mlp(2 * action_dim, width)  # E_state on [s_0 * mask, mask]
         self.plan_proj = _mlp(plan_dim, width)  # G_psi
-        self.null_plan = nn.Parameter(torch.zeros(1, 1, width))  # the dropped condition
+        self.null_plan = LearnedTokens(1, width)  # the dropped condition
         self.position = nn.Parameter(torch.zeros(1, 1 + horizon, width))
         nn.init.normal_(self.position, std=0.02)
-        nn.init.normal_(self.null_plan, std=0.02)
         self.time_in = _mlp(256, width)
         self.blocks = nn.ModuleList(ActorBlock(width, cfg.heads) for _ in range(cfg.depth))
         self.final_norm = nn.LayerNorm(width, elementwise_affine=False, eps=1e-6)
@@ -123,23 +142,45 @@ class Actor(nn.Module):
             nn.init.zeros_(layer.weight)
             nn.init.zeros_(layer.bias)
 
-    def condition(self, plan_hidden: torch.Tensor, plan_mask: torch.Tensor,
-                  drop: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Z_plan (B, L, width) and its padding mask (True = padding) from H_plan (B, L, plan_dim)
-        and its validity (B, L); rows with `drop` (or without any plan token) get the null token."""
+    @property
+    def representation(self) -> Representation:
+        return representation(self.cfg.representation)
+
+    def loss_components(self) -> list[slice]:
+        """Each hand's wrist and finger parts of the (2d,) action vector (the per-component loss)."""
+        rep, d = self.representation, self.action_dim // 2
+        return [slice(h * d + part.start, h * d + part.stop) for h in range(2) for part in (rep.wrist, rep.fingers)]
+
+    def condition(self, plan_hidden: torch.Tensor, plan_mask: torch.Tensor, drop: torch.Tensor | None = None,
+                  repeats: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+        """Z_plan (B * repeats, 1 + L, width) and its padding mask (True = padding) from H_plan
+        (B, L, plan_dim) and its validity (B, L). Column 0 is the learned null token, attended
+        only by rows with `drop` (or without any plan token); G_psi runs once per window and
+        its tokens are repeated, repeat-major as the public code tiles them."""
         z = self.plan_proj(plan_hidden)
+        z = torch.cat([self.null_plan(z.shape[0]).to(z.dtype), z], dim=1)
         plan_mask = plan_mask.bool()
+        if repeats > 1:
+            z, plan_mask = z.repeat(repeats, 1, 1), plan_mask.repeat(repeats, 1)
         dropped = ~plan_mask.any(1) if drop is None else (drop.bool() | ~plan_mask.any(1))
-        null = self.null_plan.expand(z.shape[0], 1, -1).to(z.dtype)
-        z = torch.cat([null, z], dim=1)
         keep = torch.cat([dropped[:, None], plan_mask & ~dropped[:, None]], dim=1)  # null only where dropped
         return z, ~keep
 
+    @staticmethod
+    def null_padding(padding: torch.Tensor) -> torch.Tensor:
+        """The padding under which a row of `condition`'s output sees the null token alone."""
+        null = torch.ones_like(padding)
+        null[:, 0] = False
+        return null
+
     def forward(self, noisy: torch.Tensor, mask: torch.Tensor, tau: torch.Tensor, state: torch.Tensor,
-                plan: torch.Tensor, plan_padding: torch.Tensor) -> torch.Tensor:
-        """noisy (B, T, D) A_tau, mask (B, T, D) validity, tau (B,), state (B, D) s_0,
-        plan (B, L, width) Z_plan with plan_padding (B, L) from `condition`. -> velocity (B, T, D)."""
-        tokens = torch.cat([self.state_in(state)[:, None], self.action_in(torch.cat([noisy, mask.to(noisy.dtype)], -1))], 1)
+                state_mask: torch.Tensor, plan: torch.Tensor, plan_padding: torch.Tensor) -> torch.Tensor:
+        """noisy (B, T, D) A_tau, mask (B, T, D) validity, tau (B,), state (B, D) s_0 with its
+        validity state_mask (B, D), plan (B, L, width) Z_plan with plan_padding (B, L) from
+        `condition`. -> velocity (B, T, D)."""
+        state_mask = state_mask.to(state.dtype)
+        state_token = self.state_in(torch.cat([state * state_mask, state_mask], -1))
+        tokens = torch.cat([state_token[:, None], self.action_in(torch.cat([noisy, mask.to(noisy.dtype)], -1))], 1)
         x = tokens + self.position[:, : tokens.shape[1]]
         keep = (~plan_padding).to(plan.dtype)[..., None]
         plan_mean = (plan * keep).sum(1) / keep.sum(1).clamp(min=1.0)
@@ -151,55 +192,76 @@ class Actor(nn.Module):
         shift, scale = self.final_modulation(c).chunk(2, dim=-1)
         return self.out(_modulate(self.final_norm(x), shift, scale))[:, 1:]
 
-    # ---- the paper's flow-matching objective and its sampler (one place each)
-    @staticmethod
-    def sample_tau(batch: int, device, generator: torch.Generator | None = None) -> torch.Tensor:
-        """tau = 1 - t with t ~ Beta(1.5, 1): denser near tau = 0 (noise), as the public code."""
-        u = torch.rand(batch, device=device, generator=generator)
-        return 1.0 - u ** (1.0 / 1.5)  # inverse CDF of Beta(1.5, 1) is u^(1/1.5)
+    # ---- the paper's objective and sampler (the equations: empire.models.flow_matching)
+    def loss(self, actions: torch.Tensor, mask: torch.Tensor, state: torch.Tensor, state_mask: torch.Tensor,
+             plan_hidden: torch.Tensor, plan_mask: torch.Tensor, drop: torch.Tensor | None = None,
+             generator: torch.Generator | None = None, repeats: int = 1, weighting: str = "flat",
+             tau: torch.Tensor | None = None, eps: torch.Tensor | None = None) -> torch.Tensor:
+        """L_act on normalised futures A* (B, T, D) with validity mask (B, T, D).
 
-    def loss(self, actions: torch.Tensor, mask: torch.Tensor, state: torch.Tensor, plan_hidden: torch.Tensor,
-             plan_mask: torch.Tensor, drop: torch.Tensor | None = None,
-             generator: torch.Generator | None = None) -> torch.Tensor:
-        """L_act on normalised futures A* (B, T, D) with validity mask (B, T, D)."""
-        b = actions.shape[0]
-        eps = torch.randn(actions.shape, device=actions.device, dtype=actions.dtype, generator=generator)
-        tau = self.sample_tau(b, actions.device, generator).to(actions.dtype)
-        noisy = (1 - tau)[:, None, None] * eps + tau[:, None, None] * actions
-        if drop is None and self.training:
-            drop = torch.rand(b, device=actions.device, generator=generator) < self.cfg.condition_dropout
-        plan, padding = self.condition(plan_hidden, plan_mask, drop)
-        velocity = self(noisy, mask, tau, state, plan, padding)
-        m = mask.to(velocity.dtype)
-        return (((velocity - (actions - eps)) ** 2) * m).sum() / m.sum().clamp(min=1.0)
+        `repeats` independent (tau, eps) draws per window share its plan encoding (`condition`);
+        `drop` (B * repeats,) is the condition dropout (drawn when None). `weighting`: "flat"
+        or "component" (`flow_matching.masked_loss`). `tau`, `eps` fix the draws (B * repeats
+        rows; the held-out loss uses fixed draws).
+        """
+        n = actions.shape[0] * repeats
+        if drop is None:
+            drop = (torch.rand(n, device=actions.device, generator=generator) < self.cfg.condition_dropout) \
+                if self.training else torch.zeros(n, dtype=torch.bool, device=actions.device)
+        z, padding = self.condition(plan_hidden, plan_mask, drop, repeats)
+        tile = lambda x: x.repeat(repeats, *([1] * (x.dim() - 1)))  # noqa: E731 - repeat-major
+        actions, mask, state, state_mask = map(tile, (actions, mask, state, state_mask))
+        eps = torch.randn(actions.shape, device=actions.device, dtype=actions.dtype, generator=generator) \
+            if eps is None else eps
+        tau = flow_matching.sample_tau(n, actions.device, generator).to(actions.dtype) if tau is None else tau
+        noisy = flow_matching.interpolate(actions, eps, tau)
+        velocity = self(noisy, mask, tau, state, state_mask, z, padding)
+        components = self.loss_components() if weighting == "component" else None
+        return flow_matching.masked_loss(velocity, flow_matching.velocity_target(actions, eps), mask, components)
 
     @torch.no_grad()
-    def sample(self, state: torch.Tensor, plan_hidden: torch.Tensor, plan_mask: torch.Tensor,
-               num_samples: int = 1, steps: int | None = None, mask: torch.Tensor | None = None,
-               generator: torch.Generator | None = None) -> torch.Tensor:
+    def sample(self, state: torch.Tensor, state_mask: torch.Tensor, plan_hidden: torch.Tensor, plan_mask: torch.Tensor,
+               num_samples: int = 1, steps: int | None = None, cfg_scale: float | None = None,
+               mask: torch.Tensor | None = None, generator: torch.Generator | None = None,
+               null: bool = False) -> torch.Tensor:
         """(B, num_samples, T, D) trajectories: Euler from noise (tau = 0) to data (tau = 1).
 
         The plan condition is projected once and shared by every sample and step (the paper:
-        one planner pass conditions all K samples).
+        one planner pass conditions all K samples). `null` samples with the dropped condition
+        instead of the plan (what the actor does without a plan).
         """
         steps = steps or self.cfg.euler_steps
-        b = state.shape[0]
+        cfg_scale = self.cfg.cfg_scale if cfg_scale is None else cfg_scale
+        b, k = state.shape[0], num_samples
         plan, padding = self.condition(plan_hidden, plan_mask)
-        plan, padding = plan.repeat_interleave(num_samples, 0), padding.repeat_interleave(num_samples, 0)
-        state = state.repeat_interleave(num_samples, 0)
-        shape = (b * num_samples, self.horizon, self.action_dim)
+        if null:
+            padding = self.null_padding(padding)
+        plan, padding = plan.repeat_interleave(k, 0), padding.repeat_interleave(k, 0)
+        state, state_mask = state.repeat_interleave(k, 0), state_mask.repeat_interleave(k, 0)
+        shape = (b * k, self.horizon, self.action_dim)
         mask = torch.ones(shape, device=state.device, dtype=state.dtype) if mask is None \
-            else mask.repeat_interleave(num_samples, 0)
-        x = torch.randn(shape, device=state.device, dtype=state.dtype, generator=generator)
-        for i in range(steps):
-            tau = torch.full((shape[0],), i / steps, device=state.device, dtype=state.dtype)
-            x = x + self(x, mask, tau, state, plan, padding) / steps
-        return x.view(b, num_samples, self.horizon, self.action_dim)
+            else mask.repeat_interleave(k, 0)
+        noise = torch.randn(shape, device=state.device, dtype=state.dtype, generator=generator)
+
+        def velocity(x, tau):
+            return self(x, mask, tau, state, state_mask, plan, padding)
+
+        null_padding = self.null_padding(padding)
+
+        def guided(x, tau):  # conditional and null branches in one batched call
+            both = self(torch.cat([x, x]), torch.cat([mask, mask]), torch.cat([tau, tau]), torch.cat([state, state]),
+                        torch.cat([state_mask, state_mask]), torch.cat([plan, plan]), torch.cat([padding, null_padding]))
+            return both.chunk(2)
+
+        x = flow_matching.euler_sample(velocity, noise, steps, cfg_scale, guided)
+        return x.view(b, k, self.horizon, self.action_dim)
 
 
-def save_actor(actor: Actor, out: Path | str, statistics: dict, config: dict | None = None) -> Path:
-    """A self-contained actor bundle: weights, its architecture, the normalisation statistics and
-    the run's config (docs/CHECKPOINTS.md)."""
+def save_actor(actor: Actor, out: Path | str, statistics: dict, config: dict | None = None,
+               extra: dict | None = None) -> Path:
+    """A self-contained actor bundle: weights, its architecture and representation, that
+    representation's normalisation statistics, the run's config and `extra` (Stage II: the
+    planner fingerprint it was trained against) (docs/CHECKPOINTS.md)."""
     from safetensors.torch import save_file
 
     from empire.config import config_to_dict
@@ -209,7 +271,8 @@ def save_actor(actor: Actor, out: Path | str, statistics: dict, config: dict | N
     save_file({k: v.detach().contiguous().cpu() for k, v in actor.state_dict().items()}, str(out / "actor.safetensors"))
     (out / "statistics.json").write_text(json.dumps(statistics, indent=2))
     meta = {"format": BUNDLE_FORMAT, "version": BUNDLE_VERSION, "actor": config_to_dict(actor.cfg),
-            "plan_dim": actor.plan_dim, "horizon": actor.horizon, "action_dim": actor.action_dim, "config": config or {}}
+            "representation": actor.cfg.representation, "plan_dim": actor.plan_dim, "horizon": actor.horizon,
+            "action_dim": actor.action_dim, "config": config or {}, **(extra or {})}
     (out / "actor.json").write_text(json.dumps(meta, indent=2))
     return out
 
@@ -219,7 +282,6 @@ def load_actor(path: Path | str, device: str | torch.device = "cpu") -> tuple[Ac
     from safetensors.torch import load_file
 
     from empire.config.loader import build_dataclass
-
     from empire.models.bundle import read_bundle_meta
 
     path = Path(path)

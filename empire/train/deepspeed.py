@@ -1,4 +1,4 @@
-"""The DeepSpeed configuration of a training stage, from `TrainConfig`.
+"""The DeepSpeed configuration of a training stage, from `TrainConfig` and the stage's batch.
 
 Global batch = micro batch x gradient accumulation x workers (the paper's Stage I: 2 x 4 x 8 =
 64); a global batch the product cannot reach is an error, not a silent change. bf16 on GPU,
@@ -15,18 +15,18 @@ from empire.config.schema import TrainConfig
 def gradient_accumulation(global_batch: int, micro_batch: int, workers: int) -> int:
     per_step = micro_batch * workers
     if global_batch % per_step:
-        raise ValueError(f"train.global_batch_size {global_batch} is not a multiple of micro batch {micro_batch} "
+        raise ValueError(f"global_batch_size {global_batch} is not a multiple of micro batch {micro_batch} "
                          f"x {workers} workers; change one of them")
     return global_batch // per_step
 
 
-def deepspeed_config(train: TrainConfig, micro_batch: int, workers: int, on_gpu: bool) -> dict:
+def deepspeed_config(train: TrainConfig, global_batch: int, micro_batch: int, workers: int, on_gpu: bool) -> dict:
     if train.zero_stage not in (0, 1, 2, 3):
         raise ValueError(f"train.zero_stage must be 0, 1, 2 or 3, got {train.zero_stage}")
     config = {
         "train_micro_batch_size_per_gpu": micro_batch,
-        "gradient_accumulation_steps": gradient_accumulation(train.global_batch_size, micro_batch, workers),
-        "train_batch_size": train.global_batch_size,
+        "gradient_accumulation_steps": gradient_accumulation(global_batch, micro_batch, workers),
+        "train_batch_size": global_batch,
         "gradient_clipping": train.grad_clip,
         "zero_optimization": {"stage": train.zero_stage},
         "zero_allow_untested_optimizer": True,  # the torch AdamW above

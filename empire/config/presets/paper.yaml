@@ -44,24 +44,23 @@ actor:                      # DiT-B
   depth: 12
   width: 768
   heads: 12
-  condition_dropout: 0.1
-  euler_steps: 4
-train:
-  stage1_epochs: 1
-  stage1_lr: 1.0e-5
-  stage2_epochs: 4
-  stage2_lr: 1.0e-4
-  global_batch_size: 64
+  condition_dropout: 0.1    # to the learned null token (public code: 0.1, per window)
+  representation: delta_euler   # the public code's (docs/STAGE2.md); absolute and rot6d are options
+  euler_steps: 4            # the paper; the public evaluation script: 10 steps, cfg_scale 5
+  cfg_scale: 0.0
+train:                      # the engine both stages share
   weight_decay: 0.1
   grad_clip: 1.0
   betas: [0.9, 0.999]
   zero_stage: 2
-  num_workers: 8            # 8x A40
-  use_gpu: true
-  stage1_micro_batch: 2     # x 4 accumulation x 8 workers = 64
-  stage2_micro_batch: 4     # x 2 accumulation x 8 workers = 64
   bf16: true
   activation_checkpointing: true
+  max_failures: 3           # recover from worker failures from the latest checkpoint
+stage1:                     # Learn to Plan: 1 epoch, constant lr 1e-5, 64 = 2 x 4 x 8
+  epochs: 1
+  lr: 1.0e-5
+  global_batch_size: 64
+  micro_batch: 2
   max_steps: 0
   checkpoint_every_steps: 500
   log_every_steps: 10
@@ -69,13 +68,31 @@ train:
   eval_windows: 4
   final_eval_windows: 256
   cache_shard: false
-  max_failures: 3          # recover from worker failures from the latest checkpoint
+  resources: {workers: 8, cpus: 1.0, gpus: 1}   # 8x A40
+stage2:                     # Learn to Act: 4 epochs, lr 1e-4, 64 = 4 x 2 x 8, planner frozen
+  epochs: 4
+  lr: 1.0e-4
+  global_batch_size: 64
+  micro_batch: 4
+  max_steps: 0
+  checkpoint_every_steps: 500
+  log_every_steps: 10
+  eval_every_steps: 500
+  eval_windows: 64
+  final_eval_windows: 256
+  cache_shard: false
+  plan_source: predicted    # the paper trains on the planner's own plans
+  condition: auto
+  min_plan_coverage: 0.99
+  repeats: 8                # public code
+  loss_weighting: component # public code
+  state_mask_prob: 0.1      # public code
+  flip_prob: 0.5            # public code (needs the re-encoded condition: plan_cache.keep_hidden false)
+  resources: {workers: 8, cpus: 1.0, gpus: 1}
 plan_cache:                # the frozen planner's plan for every training window (Stage II's condition)
   splits: []               # = data.train_splits
-  workers: 8               # one planner per A40
-  use_gpu: true
+  resources: {workers: 8, cpus: 1.0, gpus: 1}   # one planner per A40
   bf16: true
-  cpus_per_actor: 1.0
   batch_size: 32
   keep_hidden: false       # Stage II re-encodes prefix + cached plan (the paper's H)
 eval:

@@ -40,27 +40,40 @@ actor:
   depth: 2
   width: 64
   heads: 4
+  representation: absolute
 train:
+  zero_stage: 2
+stage1:
   # A random-initialised tiny planner needs a larger lr and many passes over few windows.
-  stage1_epochs: 1000
-  stage1_lr: 1.0e-3
+  epochs: 1000
+  lr: 1.0e-3
   max_steps: 300
   global_batch_size: 8
-  stage1_micro_batch: 2     # x 2 accumulation x 2 workers = 8
-  zero_stage: 2
-  num_workers: 2
-  cpus_per_worker: 0.5      # 2 workers on 2 cores still leave Ray Data its read tasks
-  use_gpu: false
+  micro_batch: 2            # x 2 accumulation x 2 workers = 8
   checkpoint_every_steps: 100
   log_every_steps: 10
   eval_every_steps: 100
   eval_windows: 4
   final_eval_windows: 0
   cache_shard: true
+  resources: {workers: 2, cpus: 0.5, gpus: 0}   # 2 workers on 2 cores still leave Ray Data its read tasks
+stage2:
+  epochs: 1000
+  lr: 1.0e-3
+  max_steps: 300
+  global_batch_size: 4
+  micro_batch: 2            # x 1 accumulation x 2 workers = 4 windows (x 8 draws each)
+  checkpoint_every_steps: 100
+  log_every_steps: 10
+  eval_every_steps: 50
+  eval_windows: 16
+  final_eval_windows: 0
+  cache_shard: true
+  flip_prob: 0.0            # the tiny plan cache keeps H_plan, which a flip cannot change
+  resources: {workers: 2, cpus: 0.5, gpus: 0}
 plan_cache:
-  workers: 1
-  use_gpu: false
-  cpus_per_actor: 0.5
+  splits: [part1, test]     # the held-out windows too: Stage II's held-out flow loss and eval.json
+  resources: {workers: 1, cpus: 0.5, gpus: 0}
   batch_size: 8
   keep_hidden: true
 eval:

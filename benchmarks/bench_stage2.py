@@ -1,0 +1,179 @@
+"""Stage II training and sampling costs, measured side by side in one run (CPU, the tiny preset).
+
+    python benchmarks/bench_stage2.py [--windows 4] [--repeats 5] [key=value ...]
+
+A random-initialised tiny planner (saved as a bundle, loaded as the job loads it) and the tiny
+actor; the windows are synthetic rows with the synthetic data's plans. Each measure is the best
+of `--repeats`, after a warm-up:
+  1. one Stage II training step (the worker's batch: representation, normalisation, condition;
+     the actor's forward + backward + AdamW step) with the condition from cached H_plan vs the
+     frozen planner re-encoding prefix + plan every step (target >= 3x on tiny), and the same
+     ratio projected to paper scale from the two models' forward FLOPs;
+  2. K = 8 trajectories in one batched `sample` call vs 8 sequential calls (target >= 4x);
+  3. 8 repeated (tau, eps) draws per window sharing one plan encoding vs 1 draw: the cost per
+     window and per draw, beside re-encoding the plan for each of the 8 draws.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from empire.config import load_config  # noqa: E402
+from empire.data.synthetic import text_corpus  # noqa: E402
+from empire.hands.representation import representation  # noqa: E402
+from empire.models.actor import Actor, actor_parameters  # noqa: E402
+from empire.models.planner import Planner, PlannerProcessor, parameter_counts  # noqa: E402
+from empire.models.tokenizer import build_plan_tokenizer  # noqa: E402
+from empire.train.engine import WorkerContext  # noqa: E402
+from empire.train.stage2 import Stage2Task  # noqa: E402
+
+CPU = WorkerContext(rank=0, world=1, local_rank=0, device=torch.device("cpu"), dtype=None)
+
+
+def best(fn, repeats: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def synthetic_rows(cfg, n: int) -> list[dict]:
+    rng = np.random.default_rng(0)
+    corpus = text_corpus(8)
+    plans = [t for t in corpus if t.startswith("<cot>")]
+    captions = [t for t in corpus if not t.startswith("<cot>")]
+    rows = []
+    for i in range(n):
+        states = rng.normal(size=(61, 2, 51)).astype(np.float32) * 0.3
+        rows.append({"window_id": f"bench/{i}", "task": "bench", "image_jpeg": rng.integers(0, 255, (72, 128, 3), np.uint8),
+                     "depth_features": rng.standard_normal((cfg.planner.depth_grid ** 2, cfg.planner.depth_feature_dim))
+                     .astype(np.float32), "fov": np.array([1.8, 1.2], np.float32),
+                     "caption": captions[i % len(captions)], "plan": plans[i % len(plans)],
+                     "predicted_plan": plans[i % len(plans)], "plan_token_ids": None,
+                     "states": states, "valid": np.ones((61, 2), bool)})
+    return rows
+
+
+def task_for(cfg, bundle: Path, rows: list[dict], cached: bool, plan_dim: int) -> tuple[Stage2Task, torch.nn.Module, torch.optim.Optimizer]:
+    rep = representation(cfg.actor.representation)
+    statistics = rep.statistics([(np.stack([r["states"] for r in rows]), np.stack([r["valid"] for r in rows]))])
+    task = Stage2Task(cfg, bundle.parent, str(bundle), "bench", statistics, cached, [], [], None, plan_dim)
+    torch.manual_seed(0)
+    module, groups = task.build(CPU)
+    task.setup(CPU, None)
+    return task, module, torch.optim.AdamW(groups, lr=1e-4)
+
+
+def paper_flops() -> dict:
+    """Forward FLOPs per window at paper scale (2 x parameters x tokens, matmuls only)."""
+    cfg = load_config("paper")
+    with torch.device("meta"):
+        planner = Planner.from_config(cfg.planner, build_plan_tokenizer(["a b c"], 300))
+        actor = Actor(cfg.actor, plan_dim=cfg.planner.text_hidden_size)
+    counts = parameter_counts(planner)
+    prefix = cfg.planner.num_image_tokens + cfg.planner.depth_grid ** 2 + 24 + 1  # rgb, depth, caption, fov
+    plan_tokens = cfg.planner.max_plan_tokens
+    decoder = counts["language_model"] - cfg.planner.vocab_size * cfg.planner.text_hidden_size  # embedding is a lookup
+    planner_forward = 2 * counts["vision_tower"] * cfg.planner.num_image_tokens + 2 * decoder * (prefix + plan_tokens)
+    actor_train = 3 * 2 * actor_parameters(actor) * 61 * cfg.stage2.repeats  # forward + backward ~ 3 forwards
+    return {"planner_forward": planner_forward, "actor_step": actor_train, "repeats": cfg.stage2.repeats}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--windows", type=int, default=4, help="windows per micro-batch")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("overrides", nargs="*")
+    args = parser.parse_args()
+    cfg = load_config("tiny", ["stage2.state_mask_prob=0", *args.overrides])
+    torch.manual_seed(0)
+    tokenizer = build_plan_tokenizer(text_corpus(), cfg.planner.vocab_size)
+    planner = Planner.from_config(cfg.planner, tokenizer).eval()
+    processor = PlannerProcessor(tokenizer, cfg.planner.image_size, cfg.planner.max_plan_tokens)
+    rows = synthetic_rows(cfg, args.windows)
+    with tempfile.TemporaryDirectory() as tmp:
+        bundle = planner.save_pretrained(Path(tmp) / "planner", processor, {})
+        plan_dim = cfg.planner.text_hidden_size
+        re_task, re_module, re_opt = task_for(cfg, bundle, rows, cached=False, plan_dim=plan_dim)
+        with torch.no_grad():  # what the plan cache stores: H_plan of each window's plan
+            spans = re_task.planner.encode_plan(processor(rows, with_plans=False), re_task.plan_ids(rows))
+        cached_rows = [{**r, "hidden": s.numpy().astype(np.float16).reshape(-1), "hidden_dim": plan_dim}
+                       for r, s in zip(rows, spans)]
+        ca_task, ca_module, ca_opt = task_for(cfg, bundle, cached_rows, cached=True, plan_dim=plan_dim)
+
+        def step(task, module, optimizer, batch_rows, repeats):
+            batch = task.batch(batch_rows, CPU)
+            loss = module(**batch, repeats=repeats, weighting=cfg.stage2.loss_weighting)
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+
+        r = cfg.stage2.repeats
+        print(f"Stage II on CPU, torch threads {torch.get_num_threads()}, best of {args.repeats}: tiny planner "
+              f"{sum(p.numel() for p in planner.parameters()) / 1e6:.1f}M, tiny actor "
+              f"{actor_parameters(ca_module.actor) / 1e6:.2f}M, {args.windows} windows per micro-batch, {r} draws each")
+        cached_s = best(lambda: step(ca_task, ca_module, ca_opt, cached_rows, r), args.repeats)
+        reencode_s = best(lambda: step(re_task, re_module, re_opt, rows, r), args.repeats)
+        flops = paper_flops()
+        projected = (flops["planner_forward"] * args.windows + flops["actor_step"] * args.windows) / (
+            flops["actor_step"] * args.windows)
+        print(f"1. training step, condition from cached H_plan: {cached_s * 1e3:.1f} ms; re-encoded by the frozen "
+              f"planner every step: {reencode_s * 1e3:.1f} ms -> cached is {reencode_s / cached_s:.1f}x faster "
+              f"(target >= 3x on tiny)")
+        print(f"   paper scale from FLOPs per window: planner forward {flops['planner_forward'] / 1e12:.2f} TFLOP "
+              f"(SigLIP on 256 patches + Gemma-2 decoder on the prefix and 96 plan tokens) vs actor step "
+              f"{flops['actor_step'] / 1e12:.2f} TFLOP ({flops['repeats']} draws, forward + backward) -> cached "
+              f"would be about {projected:.1f}x faster per step")
+
+        actor = ca_module.actor.eval()
+        batch = ca_task.batch(cached_rows[:1], CPU, train=False)
+        k = 8
+
+        def batched():
+            actor.sample(batch["state"], batch["state_mask"], batch["plan_hidden"], batch["plan_mask"], num_samples=k)
+
+        def sequential():
+            for _ in range(k):
+                actor.sample(batch["state"], batch["state_mask"], batch["plan_hidden"], batch["plan_mask"], num_samples=1)
+
+        one_call, k_calls = best(batched, args.repeats), best(sequential, args.repeats)
+        print(f"2. K = {k} samples x {cfg.actor.euler_steps} Euler steps for one window: one batched call "
+              f"{one_call * 1e3:.1f} ms vs {k} sequential calls {k_calls * 1e3:.1f} ms -> {k_calls / one_call:.1f}x "
+              f"(target >= 4x)")
+        paper_actor = Actor(load_config("paper").actor, plan_dim=plan_dim).eval()
+        state, mask = torch.zeros(1, paper_actor.action_dim), torch.ones(1, paper_actor.action_dim)
+        hidden, hmask = torch.randn(1, 48, plan_dim), torch.ones(1, 48, dtype=torch.bool)
+        big_one = best(lambda: paper_actor.sample(state, mask, hidden, hmask, num_samples=k), 1)
+        big_seq = best(lambda: [paper_actor.sample(state, mask, hidden, hmask, num_samples=1) for _ in range(k)], 1)
+        print(f"   the paper's DiT-B ({actor_parameters(paper_actor) / 1e6:.0f}M) on this CPU: {big_one * 1e3:.0f} ms vs "
+              f"{big_seq * 1e3:.0f} ms -> {big_seq / big_one:.1f}x")
+
+        one_draw = best(lambda: step(re_task, re_module, re_opt, rows, 1), args.repeats)
+        shared = reencode_s
+
+        def naive():  # 8 draws, each with its own plan encoding (what repeating the window does)
+            for _ in range(r):
+                step(re_task, re_module, re_opt, rows, 1)
+
+        separate = best(naive, max(1, args.repeats - 2))
+        w = args.windows
+        print(f"3. per window (condition re-encoded): 1 draw {one_draw / w * 1e3:.1f} ms; {r} draws sharing one "
+              f"plan encoding {shared / w * 1e3:.1f} ms ({shared / w / r * 1e3:.1f} ms a draw, "
+              f"{shared / one_draw:.2f}x the cost of 1 draw for {r}x the draws); {r} draws each re-encoding the plan "
+              f"{separate / w * 1e3:.1f} ms -> sharing is {separate / shared:.1f}x cheaper")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,133 @@
+"""Stage I, Learn to Plan, as a task of the training engine (empire.train.engine).
+
+Its own parts only: the window columns it reads, the planner and its parameter groups, the
+processor's batch, L_plan (empire.models.planner), the held-out plans decoded every
+`stage1.eval_every_steps` and at the end (eval.json, against a chance baseline), and the
+planner bundle (docs/CHECKPOINTS.md).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from empire.config import config_to_dict
+from empire.train.engine import Task, WorkerContext
+
+TRAIN_COLUMNS = ["window_id", "split", "image_jpeg", "fov", "depth_features", "depth_shape", "caption", "plan"]
+
+
+def split_files(dataset: Path, splits) -> list[str]:
+    return [str(f) for s in splits for f in sorted((dataset / "windows" / s).glob("*.parquet"))]
+
+
+def held_out_rows(dataset: Path, cfg, limit: int | None = None, columns: list[str] = TRAIN_COLUMNS) -> list[dict]:
+    from empire.data.schema import load_windows
+
+    rows = [r for s in cfg.data.test_splits if (dataset / "windows" / s).exists()
+            for r in load_windows(dataset, split=s, columns=columns)]
+    return rows[:limit] if limit else rows
+
+
+def is_synthetic(dataset: Path) -> bool:
+    """Whether the windows come from the synthetic generator (its plans form a known catalogue)."""
+    manifest = dataset / "manifest.json"
+    if not manifest.exists():
+        return False
+    meta = json.loads(manifest.read_text())
+    if "data_root" not in meta and meta.get("dataset"):  # an annotated dataset: look at its source
+        return is_synthetic(Path(meta["dataset"]))
+    root = meta.get("data_root")
+    return bool(root) and (Path(root) / "synthetic.json").exists()
+
+
+def score_plans(predicted: list[str], rows: list[dict], dataset: Path, cfg) -> dict:
+    """Decoded held-out plans against the ground truth, beside the chance baseline (each window
+    gets a random training plan); template and slot accuracy where the data are synthetic."""
+    from empire.data.schema import load_windows
+    from empire.eval.plans import chance_plans, plan_scores
+
+    truth = [r["plan"] for r in rows]
+    catalogue = None
+    if is_synthetic(dataset):
+        from empire.data.synthetic import plan_catalogue
+
+        catalogue = plan_catalogue()
+    train_plans = [r["plan"] for s in cfg.data.train_splits if (dataset / "windows" / s).exists()
+                   for r in load_windows(dataset, split=s, columns=["plan"])]
+    return {"planner": plan_scores(predicted, truth, catalogue),
+            "chance": plan_scores(chance_plans(train_plans, len(truth), cfg.train.seed), truth, catalogue),
+            "measures": "exact match; word-level similarity; on synthetic data, template = a valid plan of the "
+                        "right task and slots = share of the variant's slots right",
+            "examples": [{"window_id": r["window_id"], "predicted": p, "truth": t}
+                         for r, p, t in list(zip(rows, predicted, truth))[:8]]}
+
+
+class Stage1Task(Task):
+    name = "stage1"
+    columns = TRAIN_COLUMNS
+
+    def __init__(self, cfg, out: Path, dataset: Path, base: str, statistics: dict, eval_rows: list[dict]):
+        super().__init__(cfg, out)
+        self.dataset, self.base, self.statistics, self.eval_rows = Path(dataset), base, statistics, eval_rows
+
+    def bundle_path(self) -> Path:
+        return self.out / "planner"
+
+    def finished(self) -> bool:
+        return (self.bundle_path() / "planner.json").exists() and (self.out / "eval.json").exists()
+
+    def build(self, ctx: WorkerContext):
+        from empire.models.planner import Planner
+        from empire.train.engine import parameter_groups
+
+        planner, self.processor = Planner.from_base(self.base, self.cfg.planner, dtype=ctx.dtype)
+        if ctx.on_gpu and self.cfg.train.activation_checkpointing:
+            planner.enable_activation_checkpointing()
+        stage = self.stage
+        groups = parameter_groups(list(planner.named_parameters()), stage.lr, self.cfg.train.weight_decay,
+                                  stage.no_decay_1d, {"depth_mapper.": stage.adapter_lr, "fov_encoder.": stage.adapter_lr})
+        self.device = ctx.device
+        return planner, groups
+
+    def batch(self, rows: list[dict], ctx: WorkerContext, train: bool = True) -> dict:
+        return {k: v.to(ctx.device) for k, v in self.processor(rows).items()}
+
+    def loss(self, engine, batch: dict):
+        return engine(**batch), {}
+
+    def decode(self, engine, rows: list[dict]) -> list[str]:
+        # Every rank decodes the same rows in step (under ZeRO-3 each forward needs all ranks).
+        text = []
+        for start in range(0, len(rows), 16):
+            batch = {k: v.to(self.device) for k, v in self.processor(rows[start:start + 16], with_plans=False).items()}
+            text += engine.module.generate(batch, self.processor, keep_hidden=False).text
+        return text
+
+    def evaluate(self, engine, ctx: WorkerContext, step: int) -> dict[str, float]:
+        if not self.eval_rows:
+            return {}
+        import mlflow
+
+        from empire.eval.plans import plan_scores
+
+        predicted = self.decode(engine, self.eval_rows)
+        if ctx.rank != 0:
+            return {}
+        truth = [r["plan"] for r in self.eval_rows]
+        mlflow.log_text("\n\n".join(f"## {r['window_id']}\ncaption: {r['caption']}\npredicted: {p}\ntruth:     {t}"
+                                    for r, p, t in zip(self.eval_rows, predicted, truth)), f"plans/step-{step:07d}.md")
+        return plan_scores(predicted, truth)
+
+    def export(self, module, out: Path) -> None:
+        module.save_pretrained(out, self.processor, self.statistics, config_to_dict(self.cfg),
+                               {"stage": "stage1", "base": self.base})
+
+    def finish(self, engine, ctx: WorkerContext) -> None:
+        # The held-out evaluation runs here, on the workers' devices, not on the driver.
+        rows = held_out_rows(self.dataset, self.cfg, self.stage.final_eval_windows or None)
+        predicted = self.decode(engine, rows) if rows else []
+        if ctx.rank == 0:  # written even when there is nothing held out: it also marks the run finished
+            result = score_plans(predicted, rows, self.dataset, self.cfg) if rows else {}
+            (self.out / "eval.json").write_text(json.dumps(result, indent=2))
+

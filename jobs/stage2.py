@@ -1,0 +1,213 @@
+"""Stage II, Learn to Act: train the flow-matching DiT actor on the frozen planner's plans.
+
+    python jobs/stage2.py --config tiny --dataset ANNOTATED --plans PLAN_CACHE --planner RUN/planner \
+        --out OUT [--mano-dir DIR] [key=value ...]
+    ray job submit --working-dir . -- python jobs/stage2.py --config paper --dataset ... --plans ... \
+        --planner ... --out ...
+
+Ray Train runs `stage2.resources.workers` workers, each a DeepSpeed engine (ZeRO `train.zero_stage`)
+of the shared training engine (empire.train.engine; the task: empire.train.stage2), reading the
+train windows as a Ray Data stream joined with the plan cache on window_id. The condition is the
+cached H_plan when the cache holds it, else the frozen planner on each worker re-encodes prefix +
+plan. Before any work the job checks that the plan cache was made by --planner (its fingerprint),
+that at least stage2.min_plan_coverage of the training windows have a plan (the others are
+counted and named in OUT/coverage.json), and that the options fit together. Writes under OUT:
+  statistics.json           normalisation statistics of actor.representation over the train windows
+  coverage.json             windows with and without a cached plan
+  ray/stage2/checkpoint_*/  DeepSpeed state + trainer_state.json, every stage2.checkpoint_every_steps
+  actor/                    the actor bundle (docs/CHECKPOINTS.md), loadable with nothing else
+  eval.json                 held-out flow loss (untrained, trained, null condition) and, with
+                            --mano-dir, K-sample MPJPE beside the constant pose and the null condition
+  config.yaml, mlflow_run.json
+A rerun with the same --out resumes from the newest checkpoint; a finished run is not trained again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
+
+from empire.config import ConfigError, load_config, save_config  # noqa: E402
+from empire.data.plan_cache import planner_fingerprint  # noqa: E402
+from empire.hands.representation import representation  # noqa: E402
+from empire.tracking import mlflow_run  # noqa: E402
+from empire.train.engine import fit  # noqa: E402
+from empire.train.stage2 import (  # noqa: E402
+    EVAL_COLUMNS,
+    WINDOW_COLUMNS,
+    Stage2Task,
+    join_batch,
+    joined_rows,
+    plan_coverage,
+    shard_pairs,
+    statistics_batches,
+)
+
+logger = logging.getLogger("empire.stage2")
+
+
+class Refused(ValueError):
+    """The inputs do not fit together; the message names them and the fix."""
+
+
+def plan_cache_manifest(plans: Path, fingerprint: str, planner: Path) -> dict:
+    manifest = plans / "manifest.json"
+    if not manifest.exists():
+        raise Refused(f"{plans} is not a plan cache (no manifest.json); run jobs/plan_cache.py with --planner {planner}")
+    meta = json.loads(manifest.read_text())
+    if meta.get("planner_fingerprint") != fingerprint:
+        raise Refused(f"plan cache {plans} was made by planner {meta.get('planner_fingerprint')} ({meta.get('planner')}), "
+                      f"not by --planner {planner} ({fingerprint}); cache its plans with jobs/plan_cache.py "
+                      f"--planner {planner} into a new --out")
+    return meta
+
+
+def stage2(cfg, dataset: Path, planner: Path, out: Path, plans: Path | None = None, mano_dir: str | None = None) -> dict:
+    import mlflow
+    import ray
+
+    out, dataset, planner = out.resolve(), dataset.resolve(), planner.resolve()
+    plans = plans.resolve() if plans else None
+    stage = cfg.stage2
+    if mano_dir:  # checked here, before any work; the workers read it from another directory
+        from empire.hands.mano import SIDE_FILES, find_mano_file
+
+        mano_dir = str(Path(mano_dir).resolve())
+        try:
+            for side in SIDE_FILES:
+                find_mano_file(mano_dir, side)
+        except Exception as e:  # noqa: BLE001 - the loader's message names the file and the fix
+            raise Refused(f"--mano-dir: {e}") from None
+    if not (planner / "planner.json").exists():
+        raise Refused(f"--planner {planner} is not a planner bundle (no planner.json); jobs/stage1.py writes OUT/planner")
+    fingerprint = planner_fingerprint(planner)
+    plan_dim = json.loads((planner / "planner.json").read_text())["planner"]["text_hidden_size"]
+    cached_hidden = False
+    if stage.plan_source == "predicted":
+        if plans is None:
+            raise Refused("stage2.plan_source=predicted needs --plans (jobs/plan_cache.py's output), or set "
+                          "stage2.plan_source=annotated for the ground-truth-plan row")
+        cached_hidden = bool(plan_cache_manifest(plans, fingerprint, planner).get("hidden")) and stage.condition == "auto"
+    if stage.flip_prob > 0 and cached_hidden:
+        raise Refused(f"stage2.flip_prob={stage.flip_prob} mirrors the image, but the condition comes from the cached "
+                      f"H_plan of {plans}, which a flip cannot change; set stage2.condition=reencode (the frozen "
+                      f"planner re-encodes the mirrored prefix) or stage2.flip_prob=0")
+    train_splits = [s for s in cfg.data.train_splits if (dataset / "windows" / s).is_dir()]
+    if not train_splits:
+        raise Refused(f"no training windows under {dataset}/windows/<{'|'.join(cfg.data.train_splits)}>; "
+                      f"run jobs/annotate.py first, or set data.train_splits")
+    source = plans if stage.plan_source == "predicted" else None
+    pairs = shard_pairs(dataset, source, train_splits)
+
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, out / "config.yaml")
+    if source is not None:
+        coverage = plan_coverage(pairs)
+        (out / "coverage.json").write_text(json.dumps(coverage, indent=2))
+        if coverage["share"] < stage.min_plan_coverage:
+            raise Refused(f"only {coverage['with_plan']} of {coverage['windows']} training windows "
+                          f"({coverage['share']:.1%}) have a plan in {plans} (stage2.min_plan_coverage "
+                          f"{stage.min_plan_coverage:.0%}; missing ones in {out / 'coverage.json'}); cache the "
+                          f"missing splits with jobs/plan_cache.py, or lower stage2.min_plan_coverage")
+        if coverage["missing"]:
+            logger.warning("%d training windows have no cached plan and are left out (%s)", len(coverage["missing"]),
+                           out / "coverage.json")
+    else:
+        coverage = {"windows": sum(1 for _ in ()), "with_plan": None, "share": 1.0, "missing": []}
+
+    rep = representation(cfg.actor.representation)
+    stats_file = out / "statistics.json"
+    statistics = json.loads(stats_file.read_text()) if stats_file.exists() else None
+    if statistics is None or statistics.get("representation") != rep.name:
+        statistics = rep.statistics(statistics_batches(pairs))
+        stats_file.write_text(json.dumps(statistics, indent=2))
+
+    test_splits = [s for s in cfg.data.test_splits if (dataset / "windows" / s).is_dir()]
+    held_out = [p for p in shard_pairs(dataset, source, test_splits) if source is None or p["plans"]]
+    limit = max(stage.eval_windows, stage.final_eval_windows) if stage.final_eval_windows else None
+    rows = joined_rows(held_out, EVAL_COLUMNS, cached_hidden, limit)
+    if not rows:
+        logger.warning("no held-out windows with a plan (splits %s): no held-out flow loss, empty eval.json; "
+                       "cache the test split's plans too (plan_cache.splits)", cfg.data.test_splits)
+    task = Stage2Task(cfg, out, str(planner), fingerprint, statistics, cached_hidden, rows[:stage.eval_windows],
+                      rows[:stage.final_eval_windows] if stage.final_eval_windows else rows, mano_dir, plan_dim)
+    if task.finished():
+        logger.info("Stage II already finished in %s", out)
+        return json.loads((out / "eval.json").read_text())
+
+    if not ray.is_initialized():
+        ray.init(log_to_driver=True)
+    ray.data.DataContext.get_current().enable_progress_bars = False
+    train_ds = ray.data.from_items(pairs, override_num_blocks=len(pairs)).map_batches(
+        join_batch, fn_kwargs={"columns": WINDOW_COLUMNS, "with_hidden": cached_hidden}, batch_size=1,
+        batch_format="numpy", num_cpus=0.25)
+    params = {"dataset": str(dataset), "plans": str(plans), "planner": str(planner), "planner_fingerprint": fingerprint,
+              "condition": "cached H_plan" if cached_hidden else "re-encoded", "train_windows": coverage["windows"],
+              "train_windows_with_plan": coverage["with_plan"], "heldout_windows": len(rows)}
+    run_id = fit(task, {"train": train_ds}, params)
+    evaluation = json.loads((out / "eval.json").read_text()) if (out / "eval.json").exists() else {}
+    with mlflow_run(cfg, out, "stage2", run_id=run_id):
+        mlflow.log_metrics(flat_metrics(evaluation))
+        if evaluation:
+            mlflow.log_artifact(str(out / "eval.json"))
+        if (out / "coverage.json").exists():
+            mlflow.log_artifact(str(out / "coverage.json"))
+    return evaluation
+
+
+def flat_metrics(evaluation: dict) -> dict[str, float]:
+    """eval.json's numbers as MLflow metrics (eval.flow_loss.trained, eval.motion.plan.medoid.mpjpe, ...)."""
+    metrics = {f"eval.flow_loss.{k}": v for k, v in evaluation.get("flow_loss", {}).items()}
+    for kind, result in evaluation.get("motion", {}).items():
+        if isinstance(result, dict) and "all" in result:
+            for choice, values in result["all"].items():
+                if isinstance(values, dict):
+                    metrics.update({f"eval.motion.{kind}.{choice}.{m}": v for m, v in values.items() if v is not None})
+    return metrics
+
+
+def summary_line(evaluation: dict) -> str:
+    if not evaluation:
+        return "Stage II: no held-out windows scored"
+    loss = evaluation["flow_loss"]
+    line = (f"Stage II held-out ({evaluation['windows']} windows, {evaluation['representation']}): flow loss "
+            f"{loss['untrained']:.3f} untrained -> {loss['trained']:.3f} trained ({loss['trained_null_condition']:.3f} "
+            f"with the null condition)")
+    motion = evaluation.get("motion")
+    if motion:
+        a = {k: motion[k]["all"] for k in ("plan", "null_condition", "constant_pose")}
+        line += (f"; MPJPE mm: medoid of K={motion['k']} {a['plan']['medoid']['mpjpe']:.1f}, best-of-K (oracle) "
+                 f"{a['plan']['best_of_k']['mpjpe']:.1f}, null condition medoid {a['null_condition']['medoid']['mpjpe']:.1f}, "
+                 f"constant pose {a['constant_pose']['best_of_k']['mpjpe']:.1f}")
+    return line
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--config", default="tiny", help="preset name or YAML path")
+    parser.add_argument("--dataset", type=Path, required=True, help="jobs/annotate.py output")
+    parser.add_argument("--plans", type=Path, help="jobs/plan_cache.py output (stage2.plan_source=predicted)")
+    parser.add_argument("--planner", type=Path, required=True, help="the frozen Stage I planner bundle")
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--mano-dir", help="MANO folder for eval.json's MPJPE (default: hands.mano_dir)")
+    parser.add_argument("overrides", nargs="*", help="key=value config overrides")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    try:
+        cfg = load_config(args.config, args.overrides)
+        result = stage2(cfg, args.dataset, args.planner, args.out, args.plans, args.mano_dir or cfg.hands.mano_dir or None)
+    except (Refused, ConfigError) as e:
+        print(f"jobs/stage2.py: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    print(summary_line(result))
+    print(f"actor: {args.out / 'actor'}")
+    return result
+
+
+if __name__ == "__main__":
+    main()
