@@ -128,7 +128,7 @@ def main(argv: list[str] | None = None) -> dict:
             summary["stage2"] = {"bundle": str(args.out / "stage2" / "actor"), "line": summary_line(evaluation),
                                  **{k: evaluation[k] for k in ("windows", "flow_loss") if k in evaluation}}
             if "motion" in evaluation:
-                summary["stage2"]["mpjpe_mm"] = {k: evaluation["motion"][k]["all"]["medoid" if k != "constant_pose"
+                summary["stage2"]["mpjpe_mm"] = {k: evaluation["motion"][k]["all"]["deployable" if k != "constant_pose"
                                                                                    else "best_of_k"]["mpjpe"]
                                                  for k in ("plan", "null_condition", "constant_pose")}
 

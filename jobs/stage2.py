@@ -30,6 +30,8 @@ import logging
 import sys
 from pathlib import Path
 
+import pyarrow.parquet as pq  # noqa: E402
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
 from empire.config import ConfigError, load_config, save_config  # noqa: E402
@@ -38,11 +40,9 @@ from empire.hands.representation import representation  # noqa: E402
 from empire.tracking import mlflow_run  # noqa: E402
 from empire.train.engine import fit  # noqa: E402
 from empire.train.stage2 import (  # noqa: E402
-    EVAL_COLUMNS,
     WINDOW_COLUMNS,
     Stage2Task,
     join_batch,
-    joined_rows,
     plan_coverage,
     shard_pairs,
     statistics_batches,
@@ -117,8 +117,9 @@ def stage2(cfg, dataset: Path, planner: Path, out: Path, plans: Path | None = No
         if coverage["missing"]:
             logger.warning("%d training windows have no cached plan and are left out (%s)", len(coverage["missing"]),
                            out / "coverage.json")
-    else:
-        coverage = {"windows": sum(1 for _ in ()), "with_plan": None, "share": 1.0, "missing": []}
+    else:  # the annotated plans: every window has one
+        windows = sum(pq.read_metadata(p["windows"]).num_rows for p in pairs)
+        coverage = {"windows": windows, "with_plan": windows, "share": 1.0, "missing": []}
 
     rep = representation(cfg.actor.representation)
     stats_file = out / "statistics.json"
@@ -129,13 +130,12 @@ def stage2(cfg, dataset: Path, planner: Path, out: Path, plans: Path | None = No
 
     test_splits = [s for s in cfg.data.test_splits if (dataset / "windows" / s).is_dir()]
     held_out = [p for p in shard_pairs(dataset, source, test_splits) if source is None or p["plans"]]
-    limit = max(stage.eval_windows, stage.final_eval_windows) if stage.final_eval_windows else None
-    rows = joined_rows(held_out, EVAL_COLUMNS, cached_hidden, limit)
-    if not rows:
+    held_out_windows = plan_coverage(held_out)["with_plan"] if source is not None else \
+        sum(pq.read_metadata(p["windows"]).num_rows for p in held_out)
+    if not held_out_windows:
         logger.warning("no held-out windows with a plan (splits %s): no held-out flow loss, empty eval.json; "
                        "cache the test split's plans too (plan_cache.splits)", cfg.data.test_splits)
-    task = Stage2Task(cfg, out, str(planner), fingerprint, statistics, cached_hidden, rows[:stage.eval_windows],
-                      rows[:stage.final_eval_windows] if stage.final_eval_windows else rows, mano_dir, plan_dim)
+    task = Stage2Task(cfg, out, str(planner), fingerprint, statistics, cached_hidden, held_out, mano_dir, plan_dim)
     if task.finished():
         logger.info("Stage II already finished in %s", out)
         return json.loads((out / "eval.json").read_text())
@@ -148,7 +148,7 @@ def stage2(cfg, dataset: Path, planner: Path, out: Path, plans: Path | None = No
         batch_format="numpy", num_cpus=0.25)
     params = {"dataset": str(dataset), "plans": str(plans), "planner": str(planner), "planner_fingerprint": fingerprint,
               "condition": "cached H_plan" if cached_hidden else "re-encoded", "train_windows": coverage["windows"],
-              "train_windows_with_plan": coverage["with_plan"], "heldout_windows": len(rows)}
+              "train_windows_with_plan": coverage["with_plan"], "heldout_windows": held_out_windows}
     run_id = fit(task, {"train": train_ds}, params)
     evaluation = json.loads((out / "eval.json").read_text()) if (out / "eval.json").exists() else {}
     with mlflow_run(cfg, out, "stage2", run_id=run_id):
@@ -161,7 +161,7 @@ def stage2(cfg, dataset: Path, planner: Path, out: Path, plans: Path | None = No
 
 
 def flat_metrics(evaluation: dict) -> dict[str, float]:
-    """eval.json's numbers as MLflow metrics (eval.flow_loss.trained, eval.motion.plan.medoid.mpjpe, ...)."""
+    """eval.json's numbers as MLflow metrics (eval.flow_loss.trained, eval.motion.plan.deployable.mpjpe, ...)."""
     metrics = {f"eval.flow_loss.{k}": v for k, v in evaluation.get("flow_loss", {}).items()}
     for kind, result in evaluation.get("motion", {}).items():
         if isinstance(result, dict) and "all" in result:
@@ -181,8 +181,8 @@ def summary_line(evaluation: dict) -> str:
     motion = evaluation.get("motion")
     if motion:
         a = {k: motion[k]["all"] for k in ("plan", "null_condition", "constant_pose")}
-        line += (f"; MPJPE mm: medoid of K={motion['k']} {a['plan']['medoid']['mpjpe']:.1f}, best-of-K (oracle) "
-                 f"{a['plan']['best_of_k']['mpjpe']:.1f}, null condition medoid {a['null_condition']['medoid']['mpjpe']:.1f}, "
+        line += (f"; MPJPE mm: medoid of K={motion['k']} {a['plan']['deployable']['mpjpe']:.1f}, best-of-K (oracle) "
+                 f"{a['plan']['best_of_k']['mpjpe']:.1f}, null condition medoid {a['null_condition']['deployable']['mpjpe']:.1f}, "
                  f"constant pose {a['constant_pose']['best_of_k']['mpjpe']:.1f}")
     return line
 

@@ -158,6 +158,25 @@ def plan_cache(tmp_path_factory, annotated_dataset, planner_bundle) -> Path:
     return out
 
 
+def stop_after_first_checkpoint(ray_cli: str, address: str, started, snapshot: Path, timeout: float = 600) -> int:
+    """A job submitted with --no-wait (`started`: its `ray job submit` result) is stopped with
+    `ray job stop` once Ray Train registered its first checkpoint; returns that checkpoint's step."""
+    import json
+    import re
+    import subprocess
+    import time
+
+    assert started.returncode == 0, started.stdout + started.stderr
+    job_id = re.search(r"raysubmit_\w+", started.stdout + started.stderr).group(0)
+    deadline = time.time() + timeout
+    while not snapshot.exists() and time.time() < deadline:
+        time.sleep(0.5)
+    assert snapshot.exists(), subprocess.run([ray_cli, "job", "logs", "--address", address, job_id],
+                                             capture_output=True, text=True).stdout[-3000:]
+    subprocess.run([ray_cli, "job", "stop", "--address", address, job_id], capture_output=True, timeout=120)
+    return json.loads(snapshot.read_text())["latest_checkpoint_result"]["metrics"]["step"]
+
+
 def _free_port() -> int:
     import socket
 

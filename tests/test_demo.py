@@ -18,7 +18,7 @@ def _run_demo(out, *extra):
 def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     out = tmp_path / "demo"
     overrides = ["data.synthetic.recordings=2", "data.synthetic.width=96", "data.synthetic.height=54",
-                 "stage1.max_steps=10"]  # learning is tested in test_planner; here the chain runs
+                 "stage1.max_steps=10", "stage2.max_steps=10"]  # learning is tested elsewhere; here the chain runs
     done = _run_demo(out, *overrides)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["recordings_seen"] == 2 and summary["windows"] >= 2
@@ -37,8 +37,12 @@ def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     assert "Stage I planner:" in done.stdout and "chance" in done.stdout
     assert {"template", "slots"} <= set(stage1["planner"])  # synthetic data recognised from the relative --out
     cache = summary["plan_cache"]
-    assert cache["plans_written"] == cache["windows_in"] == summary["dataset"]["windows_by_split"]["part1"]
+    assert cache["plans_written"] == cache["windows_in"] == summary["windows"]  # train and held-out (tiny)
     assert "plan cache" in done.stdout
+    stage2 = summary["stage2"]
+    assert (out / "stage2" / "actor" / "actor.json").exists() and "Stage II actor:" in done.stdout
+    assert stage2["windows"] == summary["dataset"]["windows_by_split"]["test"]
+    assert set(stage2["mpjpe_mm"]) == {"plan", "null_condition", "constant_pose"} and stage2["line"] in done.stdout
 
     import mlflow
 
@@ -48,6 +52,7 @@ def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     assert run.data.metrics["dataset.windows_written"] == summary["windows"]
     assert run.data.metrics["fit_error_mm.right.mean"] > 0
     assert run.data.metrics["plan_cache.plans_written"] == cache["plans_written"]
+    assert run.data.metrics["stage2.mpjpe_mm.plan"] == stage2["mpjpe_mm"]["plan"]
     assert run.data.params["data.window_frames"] == "150"
 
     mp4 = next((out / "egodex").rglob("*.mp4"))
@@ -58,6 +63,7 @@ def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     assert mp4.stat().st_mtime_ns == before
     assert "Stage I already finished" in done.stderr
     assert "already cached; skipped" in done.stderr
+    assert "Stage II already finished" in done.stderr
     stage1_run = json.loads((out / "stage1" / "mlflow_run.json").read_text())["run_id"]
     assert mlflow.get_run(stage1_run).data.metrics["eval.planner.windows"] == stage1["planner"]["windows"]
 

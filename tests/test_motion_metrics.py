@@ -17,7 +17,19 @@ def test_errors_by_hand():
     one = truth.copy()
     one[0, 0, 5] = [0.021, 0.0, 0.0]  # one joint of one (frame, hand) pair: 21 mm / (4 pairs x 21)
     e = sample_errors(one[None], truth, valid)
-    assert np.allclose([e["mpjpe"][0], e["wrist"][0], e["finger_relative"][0]], [0.25, 0.0, 0.25])
+    # finger-relative averages joints 1-20 (the wrist's zero is not counted): 21 mm / (4 pairs x 20)
+    assert np.allclose([e["mpjpe"][0], e["wrist"][0], e["finger_relative"][0]], [0.25, 0.0, 0.2625])
+    assert e["fde"][0] == 0.0  # the changed joint is in frame 0; FDE looks at each hand's last valid frame
+    wrist_only = truth.copy()
+    wrist_only[:, :, 0] = [0.02, 0.0, 0.0]  # only the wrists 20 mm off: every finger joint is 20 mm off relative
+    e = sample_errors(wrist_only[None], truth, valid)
+    assert np.allclose([e["wrist"][0], e["finger_relative"][0], e["mpjpe"][0]], [20.0, 20.0, 20.0 / 21])
+    last = truth.copy()
+    last[1, 1] += [0.0, 0.03, 0.0]  # the right hand's last frame 30 mm off, the left's exact: FDE = (0 + 30) / 2
+    assert np.isclose(sample_errors(last[None], truth, valid)["fde"][0], 15.0)
+    gap = valid.copy()
+    gap[1, 1] = False  # now the right hand's last valid frame is frame 0
+    assert np.isclose(sample_errors(last[None], truth, gap)["fde"][0], 0.0)
     valid[0, 0] = False  # an invalid pair does not count
     assert sample_errors(one[None], truth, valid)["mpjpe"][0] == 0.0
     assert np.isnan(sample_errors(one[None], truth, np.zeros((2, 2), bool))["mpjpe"][0])
@@ -31,9 +43,9 @@ def test_best_of_k_is_an_oracle_and_the_medoid_is_not():
     pred = truth[None] + offsets[:, None, None, None, None] * np.array([1.0, 0.0, 0.0])
     scores = window_scores(pred, truth, np.ones((4, 2), bool))
     assert scores["best_of_k"]["mpjpe"] == pytest.approx(10.0)  # the -1 cm sample
-    assert medoid(pred) == 0 and scores["medoid"]["mpjpe"] == pytest.approx(30.0)  # the middle one
+    assert medoid(pred) == 0 and scores["deployable"]["mpjpe"] == pytest.approx(30.0)  # the middle one
     assert scores["sample_mean"]["mpjpe"] == pytest.approx(30.0)
-    assert scores["best_of_k"]["mpjpe"] <= scores["medoid"]["mpjpe"] <= 50.0
+    assert scores["best_of_k"]["mpjpe"] <= scores["deployable"]["mpjpe"] <= 50.0
 
 
 def test_constant_pose_baseline_on_built_windows(built_dataset):

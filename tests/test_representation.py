@@ -85,9 +85,9 @@ def test_mirrored_states_give_mirrored_joints_with_the_hands_swapped(mano_dir):
     """x -> -x, R -> M R M on every rotation, hands swapped: MANO's left hand is the mirror of the
     right, so the joints of the mirrored states are the mirrored joints, exactly."""
     from empire.hands.state import state_to_joints
-    from empire.train.stage2 import two_hand_joints
+    from empire.hands.state import load_two_hands
 
-    hands = two_hand_joints(str(mano_dir), 15)
+    hands = load_two_hands(str(mano_dir))
     states, valid = _sequence(n=2)
     states = states[:, :5]
     mirrored, swapped = mirror_states(states, valid[:, :5])

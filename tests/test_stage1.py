@@ -2,13 +2,11 @@
 workers, interrupted with `ray job stop` after its first checkpoint, resubmitted, resumed."""
 
 import json
-import re
 import subprocess
-import time
 
 import pytest
 
-from conftest import REPO
+from conftest import REPO, stop_after_first_checkpoint
 from empire.config import load_config
 from empire.train.deepspeed import deepspeed_config, gradient_accumulation
 
@@ -41,16 +39,8 @@ def test_stage1_job_is_interrupted_and_resumes(tmp_path, annotated_dataset, ray_
     ray_cli, address = ray_head
     out = tmp_path / "stage1"
     started = _submit(ray_cli, address, out, annotated_dataset, wait=False)
-    assert started.returncode == 0, started.stdout + started.stderr
-    job_id = re.search(r"raysubmit_\w+", started.stdout + started.stderr).group(0)
     snapshot = out / "ray" / "stage1" / "checkpoint_manager_snapshot.json"
-    deadline = time.time() + 600
-    while not snapshot.exists() and time.time() < deadline:  # the first registered checkpoint
-        time.sleep(1)
-    assert snapshot.exists(), subprocess.run([ray_cli, "job", "logs", "--address", address, job_id],
-                                             capture_output=True, text=True).stdout[-3000:]
-    subprocess.run([ray_cli, "job", "stop", "--address", address, job_id], capture_output=True, timeout=120)
-    interrupted = json.loads(snapshot.read_text())["latest_checkpoint_result"]["metrics"]["step"]
+    interrupted = stop_after_first_checkpoint(ray_cli, address, started, snapshot)
     assert 4 <= interrupted < 12
     assert not (out / "planner").exists()
 

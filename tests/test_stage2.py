@@ -4,11 +4,9 @@ job's refusals before any work, and the job by `ray job submit` against a real `
 step count in the same MLflow run, with an actor bundle that loads alone."""
 
 import json
-import re
 import shutil
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +14,7 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from conftest import REPO
+from conftest import REPO, stop_after_first_checkpoint
 from empire.config import load_config
 from empire.data.plan_cache import planner_fingerprint
 from empire.data.schema import write_table
@@ -36,7 +34,7 @@ def _task(cfg, tmp_path, planner_bundle, rows, cached_hidden=False):
     statistics = rep.statistics([(np.stack([r["states"] for r in rows]), np.stack([r["valid"] for r in rows]))])
     plan_dim = json.loads((planner_bundle / "planner.json").read_text())["planner"]["text_hidden_size"]
     return Stage2Task(cfg, tmp_path, str(planner_bundle), planner_fingerprint(planner_bundle), statistics,
-                      cached_hidden, rows, rows, None, plan_dim)
+                      cached_hidden, [], None, plan_dim)
 
 
 def test_the_frozen_planner_gets_no_gradient_and_keeps_its_weights(tmp_path, planner_bundle, annotated_dataset):
@@ -148,16 +146,8 @@ def test_stage2_job_is_interrupted_and_resumes(tmp_path, annotated_dataset, plan
     out = tmp_path / "stage2"
     args = (annotated_dataset, plan_cache, planner_bundle, mano_dir)
     started = _submit(ray_cli, address, out, *args, wait=False)
-    assert started.returncode == 0, started.stdout + started.stderr
-    job_id = re.search(r"raysubmit_\w+", started.stdout + started.stderr).group(0)
     snapshot = out / "ray" / "stage2" / "checkpoint_manager_snapshot.json"
-    deadline = time.time() + 600
-    while not snapshot.exists() and time.time() < deadline:  # the first registered checkpoint
-        time.sleep(0.5)
-    assert snapshot.exists(), subprocess.run([ray_cli, "job", "logs", "--address", address, job_id],
-                                             capture_output=True, text=True).stdout[-3000:]
-    subprocess.run([ray_cli, "job", "stop", "--address", address, job_id], capture_output=True, timeout=120)
-    interrupted = json.loads(snapshot.read_text())["latest_checkpoint_result"]["metrics"]["step"]
+    interrupted = stop_after_first_checkpoint(ray_cli, address, started, snapshot)
     assert 10 <= interrupted < 40
     assert not (out / "actor").exists()
 
@@ -180,7 +170,7 @@ def test_stage2_job_is_interrupted_and_resumes(tmp_path, annotated_dataset, plan
     assert evaluation["flow_loss"]["trained"] < evaluation["flow_loss"]["untrained"]
     motion = evaluation["motion"]
     assert motion["plan"]["all"]["windows"] == evaluation["windows"] > 0
-    assert motion["plan"]["all"]["best_of_k"]["mpjpe"] <= motion["plan"]["all"]["medoid"]["mpjpe"]
+    assert motion["plan"]["all"]["best_of_k"]["mpjpe"] <= motion["plan"]["all"]["deployable"]["mpjpe"]
     coverage = json.loads((out / "coverage.json").read_text())
     assert coverage["share"] == 1.0 and coverage["missing"] == []
 
@@ -197,7 +187,8 @@ def test_stage2_job_is_interrupted_and_resumes(tmp_path, annotated_dataset, plan
     assert {m.step for m in held_out} >= {10, 40}
     run = client.get_run(run_id)
     assert run.data.params["planner_fingerprint"] == planner_fingerprint(planner_bundle)
-    assert "eval.motion.plan.medoid.mpjpe" in run.data.metrics and "windows_per_s" in run.data.metrics
+    assert "eval.motion.plan.deployable.mpjpe" in run.data.metrics and "windows_per_s" in run.data.metrics
+    assert {f"loss.{side}_{part}" for side in ("left", "right") for part in ("wrist", "fingers")} <= set(run.data.metrics)
 
     # A rerun of the finished job trains nothing.
     again = _submit(ray_cli, address, out, *args)

@@ -1,21 +1,29 @@
-"""Motion forecasting metrics (paper, Experiment: Evaluation Protocol and Metrics).
+"""Motion forecasting metrics, as the public scorer computes them (paper, Experiment: Evaluation
+Protocol and Metrics; REFERENCE.md section 3).
 
-All in millimetres, in the camera frame of the observation, on the 21 joints of both hands:
-    MPJPE            mean over valid future frames, hands and joints of || J_pred - J_true ||
-    wrist MPJPE      the same on joint 0 only
-    finger-relative  the same after subtracting each hand's wrist from all its joints
-A window's error averages its valid (frame, hand) pairs; a score averages windows (windows with
-no valid future frame are left out and counted). The actor is stochastic: K samples per window
-(K = 8 in the paper). Best-of-K picks, per window, the sample with the lowest MPJPE against the
-ground truth: an oracle, reported as such, beside a choice without ground truth (the medoid:
-the sample closest on average to the other samples).
+All in millimetres, in the camera frame of the observation, on the 21 joints of both hands
+(ground truth and prediction both MANO joints). For one window and one sample, each valid
+(frame, hand) pair has
+    MPJPE            the mean over its 21 joints of || J_pred - J_true ||
+    wrist            || J_pred - J_true || of joint 0
+    finger-relative  the mean over joints 1-20 after subtracting the hand's wrist from each (the
+                     wrist's zero is not counted)
+and the window's value is the mean over its valid pairs; FDE is the MPJPE of each hand's last
+valid frame, averaged over the hands that have one. A score is the mean over windows (windows
+without a valid pair are left out and counted).
+
+The actor is stochastic: K samples per window (K = 8 in the paper). Best-of-K picks, per window,
+the sample with the lowest MPJPE against the ground truth and takes every other metric from
+that sample: an oracle, reported as such, beside the deployable choice (the medoid: the sample
+closest on average to the others, no ground truth) and the mean over samples.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-METRICS = ("mpjpe", "wrist", "finger_relative")
+METRICS = ("mpjpe", "wrist", "finger_relative", "fde")
+CHOICES = ("best_of_k", "deployable", "sample_mean")
 
 
 def sample_errors(pred: np.ndarray, truth: np.ndarray, valid: np.ndarray) -> dict[str, np.ndarray]:
@@ -25,16 +33,21 @@ def sample_errors(pred: np.ndarray, truth: np.ndarray, valid: np.ndarray) -> dic
     valid = np.asarray(valid, bool)
     if pred.shape[1:] != truth.shape:
         raise ValueError(f"predictions {pred.shape} do not match ground truth {truth.shape} (K, T, 2, 21, 3)")
-    distance = np.linalg.norm(pred - truth, axis=-1) * 1000  # (K, T, 2, 21)
-    relative = np.linalg.norm((pred - pred[..., :1, :]) - (truth - truth[..., :1, :]), axis=-1) * 1000
+    k = len(pred)
     count = valid.sum()
     if not count:
-        return {m: np.full(len(pred), np.nan) for m in METRICS}
-    w = valid.astype(np.float64)[None, :, :, None]
+        return {m: np.full(k, np.nan) for m in METRICS}
+    distance = np.linalg.norm(pred - truth, axis=-1) * 1000  # (K, T, 2, 21)
+    relative = np.linalg.norm((pred - pred[..., :1, :]) - (truth - truth[..., :1, :]), axis=-1)[..., 1:] * 1000
+    pair = distance.mean(-1)  # (K, T, 2): MPJPE of each (frame, hand)
+    w = valid.astype(np.float64)[None]
+    hands = [h for h in range(valid.shape[1]) if valid[:, h].any()]
+    last = {h: int(np.nonzero(valid[:, h])[0][-1]) for h in hands}
     return {
-        "mpjpe": (distance * w).sum(axis=(1, 2, 3)) / (count * 21),
-        "wrist": (distance[..., 0] * w[..., 0]).sum(axis=(1, 2)) / count,
-        "finger_relative": (relative * w).sum(axis=(1, 2, 3)) / (count * 21),
+        "mpjpe": (pair * w).sum(axis=(1, 2)) / count,
+        "wrist": (distance[..., 0] * w).sum(axis=(1, 2)) / count,
+        "finger_relative": (relative.mean(-1) * w).sum(axis=(1, 2)) / count,
+        "fde": np.mean([pair[:, last[h], h] for h in hands], axis=0),
     }
 
 
@@ -46,30 +59,40 @@ def medoid(pred: np.ndarray) -> int:
     return int(np.argmin(distances.sum(1)))
 
 
-def window_scores(pred: np.ndarray, truth: np.ndarray, valid: np.ndarray) -> dict[str, dict[str, float]]:
-    """One window's errors: best-of-K (oracle), the medoid sample, and the mean over samples."""
+def oracle_index(errors: dict[str, np.ndarray]) -> int:
+    """The best-of-K sample: the lowest MPJPE against the ground truth."""
+    return int(np.nanargmin(errors["mpjpe"])) if np.isfinite(errors["mpjpe"]).any() else 0
+
+
+def window_scores(pred: np.ndarray, truth: np.ndarray, valid: np.ndarray, deployable: int | None = None
+                  ) -> dict[str, dict[str, float]]:
+    """One window's errors: best-of-K (oracle), the deployable sample (the medoid unless given),
+    and the mean over samples."""
     errors = sample_errors(pred, truth, valid)
-    best, chosen = int(np.nanargmin(errors["mpjpe"])) if np.isfinite(errors["mpjpe"]).any() else 0, medoid(pred)
+    best = oracle_index(errors)
+    chosen = medoid(pred) if deployable is None else int(deployable)
     return {"best_of_k": {m: float(errors[m][best]) for m in METRICS},
-            "medoid": {m: float(errors[m][chosen]) for m in METRICS},
+            "deployable": {m: float(errors[m][chosen]) for m in METRICS},
             "sample_mean": {m: float(np.mean(errors[m])) for m in METRICS}}
+
+
+def mean_scores(rows: list[dict]) -> dict:
+    """The mean over windows of `window_scores` results (windows without a valid pair left out)."""
+    out = {}
+    for choice in CHOICES:
+        values = {m: [r[choice][m] for r in rows if np.isfinite(r[choice][m])] for m in METRICS}
+        out[choice] = {m: float(np.mean(v)) if v else None for m, v in values.items()}
+    out["windows"] = sum(1 for r in rows if np.isfinite(r["best_of_k"]["mpjpe"]))
+    out["windows_without_valid_frames"] = len(rows) - out["windows"]
+    return out
 
 
 def aggregate(scores: list[dict], tasks: list[str]) -> dict:
     """Mean over windows of `window_scores` results, overall and per task."""
-    def mean(rows: list[dict]) -> dict:
-        out = {}
-        for choice in ("best_of_k", "medoid", "sample_mean"):
-            values = {m: [r[choice][m] for r in rows if np.isfinite(r[choice][m])] for m in METRICS}
-            out[choice] = {m: float(np.mean(v)) if v else None for m, v in values.items()}
-        out["windows"] = sum(1 for r in rows if np.isfinite(r["best_of_k"]["mpjpe"]))
-        out["windows_without_valid_frames"] = len(rows) - out["windows"]
-        return out
-
     by_task: dict[str, list[dict]] = {}
     for score, task in zip(scores, tasks):
         by_task.setdefault(task, []).append(score)
-    return {"all": mean(scores), "per_task": {t: mean(rows) for t, rows in sorted(by_task.items())}}
+    return {"all": mean_scores(scores), "per_task": {t: mean_scores(rows) for t, rows in sorted(by_task.items())}}
 
 
 def constant_pose_baseline(current_joints: np.ndarray, horizon: int = 60) -> np.ndarray:

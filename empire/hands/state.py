@@ -41,3 +41,10 @@ def state_to_joints(hands: ManoJoints, state: torch.Tensor) -> torch.Tensor:
     """(..., 2, 21, 3) joints from (..., 2, 51) states, with a two-hand `ManoJoints` (left, right)."""
     joints = hands(state[..., 3:6], state[..., 6:51])
     return joints - joints[..., :1, :] + state[..., None, 0:3]
+
+
+def load_two_hands(mano_dir: str, num_pca_comps: int = 15) -> ManoJoints:
+    """The two-hand joints-only MANO (hand 0 = left) from a MANO folder (docs/HANDS.md)."""
+    from empire.hands.mano import load_mano
+
+    return ManoJoints([load_mano(mano_dir, side) for side in ("left", "right")], num_pca_comps)

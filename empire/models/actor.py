@@ -32,6 +32,7 @@ from empire.hands.representation import Representation, representation
 from empire.models import flow_matching
 
 HORIZON = 60  # future frames at 12 fps: 5 s
+COMPONENT_NAMES = ("left_wrist", "left_fingers", "right_wrist", "right_fingers")
 BUNDLE_FORMAT, BUNDLE_VERSION = "empire-actor", 2
 
 
@@ -147,7 +148,8 @@ class Actor(nn.Module):
         return representation(self.cfg.representation)
 
     def loss_components(self) -> list[slice]:
-        """Each hand's wrist and finger parts of the (2d,) action vector (the per-component loss)."""
+        """Each hand's wrist and finger parts of the (2d,) action vector (the per-component loss),
+        in the order of COMPONENT_NAMES."""
         rep, d = self.representation, self.action_dim // 2
         return [slice(h * d + part.start, h * d + part.stop) for h in range(2) for part in (rep.wrist, rep.fingers)]
 
@@ -196,13 +198,15 @@ class Actor(nn.Module):
     def loss(self, actions: torch.Tensor, mask: torch.Tensor, state: torch.Tensor, state_mask: torch.Tensor,
              plan_hidden: torch.Tensor, plan_mask: torch.Tensor, drop: torch.Tensor | None = None,
              generator: torch.Generator | None = None, repeats: int = 1, weighting: str = "flat",
-             tau: torch.Tensor | None = None, eps: torch.Tensor | None = None) -> torch.Tensor:
+             tau: torch.Tensor | None = None, eps: torch.Tensor | None = None, parts: dict | None = None
+             ) -> torch.Tensor:
         """L_act on normalised futures A* (B, T, D) with validity mask (B, T, D).
 
         `repeats` independent (tau, eps) draws per window share its plan encoding (`condition`);
         `drop` (B * repeats,) is the condition dropout (drawn when None). `weighting`: "flat"
         or "component" (`flow_matching.masked_loss`). `tau`, `eps` fix the draws (B * repeats
-        rows; the held-out loss uses fixed draws).
+        rows; the held-out loss uses fixed draws). A `parts` dict receives each component's mean
+        (`COMPONENT_NAMES`), for logging.
         """
         n = actions.shape[0] * repeats
         if drop is None:
@@ -216,8 +220,12 @@ class Actor(nn.Module):
         tau = flow_matching.sample_tau(n, actions.device, generator).to(actions.dtype) if tau is None else tau
         noisy = flow_matching.interpolate(actions, eps, tau)
         velocity = self(noisy, mask, tau, state, state_mask, z, padding)
-        components = self.loss_components() if weighting == "component" else None
-        return flow_matching.masked_loss(velocity, flow_matching.velocity_target(actions, eps), mask, components)
+        target = flow_matching.velocity_target(actions, eps)
+        if parts is not None:
+            parts.update(zip(COMPONENT_NAMES, flow_matching.component_means(velocity, target, mask,
+                                                                           self.loss_components())))
+        return flow_matching.masked_loss(velocity, target, mask,
+                                         self.loss_components() if weighting == "component" else None)
 
     @torch.no_grad()
     def sample(self, state: torch.Tensor, state_mask: torch.Tensor, plan_hidden: torch.Tensor, plan_mask: torch.Tensor,

@@ -34,6 +34,15 @@ def velocity_target(actions: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
     return actions - eps
 
 
+def component_means(velocity: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
+                    components: list[slice]) -> list[float]:
+    """Each component's masked mean squared error (for logging; NaN where nothing is valid)."""
+    with torch.no_grad():
+        error = (velocity.float() - target.float()) ** 2 * mask.float()
+        return [float(error[..., c].sum() / mask[..., c].float().sum()) if bool(mask[..., c].any()) else float("nan")
+                for c in components]
+
+
 def masked_loss(velocity: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
                 components: list[slice] | None = None) -> torch.Tensor:
     """The squared error over valid entries of (B, T, D) tensors.

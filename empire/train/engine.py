@@ -198,7 +198,12 @@ def train_loop_per_worker(loop: dict) -> None:
                 (Path(tmp) / STATE_FILE).write_text(json.dumps(state))
             ray.train.report(metrics, checkpoint=ray.train.Checkpoint.from_directory(tmp))
 
+    evaluated_at = [-1]
+
     def held_out() -> None:
+        if evaluated_at[0] == state["global_step"]:  # the last step may be a multiple of eval_every_steps
+            return
+        evaluated_at[0] = state["global_step"]
         engine.module.eval()
         with torch.no_grad():
             metrics = task.evaluate(engine, ctx, state["global_step"])

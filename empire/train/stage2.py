@@ -29,6 +29,7 @@ from torch import nn
 
 from empire.config import config_to_dict
 from empire.hands.representation import mirror_states, representation
+from empire.hands.state import load_two_hands
 from empire.train.engine import Task, WorkerContext, parameter_groups
 
 WINDOW_COLUMNS = ["window_id", "split", "task", "image_jpeg", "fov", "depth_features", "depth_shape", "caption",
@@ -166,12 +167,13 @@ class Stage2Task(Task):
     name = "stage2"
 
     def __init__(self, cfg, out: Path, planner_bundle: str, fingerprint: str, statistics: dict,
-                 cached_hidden: bool, eval_rows: list[dict], final_rows: list[dict], mano_dir: str | None,
-                 plan_dim: int):
+                 cached_hidden: bool, held_out: list[dict], mano_dir: str | None, plan_dim: int):
         super().__init__(cfg, out)
         self.planner_bundle, self.fingerprint, self.statistics = planner_bundle, fingerprint, statistics
-        self.cached_hidden, self.eval_rows, self.final_rows = cached_hidden, eval_rows, final_rows
+        self.cached_hidden, self.held_out = cached_hidden, held_out  # held-out shard pairs, read on the workers
         self.mano_dir, self.plan_dim = mano_dir, plan_dim
+        self.eval_rows: list[dict] = []
+        self.final_rows: list[dict] = []
         self.columns = WINDOW_COLUMNS
 
     def bundle_path(self) -> Path:
@@ -204,6 +206,11 @@ class Stage2Task(Task):
             self.planner.requires_grad_(False)
         elif self.stage.plan_source == "annotated":
             raise ValueError("stage2.plan_source=annotated needs the planner to encode the annotated plans")
+        stage = self.stage
+        limit = max(stage.eval_windows, stage.final_eval_windows) if stage.final_eval_windows else None
+        rows = joined_rows(self.held_out, EVAL_COLUMNS, self.cached_hidden, limit) if self.held_out else []
+        self.eval_rows = rows[:stage.eval_windows]
+        self.final_rows = rows[:stage.final_eval_windows] if stage.final_eval_windows else rows
 
     def plan_ids(self, rows: list[dict]) -> list:
         import torch
@@ -257,8 +264,9 @@ class Stage2Task(Task):
         return {k: v.to(self.device) for k, v in batch.items()}
 
     def loss(self, engine, batch: dict):
-        loss = engine(**batch, repeats=self.stage.repeats, weighting=self.stage.loss_weighting)
-        return loss, {}
+        parts: dict[str, float] = {}
+        loss = engine(**batch, repeats=self.stage.repeats, weighting=self.stage.loss_weighting, parts=parts)
+        return loss, {k: v for k, v in parts.items() if v == v}  # NaN: a hand absent from the whole batch
 
     def fixed_draws(self, batch: dict, seed: int):
         import torch
@@ -329,7 +337,7 @@ class Stage2Task(Task):
 
         from empire.eval.motion import aggregate, constant_pose_baseline, window_scores
 
-        hands = two_hand_joints(self.mano_dir, self.cfg.hands.num_pca_comps)
+        hands = load_two_hands(self.mano_dir, self.cfg.hands.num_pca_comps)
         k, sampling = self.cfg.eval.num_samples, self.cfg.actor
         scores = {"plan": [], "null_condition": [], "constant_pose": []}
         generator = torch.Generator(device=self.device).manual_seed(self.cfg.train.seed)
@@ -342,34 +350,29 @@ class Stage2Task(Task):
                                  generator=generator, null=kind == "null_condition")
                 joints = self.joints(hands, z, chunk)  # (B, K, 60, 2, 21, 3)
                 for row, pred in zip(chunk, joints):
-                    scores[kind].append(window_scores(pred, row["joints"][1:], row["valid"][1:]))
+                    scores[kind].append(window_scores(pred, row["joints"][1:], scored(row)))
             for row in chunk:
                 still = constant_pose_baseline(row["joints"][0], len(row["joints"]) - 1)
-                scores["constant_pose"].append(window_scores(still, row["joints"][1:], row["valid"][1:]))
+                scores["constant_pose"].append(window_scores(still, row["joints"][1:], scored(row)))
         tasks = [r["task"] for r in rows]
         return {"k": k, "euler_steps": sampling.euler_steps, "cfg_scale": sampling.cfg_scale, "unit": "mm",
                 **{kind: aggregate(s, tasks) for kind, s in scores.items()},
-                "choices": "best_of_k = oracle (lowest MPJPE against ground truth); medoid = deployable; "
-                           "sample_mean = the mean error of the K samples"}
+                "choices": "best_of_k = oracle (lowest MPJPE against ground truth); deployable = the medoid; "
+                           "sample_mean = the mean error of the K samples",
+                "frames": "future frames of each hand tracked then and at the observation (the constant pose "
+                          "of a hand not tracked now is undefined), the same for every row"}
 
     def joints(self, hands, z, rows: list[dict]) -> np.ndarray:
         """Normalised samples (B, K, 60, 2d) -> 21 joints per hand (B, K, 60, 2, 21, 3), metres."""
-        import torch
+        from empire.inference import trajectories
 
-        from empire.hands.state import state_to_joints
-
-        b, k = z.shape[:2]
-        actions = self.normaliser.denormalise(z.float().cpu()).numpy()  # (B, K, 60, 2, d)
-        s0 = np.stack([r["states"][0] for r in rows])[:, None].repeat(k, 1)
-        v0 = np.stack([r["valid"][0] for r in rows])[:, None].repeat(k, 1)
-        poses = self.representation.decode(s0, v0, actions)  # (B, K, 60, 2, 51)
-        with torch.no_grad():
-            return state_to_joints(hands, torch.from_numpy(poses).float()).numpy()
+        s0 = np.stack([r["states"][0] for r in rows])
+        v0 = np.stack([r["valid"][0] for r in rows])
+        return trajectories(self.normaliser, self.representation, hands, z, s0, v0)[1]
 
 
-def two_hand_joints(mano_dir: str, num_pca_comps: int):
-    from empire.hands.fit import SIDES
-    from empire.hands.kinematics import ManoJoints
-    from empire.hands.mano import load_mano
+def scored(row: dict) -> np.ndarray:
+    """(60, 2) the (frame, hand) pairs eval.json scores: tracked in that frame and at the observation."""
+    return row["valid"][1:] & row["valid"][:1]
 
-    return ManoJoints([load_mano(mano_dir, side) for side in SIDES], num_pca_comps)
+

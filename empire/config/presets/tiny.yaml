@@ -77,6 +77,6 @@ plan_cache:
   batch_size: 8
   keep_hidden: true
 eval:
-  num_samples: 4
+  num_samples: 8            # the paper's K (the tiny actor samples 8 in milliseconds)
 annotate:
   part_windows: 8
