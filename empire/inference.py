@@ -10,8 +10,8 @@ depth encoder. It maps a batch of observations in the window-row format (docs/DA
 `image_jpeg` (JPEG bytes or an RGB array), `fov`, `caption`, optionally `depth_features`, and
 the current state `states[0]` with `valid[0]`, or `state` (2, 51) with `state_valid` (2,)) to a
 `Forecast`: the plans, H_plan, K trajectories as MANO states and joints, the deployable choice
-(the medoid: no ground truth) and the seconds spent in each stage. The device/dtype rule is
-written once here: bf16 on CUDA when asked, fp32 on the CPU.
+(the medoid: no ground truth) and the seconds spent in each stage. `PlanDecoder`, the batched
+planner decoding, is also the plan cache's; the device/dtype rule is `empire.device`.
 """
 
 from __future__ import annotations
@@ -29,19 +29,12 @@ from empire.eval.motion import medoid
 from empire.hands.representation import representation
 from empire.hands.state import state_to_joints
 from empire.models.actor import load_actor
+from empire.device import device_and_dtype
 from empire.models.planner import Planner, PlanOutput
-
-STAGES = ("preprocess", "depth", "plan", "actor", "joints")
 
 
 class BundleMismatch(ValueError):
     """An actor bundle trained against another planner than the one given."""
-
-
-def device_and_dtype(device: str | torch.device | None = None, bf16: bool = True) -> tuple[torch.device, torch.dtype | None]:
-    """CUDA when there is one (unless told), bf16 there when asked; fp32 (None) on the CPU."""
-    device = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return device, (torch.bfloat16 if bf16 and device.type == "cuda" else None)
 
 
 @dataclass
@@ -67,11 +60,29 @@ def trajectories(normaliser, rep, hands, samples: torch.Tensor, state: np.ndarra
     return states, joints
 
 
+class PlanDecoder:
+    """The frozen planner's batched greedy decoding (the plan cache, evaluation and serving)."""
+
+    def __init__(self, planner: Planner, processor, device: torch.device):
+        self.planner, self.processor, self.device = planner, processor, device
+
+    @classmethod
+    def load(cls, bundle: str | Path, device: str | torch.device | None = None, bf16: bool = True) -> PlanDecoder:
+        device, dtype = device_and_dtype(device, bf16)
+        planner, processor, _ = Planner.from_pretrained(bundle, dtype=dtype, device=device)
+        return cls(planner, processor, device)
+
+    @torch.no_grad()
+    def __call__(self, rows: list[dict], keep_hidden: bool = True, max_new_tokens: int | None = None) -> PlanOutput:
+        """Greedy plans (and H_plan, kept in the same pass) of a batch in one `generate` call."""
+        batch = {k: v.to(self.device) for k, v in self.processor(rows, with_plans=False).items()}
+        return self.planner.generate(batch, self.processor, max_new_tokens=max_new_tokens, keep_hidden=keep_hidden)
+
+
 class PlanThenAct:
-    def __init__(self, planner: Planner, processor, actor, normaliser, hands, device: torch.device,
-                 depth_encoder=None, info: dict | None = None):
-        self.planner, self.processor, self.actor, self.normaliser = planner, processor, actor, normaliser
-        self.hands, self.device, self.depth_encoder = hands, device, depth_encoder
+    def __init__(self, decoder: PlanDecoder, actor, normaliser, hands, depth_encoder=None, info: dict | None = None):
+        self.decoder, self.planner, self.device = decoder, decoder.planner, decoder.device
+        self.actor, self.normaliser, self.hands, self.depth_encoder = actor, normaliser, hands, depth_encoder
         self.representation = representation(actor.cfg.representation)
         self.info = info or {}
 
@@ -80,25 +91,24 @@ class PlanThenAct:
              depth_model: str | None = None, device: str | torch.device | None = None, bf16: bool = True) -> PlanThenAct:
         from empire.hands.state import load_two_hands
 
-        device, dtype = device_and_dtype(device, bf16)
         planner_bundle, actor_bundle = Path(planner_bundle), Path(actor_bundle)
         meta = json.loads((actor_bundle / "actor.json").read_text()) if (actor_bundle / "actor.json").exists() else {}
         fingerprint = planner_fingerprint(planner_bundle)
         if meta.get("planner_fingerprint") not in (None, fingerprint):
             raise BundleMismatch(f"actor {actor_bundle} was trained against planner {meta['planner_fingerprint']} "
                                  f"({meta.get('planner')}), not {planner_bundle} ({fingerprint}); pass that planner")
-        planner, processor, _ = Planner.from_pretrained(planner_bundle, dtype=dtype, device=device)
-        actor, normaliser = load_actor(actor_bundle, device)
+        decoder = PlanDecoder.load(planner_bundle, device, bf16)
+        actor, normaliser = load_actor(actor_bundle, decoder.device)
         encoder = None
         if depth_model:
             from empire.depth import DepthFeatureEncoder
 
-            cfg = planner.cfg
-            encoder = DepthFeatureEncoder(str(depth_model), cfg.depth_grid, cfg.depth_layer, device)
+            cfg = decoder.planner.cfg
+            encoder = DepthFeatureEncoder(str(depth_model), cfg.depth_grid, cfg.depth_layer, decoder.device)
         info = {"planner": str(planner_bundle), "planner_fingerprint": fingerprint, "actor": str(actor_bundle),
-                "representation": actor.cfg.representation, "mano_dir": str(mano_dir), "device": str(device),
-                "dtype": str(dtype or torch.float32)}
-        return cls(planner, processor, actor, normaliser, load_two_hands(str(mano_dir)), device, encoder, info)
+                "representation": actor.cfg.representation, "mano_dir": str(mano_dir), "device": str(decoder.device),
+                "dtype": str(next(decoder.planner.parameters()).dtype)}
+        return cls(decoder, actor, normaliser, load_two_hands(str(mano_dir)), encoder, info)
 
     # ---- the stages
     def depth(self, rows: list[dict]) -> list[dict]:
@@ -117,12 +127,6 @@ class PlanThenAct:
             rgb = decode_jpeg(image) if isinstance(image, (bytes, bytearray)) else np.asarray(image)
             rows[i]["depth_features"] = self.depth_encoder(rgb[None])[0]
         return rows
-
-    @torch.no_grad()
-    def plan(self, rows: list[dict], keep_hidden: bool = True, max_new_tokens: int | None = None) -> PlanOutput:
-        """Greedy plans (and H_plan) of a batch in one `generate` call."""
-        batch = {k: v.to(self.device) for k, v in self.processor(rows, with_plans=False).items()}
-        return self.planner.generate(batch, self.processor, max_new_tokens=max_new_tokens, keep_hidden=keep_hidden)
 
     def current_state(self, rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
         """(B, 2, 51) s_0 and (B, 2) its validity."""
@@ -167,7 +171,7 @@ class PlanThenAct:
         lap("preprocess")
         rows = self.depth(rows)
         lap("depth")
-        plans = self.plan(rows)
+        plans = self.decoder(rows)
         lap("plan")
         generator = torch.Generator(device=self.device).manual_seed(seed) if seed is not None else None
         samples = self.act(rows, plans.hidden, k, steps, cfg_scale, generator)

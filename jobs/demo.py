@@ -20,8 +20,11 @@ Steps (each resumable: a rerun reuses what is already written):
   7. Stage II (jobs/stage2.py): the actor trained on those plans by Ray Train + DeepSpeed,
      exported under OUT/stage2/actor, its held-out flow loss and K-sample MPJPE beside the
      constant pose and the null condition (OUT/stage2/eval.json);
-  8. a summary (`summary.json`) and an MLflow run with the counts.
-Later stages (evaluation, serving) extend this job.
+  8. the evaluation (jobs/evaluate.py) of planner + actor on the held-out windows: best-of-K
+     (oracle) and deployable MPJPE, wrist, finger-relative and FDE beside the constant pose, per
+     task, predictions, plots and renders under OUT/evaluation;
+  9. a summary (`summary.json`) and an MLflow run with the counts.
+Serving extends this job next.
 """
 
 from __future__ import annotations
@@ -44,6 +47,8 @@ from annotate import annotate  # jobs/ is this script's folder
 from build_dataset import build
 from plan_cache import plan_cache
 from stage1 import stage1
+from evaluate import evaluate
+from evaluate import summary_line as evaluation_line
 from stage2 import stage2, summary_line
 
 logger = logging.getLogger("empire.demo")
@@ -127,6 +132,12 @@ def main(argv: list[str] | None = None) -> dict:
                                 args.out / "plan_cache", str(mano_dir))
             summary["stage2"] = {"bundle": str(args.out / "stage2" / "actor"), "line": summary_line(evaluation),
                                  **{k: evaluation[k] for k in ("windows", "flow_loss") if k in evaluation}}
+            metrics = evaluate(ann_cfg, args.out / "annotated", args.out / "stage1" / "planner",
+                               args.out / "stage2" / "actor", str(mano_dir), args.out / "evaluation")
+            summary["evaluation"] = {"path": str(args.out / "evaluation"), "line": evaluation_line(metrics),
+                                     **{k: metrics[k] for k in ("mpjpe_mm", "num_windows", "k", "s_per_window")},
+                                     "deployable_mpjpe_mm": metrics["deployable"]["mpjpe_mm"],
+                                     "constant_pose_mpjpe_mm": metrics["constant_pose"]["mpjpe_mm"]}
             if "motion" in evaluation:
                 summary["stage2"]["mpjpe_mm"] = {k: evaluation["motion"][k]["all"]["deployable" if k != "constant_pose"
                                                                                    else "best_of_k"]["mpjpe"]
@@ -140,7 +151,7 @@ def main(argv: list[str] | None = None) -> dict:
         mlflow.log_metrics({f"dataset.{k}": v for k, v in manifest["counts"].items() if isinstance(v, int)})
         if "stage2" in summary and "mpjpe_mm" in summary["stage2"]:
             mlflow.log_metrics({f"stage2.mpjpe_mm.{k}": v for k, v in summary["stage2"]["mpjpe_mm"].items()})
-        for stage in ("annotation", "plan_cache"):
+        for stage in ("annotation", "plan_cache", "evaluation"):
             if stage in summary:
                 mlflow.log_metrics({f"{stage}.{k}": v for k, v in summary[stage].items() if isinstance(v, (int, float))})
         for side, stats in manifest["fit_error_mm"].items():
@@ -177,6 +188,9 @@ def main(argv: list[str] | None = None) -> dict:
     if "stage2" in summary:
         print(f"Stage II actor: {summary['stage2']['bundle']}")
         print(summary["stage2"]["line"])
+    if "evaluation" in summary:
+        e = summary["evaluation"]
+        print(f"{e['line']}\n  table: {e['path']}/metrics.json, per_task.csv, plots/, renders/")
     print(f"summary: {args.out / 'summary.json'}; MLflow run {summary['mlflow_run_id']}")
     return summary
 

@@ -158,6 +158,26 @@ def plan_cache(tmp_path_factory, annotated_dataset, planner_bundle) -> Path:
     return out
 
 
+@pytest.fixture(scope="session")
+def actor_bundle(tmp_path_factory, planner_bundle, annotated_dataset):
+    """A random-initialised tiny actor saved as a Stage II bundle, trained "against" planner_bundle."""
+    import json
+
+    import torch
+
+    from empire.data.plan_cache import planner_fingerprint
+    from empire.models.actor import Actor, save_actor
+
+    cfg = load_config("tiny")
+    torch.manual_seed(0)
+    actor = Actor(cfg.actor, plan_dim=cfg.planner.text_hidden_size)
+    with torch.no_grad():  # leave the zero-initialised output: samples must depend on the inputs
+        actor.out.weight.normal_(0, 0.02)
+    statistics = json.loads((annotated_dataset / "statistics.json").read_text())
+    return save_actor(actor, tmp_path_factory.mktemp("actor") / "actor", {**statistics, "representation": "absolute"},
+                      extra={"planner_fingerprint": planner_fingerprint(planner_bundle)})
+
+
 def stop_after_first_checkpoint(ray_cli: str, address: str, started, snapshot: Path, timeout: float = 600) -> int:
     """A job submitted with --no-wait (`started`: its `ray job submit` result) is stopped with
     `ray job stop` once Ray Train registered its first checkpoint; returns that checkpoint's step."""

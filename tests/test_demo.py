@@ -17,11 +17,11 @@ def _run_demo(out, *extra):
 
 def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     out = tmp_path / "demo"
-    overrides = ["data.synthetic.recordings=2", "data.synthetic.width=96", "data.synthetic.height=54",
+    overrides = ["data.synthetic.recordings=3", "data.synthetic.width=96", "data.synthetic.height=54",
                  "stage1.max_steps=10", "stage2.max_steps=10"]  # learning is tested elsewhere; here the chain runs
     done = _run_demo(out, *overrides)
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["recordings_seen"] == 2 and summary["windows"] >= 2
+    assert summary["recordings_seen"] == 3 and summary["windows"] >= 2
     assert summary["annotated_windows_missing"] == [] and summary["unannotated_windows"] == []
     assert f"{summary['windows']} windows" in done.stdout
     assert (out / "config.yaml").exists()
@@ -43,6 +43,9 @@ def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     assert (out / "stage2" / "actor" / "actor.json").exists() and "Stage II actor:" in done.stdout
     assert stage2["windows"] == summary["dataset"]["windows_by_split"]["test"]
     assert set(stage2["mpjpe_mm"]) == {"plan", "null_condition", "constant_pose"} and stage2["line"] in done.stdout
+    evaluation = summary["evaluation"]
+    assert evaluation["num_windows"] == summary["dataset"]["windows_by_split"]["test"] and evaluation["k"] == 8
+    assert evaluation["line"] in done.stdout and (out / "evaluation" / "metrics.json").exists()
 
     import mlflow
 
@@ -64,14 +67,28 @@ def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     assert "Stage I already finished" in done.stderr
     assert "already cached; skipped" in done.stderr
     assert "Stage II already finished" in done.stderr
+    assert "already evaluated; skipped" in done.stderr
     stage1_run = json.loads((out / "stage1" / "mlflow_run.json").read_text())["run_id"]
     assert mlflow.get_run(stage1_run).data.metrics["eval.planner.windows"] == stage1["planner"]["windows"]
 
 
-def test_demo_on_the_real_sample(tmp_path, sample_root):
+def test_demo_on_the_real_sample(tmp_path, sample_root, planner_bundle, actor_bundle, mano_dir):
     out = tmp_path / "demo"
     done = _run_demo(out, "--data-root", str(sample_root))
     summary = json.loads((out / "summary.json").read_text())
     assert summary["windows"] == 2 and summary["recordings_skipped"] == 4
     assert summary["dataset"]["windows_written"] == 2
     assert "has no video (1.mp4 is missing)" in done.stdout
+
+    # The evaluation runs on the real windows, with renders on the observation and the video.
+    sys.path.insert(0, str(REPO / "jobs"))
+    from evaluate import evaluate
+
+    from empire.config import load_config
+
+    split = sample_root.name  # splits are folder names
+    metrics = evaluate(load_config("tiny", [f"eval.splits=[{split}]"]), out / "dataset", planner_bundle, actor_bundle,
+                       str(mano_dir), tmp_path / "eval")
+    assert metrics["num_windows"] == 2 and metrics["mpjpe_mm"] > 0
+    renders = sorted(p.name for p in (tmp_path / "eval" / "renders").glob("*.png"))
+    assert len(renders) == 4 and sum(name.endswith("_video.png") for name in renders) == 2, renders

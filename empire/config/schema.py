@@ -256,6 +256,24 @@ class Stage2Config(StageConfig):
 
 
 @dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation protocol (paper, Experiment, Evaluation Protocol and Metrics)."""
+
+    num_samples: int = 8  # K samples per window (best-of-K and the deployable choice)
+    euler_steps: int = 4
+    cfg_scale: float = 0.0  # classifier-free guidance (0 = off; the public script: 10 steps, 5)
+    splits: tuple[str, ...] = ()  # empty: data.test_splits
+    resources: Resources = field(default_factory=Resources)  # inference actors of jobs/evaluate.py
+    bf16: bool = True  # on GPU
+    batch_size: int = 16  # windows per planner/actor call
+    renders: int = 4  # windows drawn as PNG (observation and later video frames)
+    seed: int = 0
+    # Another method's predictions (jobs/evaluate.py --predictions): the paper's Being-H0 options.
+    anchor_wrist: bool = False  # move each hand's first valid wrist onto the ground truth
+    joint_order: tuple[int, ...] = ()  # their joint j is our joint joint_order[j] (empty: ours, OpenPose)
+
+
+@dataclass(frozen=True)
 class PlanCacheConfig:
     """The frozen Stage-I planner's predicted plan per window, Stage II's condition (jobs/plan_cache.py)."""
 
@@ -277,14 +295,6 @@ class ServeConfig:
     port: int = 8000
     planner_replicas: int = 1
     actor_replicas: int = 1
-
-
-@dataclass(frozen=True)
-class EvalConfig:
-    """Evaluation protocol (paper, Experiment, Evaluation Protocol and Metrics)."""
-
-    num_samples: int = 8
-    euler_steps: int = 4
 
 
 @dataclass(frozen=True)

@@ -68,13 +68,12 @@ class PlanStage:
                  threads: int = 0, max_new_tokens: int | None = None):
         import torch
 
-        from empire.models.planner import Planner
+        from empire.inference import PlanDecoder
 
         if threads:
             torch.set_num_threads(threads)
-        self.device = torch.device("cuda" if use_gpu and torch.cuda.is_available() else "cpu")
-        dtype = torch.bfloat16 if bf16 and self.device.type == "cuda" else None
-        self.planner, self.processor, _ = Planner.from_pretrained(bundle, dtype=dtype, device=self.device)
+        self.decoder = PlanDecoder.load(bundle, "cuda" if use_gpu and torch.cuda.is_available() else "cpu", bf16)
+        self.planner = self.decoder.planner
         self.keep_hidden = keep_hidden
         self.max_new_tokens = max_new_tokens
 
@@ -82,10 +81,7 @@ class PlanStage:
         """Plans for decoded window rows (`empire.data.schema.decode_row`); raises on bad input."""
         import torch
 
-        with torch.no_grad():
-            batch = {k: v.to(self.device) for k, v in self.processor(rows, with_plans=False).items()}
-            out = self.planner.generate(batch, self.processor, max_new_tokens=self.max_new_tokens,
-                                        keep_hidden=self.keep_hidden)
+        out = self.decoder(rows, keep_hidden=self.keep_hidden, max_new_tokens=self.max_new_tokens)
         records = []
         for i, row in enumerate(rows):
             hidden = None

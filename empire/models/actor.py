@@ -92,15 +92,41 @@ def _modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torc
     return x * (1 + scale[:, None]) + shift[:, None]
 
 
+class Attention(nn.Module):
+    """Multi-head attention on `F.scaled_dot_product_attention`: causal without a mask tensor
+    (self-attention), or with a key mask broadcast over queries and heads (cross-attention).
+    nn.MultiheadAttention expands masks to (B * heads, q, k) floats on every call, which costs
+    more than the tiny actor's matmuls and grows with the batch of K samples."""
+
+    def __init__(self, width: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.q = nn.Linear(width, width)
+        self.kv = nn.Linear(width, 2 * width)
+        self.out = nn.Linear(width, width)
+
+    def forward(self, x: torch.Tensor, context: torch.Tensor | None = None, key_padding: torch.Tensor | None = None
+                ) -> torch.Tensor:
+        b, n, w = x.shape
+        causal = context is None
+        context = x if causal else context
+        split = lambda t: t.view(b, t.shape[1], self.heads, w // self.heads).transpose(1, 2)  # noqa: E731
+        q = split(self.q(x))
+        k, v = (split(t) for t in self.kv(context).chunk(2, dim=-1))
+        mask = None if key_padding is None else ~key_padding[:, None, None, :]  # True = attended
+        y = nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal)
+        return self.out(y.transpose(1, 2).reshape(b, n, w))
+
+
 class ActorBlock(nn.Module):
     """Causal self-attention, cross-attention to Z_plan, MLP; each adaLN-Zero modulated."""
 
     def __init__(self, width: int, heads: int, mlp_ratio: float = 4.0):
         super().__init__()
         self.norm1 = nn.LayerNorm(width, elementwise_affine=False, eps=1e-6)
-        self.self_attn = nn.MultiheadAttention(width, heads, batch_first=True)
+        self.self_attn = Attention(width, heads)
         self.norm2 = nn.LayerNorm(width, elementwise_affine=False, eps=1e-6)
-        self.cross_attn = nn.MultiheadAttention(width, heads, batch_first=True)
+        self.cross_attn = Attention(width, heads)
         self.norm3 = nn.LayerNorm(width, elementwise_affine=False, eps=1e-6)
         hidden = int(width * mlp_ratio)
         self.mlp = nn.Sequential(nn.Linear(width, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, width))
@@ -110,13 +136,10 @@ class ActorBlock(nn.Module):
         nn.init.zeros_(self.modulation[1].weight)
         nn.init.zeros_(self.modulation[1].bias)
 
-    def forward(self, x: torch.Tensor, c: torch.Tensor, plan: torch.Tensor, plan_padding: torch.Tensor,
-                causal: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, c: torch.Tensor, plan: torch.Tensor, plan_padding: torch.Tensor) -> torch.Tensor:
         s1, c1, g1, s2, c2, g2, s3, c3, g3 = self.modulation(c).chunk(9, dim=-1)
-        h = _modulate(self.norm1(x), s1, c1)
-        x = x + g1[:, None] * self.self_attn(h, h, h, attn_mask=causal, need_weights=False)[0]
-        h = _modulate(self.norm2(x), s2, c2)
-        x = x + g2[:, None] * self.cross_attn(h, plan, plan, key_padding_mask=plan_padding, need_weights=False)[0]
+        x = x + g1[:, None] * self.self_attn(_modulate(self.norm1(x), s1, c1))  # causal: [s_0; frames]
+        x = x + g2[:, None] * self.cross_attn(_modulate(self.norm2(x), s2, c2), plan, plan_padding)
         return x + g3[:, None] * self.mlp(_modulate(self.norm3(x), s3, c3))
 
 
@@ -187,10 +210,8 @@ class Actor(nn.Module):
         keep = (~plan_padding).to(plan.dtype)[..., None]
         plan_mean = (plan * keep).sum(1) / keep.sum(1).clamp(min=1.0)
         c = self.time_in(timestep_embedding(tau, 256).to(x.dtype)) + plan_mean
-        length = x.shape[1]
-        causal = torch.ones(length, length, dtype=torch.bool, device=x.device).triu(1)  # True = not attended
         for block in self.blocks:
-            x = block(x, c, plan, plan_padding, causal)
+            x = block(x, c, plan, plan_padding)
         shift, scale = self.final_modulation(c).chunk(2, dim=-1)
         return self.out(_modulate(self.final_norm(x), shift, scale))[:, 1:]
 

@@ -1,7 +1,7 @@
 """The training engine both stages run on: Ray Train workers, each a DeepSpeed engine.
 
-A stage is a `Task`: its columns, its trainable module and parameter groups, its batch, its
-loss, its held-out measure and its export. Everything else is here, written once:
+A stage is a `Task`: its trainable module and parameter groups, its batch, its loss, its
+held-out measure and its export (the job gives it its Ray Data stream). Everything else is here, written once:
 
 - worker set-up (ranks, device, dtype) and `deepspeed.initialize` (ZeRO `train.zero_stage`,
   AdamW over the task's parameter groups, clipping, the accumulation the global batch needs);
@@ -50,7 +50,6 @@ class Task:
     """What a stage supplies to the engine. Methods run on every worker unless they say not."""
 
     name = "task"  # also the Ray Train run name: OUT/ray/<name>/
-    columns: list[str] = []
 
     def __init__(self, cfg, out: Path):
         self.cfg, self.out = cfg, Path(out)
@@ -132,13 +131,14 @@ def worker_context(train, use_gpu: bool) -> WorkerContext:
     import ray.train
     import torch
 
+    from empire.device import device_and_dtype
+
     ctx = ray.train.get_context()
     rank, world = ctx.get_world_rank(), ctx.get_world_size()
     for key, value in {"RANK": rank, "LOCAL_RANK": ctx.get_local_rank(), "WORLD_SIZE": world}.items():
         os.environ.setdefault(key, str(value))  # DeepSpeed reads these; the process group exists already
     on_gpu = use_gpu and torch.cuda.is_available()
-    device = torch.device("cuda", ctx.get_local_rank()) if on_gpu else torch.device("cpu")
-    dtype = torch.bfloat16 if on_gpu and train.bf16 else None  # half the memory per worker
+    device, dtype = device_and_dtype(torch.device("cuda", ctx.get_local_rank()) if on_gpu else "cpu", train.bf16)
     return WorkerContext(rank, world, ctx.get_local_rank(), device, dtype)
 
 

@@ -21,11 +21,11 @@ def split_files(dataset: Path, splits) -> list[str]:
     return [str(f) for s in splits for f in sorted((dataset / "windows" / s).glob("*.parquet"))]
 
 
-def held_out_rows(dataset: Path, cfg, limit: int | None = None, columns: list[str] = TRAIN_COLUMNS) -> list[dict]:
+def held_out_rows(dataset: Path, cfg, limit: int | None = None) -> list[dict]:
     from empire.data.schema import load_windows
 
     rows = [r for s in cfg.data.test_splits if (dataset / "windows" / s).exists()
-            for r in load_windows(dataset, split=s, columns=columns)]
+            for r in load_windows(dataset, split=s, columns=TRAIN_COLUMNS)]
     return rows[:limit] if limit else rows
 
 
@@ -65,7 +65,6 @@ def score_plans(predicted: list[str], rows: list[dict], dataset: Path, cfg) -> d
 
 class Stage1Task(Task):
     name = "stage1"
-    columns = TRAIN_COLUMNS
 
     def __init__(self, cfg, out: Path, dataset: Path, base: str, statistics: dict, eval_rows: list[dict]):
         super().__init__(cfg, out)

@@ -174,7 +174,6 @@ class Stage2Task(Task):
         self.mano_dir, self.plan_dim = mano_dir, plan_dim
         self.eval_rows: list[dict] = []
         self.final_rows: list[dict] = []
-        self.columns = WINDOW_COLUMNS
 
     def bundle_path(self) -> Path:
         return self.out / "actor"
@@ -338,7 +337,7 @@ class Stage2Task(Task):
         from empire.eval.motion import aggregate, constant_pose_baseline, window_scores
 
         hands = load_two_hands(self.mano_dir, self.cfg.hands.num_pca_comps)
-        k, sampling = self.cfg.eval.num_samples, self.cfg.actor
+        k, sampling = self.cfg.eval.num_samples, self.cfg.eval  # the evaluation protocol's K, steps, guidance
         scores = {"plan": [], "null_condition": [], "constant_pose": []}
         generator = torch.Generator(device=self.device).manual_seed(self.cfg.train.seed)
         for start in range(0, len(rows), 16):

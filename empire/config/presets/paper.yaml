@@ -95,9 +95,15 @@ plan_cache:                # the frozen planner's plan for every training window
   bf16: true
   batch_size: 32
   keep_hidden: false       # Stage II re-encodes prefix + cached plan (the paper's H)
-eval:
-  num_samples: 8            # best-of-K
-  euler_steps: 4
+eval:                       # the paper's protocol: K = 8, 4 Euler steps, best-of-8 (oracle) beside the deployable medoid
+  num_samples: 8
+  euler_steps: 4            # the public evaluation script: 10 steps with cfg_scale 5
+  cfg_scale: 0.0
+  splits: []                # = data.test_splits
+  resources: {workers: 8, cpus: 1.0, gpus: 1}
+  bf16: true
+  batch_size: 16
+  renders: 16
 annotate:
   backend: sidecar
   caption_model: Qwen/Qwen2.5-VL-7B-Instruct       # captions and plans, frames at 3 fps

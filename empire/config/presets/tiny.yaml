@@ -78,5 +78,7 @@ plan_cache:
   keep_hidden: true
 eval:
   num_samples: 8            # the paper's K (the tiny actor samples 8 in milliseconds)
+  resources: {workers: 1, cpus: 0.5, gpus: 0}
+  batch_size: 8
 annotate:
   part_windows: 8

@@ -1,0 +1,66 @@
+"""The evaluation's batch stage: window rows -> prediction records (a Ray Data actor or a plain callable).
+
+Loads the models once (`empire.inference.PlanThenAct`); each batch is planned in one `generate`
+call and sampled K times per window from its one plan encoding. A batch that fails is retried
+row by row, so a bad window is quarantined with its reason (the `error` column) and the others
+are still scored.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+
+from empire.eval.motion import METRICS
+from empire.eval.predictions import ARRAYS, SCHEMA, STAGES, records_to_table, window_record
+
+STAGE_SCHEMA = SCHEMA.append(pa.field("error", pa.string()))
+INPUT_COLUMNS = ["window_id", "split", "task", "image_jpeg", "fov", "depth_features", "depth_shape", "caption",
+                 "states", "valid", "joints", "arkit_joints"]
+
+
+class EvaluateStage:
+    def __init__(self, planner: str, actor: str, mano_dir: str, depth_model: str | None = None, k: int = 8,
+                 steps: int | None = None, cfg_scale: float | None = None, seed: int = 0, use_gpu: bool = False,
+                 bf16: bool = True, threads: int = 0):
+        import torch
+
+        from empire.inference import PlanThenAct
+
+        if threads:
+            torch.set_num_threads(threads)
+        device = "cuda" if use_gpu and torch.cuda.is_available() else "cpu"
+        self.model = PlanThenAct.load(planner, actor, mano_dir, depth_model, device=device, bf16=bf16)
+        self.k, self.steps, self.cfg_scale, self.seed = k, steps, cfg_scale, seed
+
+    def predict(self, rows: list[dict]) -> list[dict]:
+        forecast = self.model(rows, k=self.k, steps=self.steps, cfg_scale=self.cfg_scale,
+                              seed=self.seed + sum(map(ord, rows[0]["window_id"])))
+        seconds = [forecast.seconds.get(stage, 0.0) / len(rows) for stage in STAGES]
+        return [{**window_record(row, forecast.plans[i], forecast.closed[i], forecast.joints[i],
+                                 int(forecast.deployable[i]), seconds), "error": ""}
+                for i, row in enumerate(rows)]
+
+    def __call__(self, table: pa.Table) -> pa.Table:
+        from empire.data.schema import decode_row
+
+        raw = table.to_pylist()
+        try:
+            records = self.predict([decode_row(r) for r in raw])
+        except Exception:  # noqa: BLE001 - find the bad rows one by one
+            records = []
+            for r in raw:
+                try:
+                    records += self.predict([decode_row(r)])
+                except Exception as e:  # noqa: BLE001 - quarantined with its reason
+                    records.append(quarantined(r, f"{type(e).__name__}: {e}"))
+        table = records_to_table(records)
+        return table.append_column("error", pa.array([r["error"] for r in records], pa.string()))
+
+
+def quarantined(row: dict, reason: str) -> dict:
+    """A placeholder record for a window that could not be scored (dropped before writing)."""
+    return {"window_id": row.get("window_id", ""), "task": row.get("task", ""), "split": row.get("split", ""),
+            "plan": "", "closed": False, **{name: np.zeros(shape) for name, shape in ARRAYS.items()},
+            **{f"sample_{m}": np.zeros(0) for m in METRICS}, "oracle": 0, "deployable": 0, "stage_seconds": np.zeros(len(STAGES)),
+            "error": reason}

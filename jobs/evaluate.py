@@ -1,0 +1,418 @@
+"""Evaluate plan-then-act on held-out windows: the paper's best-of-K protocol, per task, with renders.
+
+    python jobs/evaluate.py --config tiny --dataset ANNOTATED --planner RUN/planner --actor RUN/actor \
+        --mano-dir DIR --out OUT [--depth-model D] [key=value ...]
+    ray job submit --working-dir . -- python jobs/evaluate.py --config paper ...
+
+Per input shard (DATASET/windows/<split>/*.parquet, splits eval.splits or data.test_splits): Ray
+Data reads the windows -> a pool of eval.resources.workers inference actors (empire.eval.stage:
+the planner decodes each window's plan once, the actor samples eval.num_samples trajectories
+from it with eval.euler_steps Euler steps and guidance eval.cfg_scale) -> OUT/predictions.parquet/
+<split>-<shard>.parquet and a marker OUT/shards/<split>/<shard>.json. A rerun skips finished
+shards; another planner, actor or protocol in the same OUT is refused. Then, from the predictions
+alone (empire.eval.predictions): OUT/metrics.json, OUT/per_task.csv, OUT/plots/*.png and
+OUT/renders/*.png (docs/EVALUATION.md), all logged to MLflow.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import hashlib
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+import pyarrow as pa  # noqa: E402
+import pyarrow.compute as pc  # noqa: E402
+import pyarrow.parquet as pq  # noqa: E402
+
+from empire.config import ConfigError, load_config, save_config  # noqa: E402
+from empire.data.plan_cache import planner_fingerprint  # noqa: E402
+from empire.data.schema import write_table  # noqa: E402
+from empire.eval.analysis import difficulty, seen_unseen  # noqa: E402
+from empire.eval.motion import medoid  # noqa: E402
+from empire.eval.predictions import (  # noqa: E402
+    SCHEMA,
+    STAGES,
+    anchor_wrists,
+    horizon_errors,
+    load_predictions,
+    per_window,
+    records_to_table,
+    score_predictions,
+    window_record,
+)
+from empire.eval.stage import INPUT_COLUMNS, STAGE_SCHEMA, EvaluateStage  # noqa: E402
+from empire.tracking import flatten, mlflow_run  # noqa: E402
+
+logger = logging.getLogger("empire.evaluate")
+
+
+class Refused(ValueError):
+    """The inputs do not fit together; the message names them and the fix."""
+
+
+def protocol(cfg, planner: Path, actor: Path) -> dict:
+    """What makes two evaluations comparable: the models and the sampling protocol."""
+    weights = actor / "actor.safetensors"
+    digest = hashlib.sha256((actor / "actor.json").read_bytes())
+    with open(weights, "rb") as f:
+        digest.update(f.read(1 << 20))
+    return {"planner_fingerprint": planner_fingerprint(planner), "actor_fingerprint": digest.hexdigest()[:16],
+            "k": cfg.eval.num_samples, "euler_steps": cfg.eval.euler_steps, "cfg_scale": cfg.eval.cfg_scale,
+            "seed": cfg.eval.seed}
+
+
+def check_inputs(cfg, dataset: Path, planner: Path, actor: Path, mano_dir: str) -> list[Path]:
+    if not (planner / "planner.json").exists():
+        raise Refused(f"--planner {planner} is not a planner bundle (no planner.json); jobs/stage1.py writes OUT/planner")
+    if not (actor / "actor.json").exists():
+        raise Refused(f"--actor {actor} is not an actor bundle (no actor.json); jobs/stage2.py writes OUT/actor")
+    trained = json.loads((actor / "actor.json").read_text()).get("planner_fingerprint")
+    if trained and trained != planner_fingerprint(planner):
+        raise Refused(f"--actor {actor} was trained against planner {trained}, not --planner {planner} "
+                      f"({planner_fingerprint(planner)}); pass the planner it was trained with")
+    from empire.hands.mano import SIDE_FILES, find_mano_file
+
+    try:
+        for side in SIDE_FILES:
+            find_mano_file(mano_dir, side)
+    except Exception as e:  # noqa: BLE001 - the loader's message names the file and the fix
+        raise Refused(f"--mano-dir: {e}") from None
+    splits = cfg.eval.splits or cfg.data.test_splits
+    shards = [f for s in splits for f in sorted((dataset / "windows" / s).glob("*.parquet"))]
+    if not shards:
+        found = sorted(p.name for p in (dataset / "windows").glob("*")) if (dataset / "windows").is_dir() else []
+        raise Refused(f"no windows of splits {list(splits)} under {dataset}/windows/ (found: {found or 'none'}); "
+                      f"set eval.splits")
+    return shards
+
+
+def _run_shard(shard: Path, cfg, stage: dict) -> pa.Table:
+    import ray
+
+    resources = cfg.eval.resources
+    ds = ray.data.read_parquet(str(shard), columns=INPUT_COLUMNS)
+    ds = ds.map_batches(EvaluateStage, fn_constructor_kwargs=stage, batch_size=cfg.eval.batch_size,
+                        concurrency=resources.workers, num_cpus=resources.cpus, num_gpus=resources.gpus,
+                        batch_format="pyarrow")
+    tables = [ray.get(ref) for ref in ds.to_arrow_refs()]
+    return pa.concat_tables([t.cast(STAGE_SCHEMA) for t in tables])
+
+
+def evaluate(cfg, dataset: Path, planner: Path, actor: Path, mano_dir: str, out: Path,
+             depth_model: str | None = None, reference: Path | None = None) -> dict:
+    import ray
+
+    dataset, planner, actor, out = dataset.resolve(), planner.resolve(), actor.resolve(), out.resolve()
+    mano_dir = str(Path(mano_dir).resolve())
+    shards = check_inputs(cfg, dataset, planner, actor, mano_dir)
+    wanted = protocol(cfg, planner, actor)
+    for marker in sorted((out / "shards").glob("*/*.json")):  # before any work: never mix two evaluations
+        seen = json.loads(marker.read_text())["protocol"]
+        if seen != wanted:
+            raise Refused(f"{out} holds predictions of another evaluation ({marker}: {seen}); this one is {wanted}: "
+                          f"use a new --out")
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, out / "config.yaml")
+    resources = cfg.eval.resources
+    stage = {"planner": str(planner), "actor": str(actor), "mano_dir": mano_dir, "depth_model": depth_model,
+             "k": cfg.eval.num_samples, "steps": cfg.eval.euler_steps, "cfg_scale": cfg.eval.cfg_scale,
+             "seed": cfg.eval.seed, "use_gpu": resources.use_gpu, "bf16": cfg.eval.bf16,
+             "threads": 0 if resources.use_gpu else max(1, int(resources.cpus))}
+    predictions = out / "predictions.parquet"  # a folder of Parquet files, one per input shard
+    for index, shard in enumerate(shards):
+        split = shard.parent.name
+        marker = out / "shards" / split / f"{shard.stem}.json"
+        windows_in = pq.read_metadata(shard).num_rows
+        if marker.exists() and json.loads(marker.read_text())["windows_in"] == windows_in:
+            logger.info("shard %d/%d (%s/%s) already evaluated; skipped", index + 1, len(shards), split, shard.name)
+            continue
+        if not ray.is_initialized():
+            ray.init(log_to_driver=False)
+            ray.data.DataContext.get_current().enable_progress_bars = False
+        started = time.time()
+        table = _run_shard(shard, cfg, stage)
+        errors = table.column("error").to_pylist()
+        quarantined = [{"window_id": w, "reason": e} for w, e in zip(table.column("window_id").to_pylist(), errors) if e]
+        ok = table.filter(pc.equal(table.column("error"), "")).drop_columns(["error"]).cast(SCHEMA)
+        if windows_in != ok.num_rows + len(quarantined):
+            raise RuntimeError(f"shard {shard}: {windows_in} windows in, {ok.num_rows} scored + "
+                               f"{len(quarantined)} quarantined out")
+        write_table(ok, predictions / f"{split}-{shard.stem}.parquet")
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        marker.write_text(json.dumps({"protocol": wanted, "shard": f"{split}/{shard.name}", "windows_in": windows_in,
+                                      "scored": ok.num_rows, "quarantined": quarantined,
+                                      "seconds": time.time() - started}, indent=2))
+        logger.info("shard %d/%d (%s/%s): %d windows scored, %d quarantined (%.1f s)", index + 1, len(shards), split,
+                    shard.name, ok.num_rows, len(quarantined), time.time() - started)
+    metrics = report(cfg, dataset, out, shards, wanted, reference)
+    track(cfg, out, metrics)
+    return metrics
+
+
+def track(cfg, out: Path, metrics: dict) -> None:
+    """The evaluation's MLflow run (one per OUT: a rerun updates it): numbers and files."""
+    import mlflow
+
+    run_file = out / "mlflow_run.json"
+    run_id = json.loads(run_file.read_text())["run_id"] if run_file.exists() else None
+    with mlflow_run(cfg, out, run_name="evaluate", run_id=run_id) as run:
+        numbers = {k: v for k, v in flatten({k: v for k, v in metrics.items() if k != "per_task"}).items()
+                   if isinstance(v, (int, float)) and not isinstance(v, bool)}
+        mlflow.log_metrics(numbers)
+        for path in [out / "metrics.json", out / "per_task.csv", *sorted((out / "plots").glob("*.png")),
+                     *sorted((out / "renders").glob("*.png"))]:
+            mlflow.log_artifact(str(path), artifact_path=path.parent.name if path.suffix == ".png" else None)
+        run_file.write_text(json.dumps({"run_id": run.info.run_id}))
+
+
+def score_external(cfg, dataset: Path, predictions: Path, out: Path, reference: Path | None = None) -> dict:
+    """Another method's predictions, scored with the same code (docs/EVALUATION.md: an .npz with
+    `window_ids` (n,) and `joints` (n, K, 60, 2, 21, 3), metres, camera frame of the observation)."""
+    from empire.data.schema import load_windows
+
+    dataset, out = dataset.resolve(), out.resolve()
+    if not predictions.exists():
+        raise Refused(f"--predictions {predictions} does not exist")
+    data = np.load(predictions, allow_pickle=False)
+    if "window_ids" not in data or "joints" not in data:
+        raise Refused(f"--predictions {predictions} needs arrays window_ids (n,) and joints (n, K, 60, 2, 21, 3); "
+                      f"it has {sorted(data.files)}")
+    ids, joints = [str(w) for w in data["window_ids"]], np.asarray(data["joints"], np.float64)
+    if joints.ndim != 6 or joints.shape[0] != len(ids) or joints.shape[2:] != (60, 2, 21, 3):
+        raise Refused(f"--predictions {predictions}: joints have shape {joints.shape}, expected "
+                      f"({len(ids)}, K, 60, 2, 21, 3)")
+    order = cfg.eval.joint_order
+    if order:
+        if sorted(order) != list(range(21)):
+            raise Refused(f"eval.joint_order must be a permutation of 0..20, got {list(order)}")
+        remapped = np.empty_like(joints)
+        remapped[..., list(order), :] = joints  # their joint j is our joint order[j]
+        joints = remapped
+    splits = cfg.eval.splits or cfg.data.test_splits
+    columns = ["window_id", "task", "split", "joints", "arkit_joints", "valid"]
+    windows = {w["window_id"]: w for s in splits if (dataset / "windows" / s).is_dir()
+               for w in load_windows(dataset, split=s, columns=columns)}
+    unknown = [w for w in ids if w not in windows]
+    if unknown:
+        raise Refused(f"--predictions names {len(unknown)} windows that are not in {dataset} splits {list(splits)} "
+                      f"(first: {unknown[0]})")
+    records = []
+    for window_id, samples in zip(ids, joints):
+        row = windows[window_id]
+        if cfg.eval.anchor_wrist:
+            samples = anchor_wrists(samples, row["joints"][1:], row["valid"][1:])
+        records.append(window_record(row, "", False, samples, medoid(samples), [0.0] * len(STAGES)))
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, out / "config.yaml")
+    write_table(records_to_table(records), out / "predictions.parquet" / "external.parquet")
+    marker = out / "shards" / "external" / "predictions.json"
+    marker.parent.mkdir(parents=True, exist_ok=True)
+    wanted = {"predictions": str(predictions.resolve()), "k": int(joints.shape[1]), "anchor_wrist": cfg.eval.anchor_wrist,
+              "joint_order": list(order)}
+    marker.write_text(json.dumps({"protocol": wanted, "windows_in": len(ids), "scored": len(records),
+                                  "quarantined": [], "not_predicted": sorted(set(windows) - set(ids))}, indent=2))
+    metrics = report(cfg, dataset, out, [], {**wanted, "euler_steps": None, "cfg_scale": None}, reference)
+    track(cfg, out, metrics)
+    return metrics
+
+
+def training_tasks(dataset: Path, cfg) -> set[str]:
+    """The tasks of the training splits (what makes a test task "seen")."""
+    files = [f for s in cfg.data.train_splits for f in sorted((dataset / "windows" / s).glob("*.parquet"))]
+    return {t for f in files for t in pq.read_table(f, columns=["task"]).column("task").to_pylist()}
+
+
+def analyses(rows: list[dict], per_task: dict, dataset: Path, cfg, reference: Path | None) -> dict:
+    """Seen/unseen tasks, error against the horizon and, given a reference evaluation's
+    metrics.json, the difficulty buckets of the paper's Table 3."""
+    scores, tasks = [per_window(r) for r in rows], [r["task"] for r in rows]
+    seen = training_tasks(dataset, cfg)
+    out = {"seen_unseen": {c: seen_unseen(scores, tasks, seen, c) for c in ("oracle", "deployable")},
+           "horizon_mpjpe_mm": {"oracle": horizon_errors(rows, "pred_joints").tolist(),
+                                "deployable": horizon_errors(rows, "deployable_joints").tolist()}}
+    if reference is not None:
+        theirs = json.loads(Path(reference).read_text())["per_task"]
+        out["difficulty"] = {"reference": str(reference), **{
+            c: difficulty({t: m[c]["mpjpe_mm"] if c != "oracle" else m["mpjpe_mm"] for t, m in per_task.items()},
+                          {t: m[c]["mpjpe_mm"] if c != "oracle" else m["mpjpe_mm"] for t, m in theirs.items()})
+            for c in ("oracle", "deployable")}}
+    return out
+
+
+def report(cfg, dataset: Path, out: Path, shards: list[Path], wanted: dict, reference: Path | None = None) -> dict:
+    """metrics.json, per_task.csv, plots and renders, from the predictions alone."""
+    markers = [json.loads(p.read_text()) for p in sorted((out / "shards").glob("*/*.json"))] if not shards else \
+        [json.loads((out / "shards" / s.parent.name / f"{s.stem}.json").read_text()) for s in shards]
+    rows = list(load_predictions(out / "predictions.parquet")) if any(m["scored"] for m in markers) else []
+    metrics = {**score_predictions(rows), **wanted, "windows_in": sum(m["windows_in"] for m in markers),
+               "quarantined": [q for m in markers for q in m["quarantined"]],
+               "windows_not_predicted": sum(len(m.get("not_predicted", [])) for m in markers),
+               "choices": "top level = best-of-K, the oracle (lowest MPJPE against the ground truth; every metric from "
+                          "that sample); deployable = the medoid of the K samples (no ground truth); sample_mean = the "
+                          "mean over the K samples; constant_pose = the current hands held still (frames of hands "
+                          "tracked at the observation); against_arkit = the same samples against the tracked ARKit joints",
+               "dataset": str(dataset), "splits": sorted({r["split"] for r in rows})}
+    per_task = metrics.pop("per_task")
+    if rows:
+        metrics["analysis"] = analyses(rows, per_task, dataset, cfg, reference)
+    (out / "metrics.json").write_text(json.dumps({**metrics, "per_task": per_task}, indent=2))
+    with open(out / "per_task.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["task", "windows", "mpjpe_mm", "wrist_mpjpe_mm", "finger_relative_mpjpe_mm", "fde_mm",
+                         "deployable_mpjpe_mm", "constant_pose_mpjpe_mm"])
+        for task, m in per_task.items():
+            writer.writerow([task, m["num_windows"], m["mpjpe_mm"], m["wrist_mpjpe_mm"], m["finger_relative_mpjpe_mm"],
+                             m["fde_mm"], m["deployable"]["mpjpe_mm"], m["constant_pose"]["mpjpe_mm"]])
+    if rows:
+        plots(rows, per_task, out / "plots")
+        renders(rows[: cfg.eval.renders], dataset, out / "renders")
+    return {**metrics, "per_task": per_task}
+
+
+def plots(rows: list[dict], per_task: dict, folder: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    folder.mkdir(parents=True, exist_ok=True)
+    tasks = list(per_task)
+    x = np.arange(len(tasks))
+    fig, ax = plt.subplots(figsize=(max(5, 0.8 * len(tasks) + 2), 3.5))
+    for i, (label, get) in enumerate((("best-of-K (oracle)", lambda m: m["mpjpe_mm"]),
+                                      ("deployable", lambda m: m["deployable"]["mpjpe_mm"]),
+                                      ("constant pose", lambda m: m["constant_pose"]["mpjpe_mm"]))):
+        ax.bar(x + (i - 1) * 0.27, [get(per_task[t]) or 0.0 for t in tasks], 0.27, label=label)
+    ax.set_xticks(x, tasks, rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel("MPJPE (mm)")
+    ax.set_title("MPJPE per task")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(folder / "per_task.png", dpi=100)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    seconds = (np.arange(60) + 1) / 12
+    for which, label in (("pred_joints", "best-of-K (oracle)"), ("deployable_joints", "deployable")):
+        ax.plot(seconds, horizon_errors(rows, which), label=label)
+    ax.set_xlabel("horizon (s)")
+    ax.set_ylabel("MPJPE (mm)")
+    ax.set_title("error against the horizon")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(folder / "horizon.png", dpi=100)
+    plt.close(fig)
+
+
+def renders(rows: list[dict], dataset: Path, folder: Path) -> None:
+    """Predicted (deployable) and true hands on the observation image and, where the recording's
+    video exists, on the video frames 2.5 s and 5 s later."""
+    import cv2
+
+    from empire.data.build import decode_jpeg
+    from empire.data.schema import load_windows
+    from empire.eval.render import draw_hands, move_to_frame, render_window
+
+    folder.mkdir(parents=True, exist_ok=True)
+    wanted = {r["window_id"]: r for r in rows}
+    columns = ["window_id", "split", "recording", "start_frame", "image_jpeg", "intrinsics", "caption"]
+    data_root = source_root(dataset)
+    for window in load_windows(dataset, columns=columns):
+        row = wanted.get(window["window_id"])
+        if row is None:
+            continue
+        image = decode_jpeg(window["image_jpeg"])
+        strip = render_window(image, window["intrinsics"], row["deployable_joints"], row["gt_joints"], row["valid"],
+                              label=window["caption"])
+        panels = [strip]
+        recording = (data_root / window["split"] / window["recording"]) if data_root else None
+        if recording is not None and not recording.exists():
+            recording = data_root / window["recording"]
+        if recording is not None and recording.exists() and recording.with_suffix(".mp4").exists():
+            from empire.data.egodex import read_recording
+
+            with read_recording(recording) as rec:
+                cameras = rec.camera_to_world
+                later = []
+                for f in (29, 59):
+                    t = min(int(round(window["start_frame"] + 2.5 * (f + 1))), rec.num_frames - 1)
+                    frame = rec.frame(t)
+                    moved_pred = move_to_frame(row["deployable_joints"][f], cameras[window["start_frame"]], cameras[t])
+                    moved_truth = move_to_frame(row["gt_joints"][f], cameras[window["start_frame"]], cameras[t])
+                    frame = draw_hands(frame, moved_truth, rec.intrinsics, row["valid"][f], "truth")
+                    frame = draw_hands(frame, moved_pred, rec.intrinsics, None, "pred")
+                    scale = strip.shape[0] / frame.shape[0]
+                    later.append(cv2.resize(frame, (int(frame.shape[1] * scale), strip.shape[0])))
+                panels.append(np.concatenate(later, axis=1))
+        name = window["window_id"].replace("/", "_").replace(":", "_")
+        for i, panel in enumerate(panels):
+            suffix = "" if i == 0 else "_video"
+            cv2.imwrite(str(folder / f"{name}{suffix}.png"), cv2.cvtColor(panel, cv2.COLOR_RGB2BGR))
+
+
+def source_root(dataset: Path) -> Path | None:
+    """The EgoDex data root the windows were built from (through an annotated dataset's manifest)."""
+    manifest = dataset / "manifest.json"
+    if not manifest.exists():
+        return None
+    meta = json.loads(manifest.read_text())
+    if "data_root" not in meta and meta.get("dataset"):
+        return source_root(Path(meta["dataset"]))
+    return Path(meta["data_root"]) if meta.get("data_root") else None
+
+
+def summary_line(metrics: dict) -> str:
+    if not metrics["num_windows"]:
+        return "evaluation: no window scored"
+    d, c = metrics["deployable"], metrics["constant_pose"]
+    protocol = f"{metrics['euler_steps']} Euler steps, guidance {metrics['cfg_scale']}" if metrics["euler_steps"] \
+        else f"predictions {metrics['predictions']}"
+    return (f"evaluation ({metrics['num_windows']} windows, K={metrics['k']}, {protocol}): MPJPE best-of-K (oracle) {metrics['mpjpe_mm']:.1f} mm, deployable "
+            f"{d['mpjpe_mm']:.1f}, constant pose {c['mpjpe_mm']:.1f}; wrist {metrics['wrist_mpjpe_mm']:.1f}, "
+            f"finger-relative {metrics['finger_relative_mpjpe_mm']:.1f}, FDE {metrics['fde_mm']:.1f}; "
+            f"{metrics['s_per_window']:.3f} s per window")
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--config", default="tiny")
+    parser.add_argument("--dataset", type=Path, required=True, help="annotated dataset (jobs/annotate.py's output)")
+    parser.add_argument("--planner", type=Path, help="Stage I planner bundle")
+    parser.add_argument("--actor", type=Path, help="Stage II actor bundle")
+    parser.add_argument("--predictions", type=Path, help="score another method's predictions (.npz) instead")
+    parser.add_argument("--reference", type=Path, help="a reference evaluation's metrics.json (difficulty buckets)")
+    parser.add_argument("--mano-dir", help="MANO folder (default: hands.mano_dir)")
+    parser.add_argument("--depth-model", help="depth encoder, for windows without depth features")
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("overrides", nargs="*")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    try:
+        cfg = load_config(args.config, args.overrides)
+        if args.predictions:
+            metrics = score_external(cfg, args.dataset, args.predictions, args.out, args.reference)
+        else:
+            mano_dir = args.mano_dir or cfg.hands.mano_dir
+            if not (args.planner and args.actor):
+                raise Refused("--planner and --actor are required (or --predictions for another method's)")
+            if not mano_dir:
+                raise Refused("--mano-dir is required (or hands.mano_dir): predicted states become joints through MANO")
+            metrics = evaluate(cfg, args.dataset, args.planner, args.actor, mano_dir, args.out, args.depth_model,
+                               args.reference)
+    except (Refused, ConfigError) as e:
+        print(f"jobs/evaluate.py: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    print(summary_line(metrics))
+    print(f"metrics: {args.out / 'metrics.json'}")
+    return metrics
+
+
+if __name__ == "__main__":
+    main()
