@@ -220,7 +220,19 @@ def ray_head():
     subprocess.run([ray_cli, "start", "--head", "--port", str(port), "--dashboard-port", str(dashboard),
                     "--num-cpus", "2", "--include-dashboard", "true", "--disable-usage-stats"],
                    check=True, capture_output=True, timeout=180, env=env)
+    address = f"http://127.0.0.1:{dashboard}"
+    # `ray start` returns before the job agent answers; a submission then fails with "No available
+    # agent to submit job". Wait until a no-op job is accepted (a user would simply retry).
+    import time
+
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        accepted = subprocess.run([ray_cli, "job", "submit", "--address", address, "--no-wait", "--", "true"],
+                                  capture_output=True, text=True, timeout=60, env=env, check=False)
+        if accepted.returncode == 0:
+            break
+        time.sleep(1)
     try:
-        yield ray_cli, f"http://127.0.0.1:{dashboard}"
+        yield ray_cli, address
     finally:
         subprocess.run([ray_cli, "stop", "--force"], capture_output=True, timeout=120, check=False)
