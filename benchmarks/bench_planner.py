@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -25,6 +24,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from empire.config import load_config  # noqa: E402
+from timing import best  # noqa: E402 - benchmarks/timing.py
 from empire.data.synthetic import text_corpus  # noqa: E402
 from empire.models.planner import Planner, PlannerProcessor  # noqa: E402
 from empire.models.tokenizer import build_plan_tokenizer  # noqa: E402
@@ -32,15 +32,6 @@ from empire.models.tokenizer import build_plan_tokenizer  # noqa: E402
 SMALL = ["planner.image_size=224", "planner.patch_size=14", "planner.num_image_tokens=256", "planner.depth_grid=16",
          "planner.text_hidden_size=256", "planner.text_intermediate_size=1024", "planner.text_layers=4",
          "planner.text_head_dim=64", "planner.vision_hidden_size=128", "planner.vision_layers=2"]
-
-
-def best(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def main() -> None:
@@ -71,23 +62,23 @@ def main() -> None:
 
     with torch.no_grad():
         generate(one)  # warm-up
-        cached = best(lambda: generate(one, keep_hidden=False), args.repeats)
-        uncached = best(lambda: generate(one, keep_hidden=False, use_cache=False), max(1, args.repeats - 2))
+        cached = best(lambda: generate(one, keep_hidden=False), args.repeats, warm_up=False)
+        uncached = best(lambda: generate(one, keep_hidden=False, use_cache=False), max(1, args.repeats - 2), warm_up=False)
         print(f"1. KV cache, batch 1: {cached:.3f} s with vs {uncached:.3f} s without -> {uncached / cached:.2f}x")
 
         for name, batch in (("batch 1", one), (f"batch {args.batch}", many)):
-            one_pass = best(lambda: generate(batch), args.repeats)
+            one_pass = best(lambda: generate(batch), args.repeats, warm_up=False)
 
             def two_pass():
                 out = generate(batch, keep_hidden=False)
                 planner.encode_plan(batch, out.token_ids)
 
-            twice = best(two_pass, args.repeats)
+            twice = best(two_pass, args.repeats, warm_up=False)
             print(f"2. H_plan, {name}: one pass {one_pass:.3f} s vs generate + re-encode {twice:.3f} s -> "
                   f"{twice / one_pass:.2f}x")
 
-        single = best(lambda: generate(one), args.repeats)
-        batched = best(lambda: generate(many), args.repeats)
+        single = best(lambda: generate(one), args.repeats, warm_up=False)
+        batched = best(lambda: generate(many), args.repeats, warm_up=False)
         print(f"3. throughput: batch 1 {1 / single:.2f} plans/s vs batch {args.batch} {args.batch / batched:.2f} plans/s "
               f"-> {(args.batch / batched) / (1 / single):.2f}x")
 

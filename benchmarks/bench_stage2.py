@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -30,6 +29,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from empire.config import load_config  # noqa: E402
+from timing import best  # noqa: E402 - benchmarks/timing.py
 from empire.data.synthetic import text_corpus  # noqa: E402
 from empire.hands.representation import representation  # noqa: E402
 from empire.models.actor import Actor, actor_parameters  # noqa: E402
@@ -39,16 +39,6 @@ from empire.train.engine import WorkerContext  # noqa: E402
 from empire.train.stage2 import Stage2Task  # noqa: E402
 
 CPU = WorkerContext(rank=0, world=1, local_rank=0, device=torch.device("cpu"), dtype=None)
-
-
-def best(fn, repeats: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def synthetic_rows(cfg, n: int) -> list[dict]:

@@ -94,21 +94,13 @@ class PlanStage:
         return records
 
     def __call__(self, table: pa.Table) -> pa.Table:
-        from empire.data.schema import decode_row
+        from empire.data.schema import predict_or_quarantine
 
-        raw = table.to_pylist()
-        try:
-            records = self.predict([decode_row(r) for r in raw])
-        except Exception:  # noqa: BLE001 - find the bad rows one by one
-            records = []
-            for r in raw:
-                try:
-                    records += self.predict([decode_row(r)])
-                except Exception as e:  # noqa: BLE001 - quarantined with its reason
-                    records.append({"window_id": r.get("window_id", ""), "plan": "", "token_ids": np.zeros(0, np.int32),
-                                    "closed": False, "hidden": None, "hidden_dim": 0,
-                                    "error": f"{type(e).__name__}: {e}"})
-        return records_to_table(records, STAGE_SCHEMA)
+        def quarantined(row: dict, reason: str) -> dict:
+            return {"window_id": row.get("window_id", ""), "plan": "", "token_ids": np.zeros(0, np.int32),
+                    "closed": False, "hidden": None, "hidden_dim": 0, "error": reason}
+
+        return records_to_table(predict_or_quarantine(table.to_pylist(), self.predict, quarantined), STAGE_SCHEMA)
 
 
 def records_to_table(records: list[dict], schema: pa.Schema = PLAN_SCHEMA) -> pa.Table:

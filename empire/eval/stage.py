@@ -42,18 +42,9 @@ class EvaluateStage:
                 for i, row in enumerate(rows)]
 
     def __call__(self, table: pa.Table) -> pa.Table:
-        from empire.data.schema import decode_row
+        from empire.data.schema import predict_or_quarantine
 
-        raw = table.to_pylist()
-        try:
-            records = self.predict([decode_row(r) for r in raw])
-        except Exception:  # noqa: BLE001 - find the bad rows one by one
-            records = []
-            for r in raw:
-                try:
-                    records += self.predict([decode_row(r)])
-                except Exception as e:  # noqa: BLE001 - quarantined with its reason
-                    records.append(quarantined(r, f"{type(e).__name__}: {e}"))
+        records = predict_or_quarantine(table.to_pylist(), self.predict, quarantined)
         table = records_to_table(records)
         return table.append_column("error", pa.array([r["error"] for r in records], pa.string()))
 
