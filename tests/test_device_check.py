@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 from conftest import REPO
+from empire.config import load_config
 
 
 def test_device_check_runs_every_step_on_the_tiny_preset():
@@ -13,4 +14,5 @@ def test_device_check_runs_every_step_on_the_tiny_preset():
     assert done.returncode == 0, done.stdout + done.stderr
     for line in ("1. Stage I step", "2. generation", "3. Stage II step", "4. deployment"):
         assert line in done.stdout
-    assert "(1, 4, 60, 102)" in done.stdout  # eval.num_samples (tiny: 4) trajectories of 60 frames x 102
+    k = load_config("tiny").eval.num_samples
+    assert f"(1, {k}, 60, 102)" in done.stdout  # eval.num_samples trajectories of 60 frames x 102 (absolute)
