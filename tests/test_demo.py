@@ -80,15 +80,15 @@ def test_demo_on_the_real_sample(tmp_path, sample_root, planner_bundle, actor_bu
     assert summary["dataset"]["windows_written"] == 2
     assert "has no video (1.mp4 is missing)" in done.stdout
 
-    # The evaluation runs on the real windows, with renders on the observation and the video.
-    sys.path.insert(0, str(REPO / "jobs"))
-    from evaluate import evaluate
-
-    from empire.config import load_config
-
+    # The evaluation runs on the real windows, with renders on the observation and the video. (A
+    # subprocess, as every Ray job here: a Ray driver inside pytest dies with the next `ray stop`.)
     split = sample_root.name  # splits are folder names
-    metrics = evaluate(load_config("tiny", [f"eval.splits=[{split}]"]), out / "dataset", planner_bundle, actor_bundle,
-                       str(mano_dir), tmp_path / "eval")
-    assert metrics["num_windows"] == 2 and metrics["mpjpe_mm"] > 0
+    cmd = [sys.executable, str(REPO / "jobs" / "evaluate.py"), "--config", "tiny", "--dataset", str(out / "dataset"),
+           "--planner", str(planner_bundle), "--actor", str(actor_bundle), "--mano-dir", str(mano_dir),
+           "--out", str(tmp_path / "eval"), f"eval.splits=[{split}]"]
+    evaluated = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=REPO)
+    assert evaluated.returncode == 0, evaluated.stdout + evaluated.stderr
+    metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    assert metrics["num_windows"] == 2 and metrics["mpjpe_mm"] > 0 and "evaluation (2 windows" in evaluated.stdout
     renders = sorted(p.name for p in (tmp_path / "eval" / "renders").glob("*.png"))
     assert len(renders) == 4 and sum(name.endswith("_video.png") for name in renders) == 2, renders
