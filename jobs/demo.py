@@ -183,7 +183,7 @@ def main(argv: list[str] | None = None) -> dict:
         print(line)
     if "plan_cache" in summary:
         p = summary["plan_cache"]
-        print(f"plan cache {p['path']}: {p['plans_written']} plans of {p['windows_in']} training windows "
+        print(f"plan cache {p['path']}: {p['plans_written']} plans of {p['windows_in']} windows {p['plans_by_split']} "
               f"({p['closed']} closed, {p['mean_plan_tokens']:.1f} tokens on average), {p['windows_quarantined']} quarantined")
     if "stage2" in summary:
         print(f"Stage II actor: {summary['stage2']['bundle']}")
