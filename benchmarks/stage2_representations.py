@@ -55,9 +55,9 @@ def main() -> None:
         loss, motion = result["flow_loss"], result["motion"]
         plan, null, still = motion["plan"]["all"], motion["null_condition"]["all"], motion["constant_pose"]["all"]
         print(f"| {name} | {loss['untrained']:.3f} -> {loss['trained']:.3f} ({loss['trained_null_condition']:.3f}) "
-              f"| {plan['medoid']['mpjpe']:.1f} | {plan['best_of_k']['mpjpe']:.1f} | {null['medoid']['mpjpe']:.1f} "
-              f"| {still['best_of_k']['mpjpe']:.1f} | {plan['medoid']['wrist']:.1f} "
-              f"| {plan['medoid']['finger_relative']:.1f} |")
+              f"| {plan['deployable']['mpjpe']:.1f} | {plan['best_of_k']['mpjpe']:.1f} | {null['deployable']['mpjpe']:.1f} "
+              f"| {still['best_of_k']['mpjpe']:.1f} | {plan['deployable']['wrist']:.1f} "
+              f"| {plan['deployable']['finger_relative']:.1f} |")
 
 
 def json_of(path: Path) -> dict:

@@ -183,11 +183,9 @@ class Stage2Task(Task):
 
     # ---- worker side
     def build(self, ctx: WorkerContext):
-        import torch
-
         from empire.models.actor import Actor, Normaliser
 
-        self.device, self.dtype = ctx.device, ctx.dtype or torch.float32
+        self.device = ctx.device
         self.normaliser = Normaliser(self.statistics)
         self.representation = representation(self.cfg.actor.representation)
         self.rng = np.random.default_rng(self.cfg.train.seed + 1 + ctx.rank)
@@ -203,8 +201,6 @@ class Stage2Task(Task):
             self.planner, self.processor, _ = Planner.from_pretrained(self.planner_bundle, dtype=ctx.dtype,
                                                                       device=ctx.device)
             self.planner.requires_grad_(False)
-        elif self.stage.plan_source == "annotated":
-            raise ValueError("stage2.plan_source=annotated needs the planner to encode the annotated plans")
         stage = self.stage
         limit = max(stage.eval_windows, stage.final_eval_windows) if stage.final_eval_windows else None
         rows = joined_rows(self.held_out, EVAL_COLUMNS, self.cached_hidden, limit) if self.held_out else []
@@ -228,7 +224,7 @@ class Stage2Task(Task):
         import torch
 
         if self.cached_hidden:
-            spans = [torch.from_numpy(np.asarray(r["hidden"], np.float16).reshape(-1, int(r["hidden_dim"])).astype(np.float32))
+            spans = [torch.from_numpy(np.asarray(r["hidden"], np.float32).reshape(-1, int(r["hidden_dim"])))
                      for r in rows]
         else:
             with torch.no_grad():
