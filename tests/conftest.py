@@ -125,6 +125,27 @@ def annotated_dataset(tmp_path_factory, built_dataset, synthetic_root) -> Path:
 
 
 @pytest.fixture(scope="session")
+def dataset_with_a_corrupt_window(tmp_path_factory, annotated_dataset):
+    """The annotated dataset with the first training window's image replaced by junk bytes."""
+    import shutil
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from empire.data.schema import write_table
+
+    out = tmp_path_factory.mktemp("corrupt") / "dataset"
+    shutil.copytree(annotated_dataset, out)
+    shard = sorted((out / "windows" / "part1").glob("*.parquet"))[0]
+    table = pq.read_table(shard)
+    images = table.column("image_jpeg").to_pylist()
+    images[0] = b"not a jpeg"
+    table = table.set_column(table.schema.get_field_index("image_jpeg"), "image_jpeg", pa.array(images, pa.binary()))
+    write_table(table, shard)
+    return out, table.column("window_id")[0].as_py()
+
+
+@pytest.fixture(scope="session")
 def tiny_base(tmp_path_factory, tiny_config) -> Path:
     """A tiny random PaliGemma base checkpoint in the real checkpoint layout."""
     from empire.models.tiny import save_tiny_paligemma

@@ -9,14 +9,12 @@ import subprocess
 import sys
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 import pytest
 import torch
 
 from conftest import REPO
 from empire.config import load_config
-from empire.data.schema import load_windows, write_table
+from empire.data.schema import load_windows
 
 sys.path.insert(0, str(REPO / "jobs"))
 from evaluate import Refused, evaluate  # noqa: E402
@@ -50,19 +48,6 @@ def test_plan_then_act_on_a_batch(planner_bundle, actor_bundle, mano_dir, annota
 
     with pytest.raises(BundleMismatch, match="was trained against planner 0123456789abcdef"):
         PlanThenAct.load(planner_bundle, other, mano_dir)
-
-
-@pytest.fixture(scope="module")
-def dataset_with_a_corrupt_window(tmp_path_factory, annotated_dataset):
-    out = tmp_path_factory.mktemp("corrupt_eval") / "dataset"
-    shutil.copytree(annotated_dataset, out)
-    shard = sorted((out / "windows" / "part1").glob("*.parquet"))[-1]
-    table = pq.read_table(shard)
-    images = table.column("image_jpeg").to_pylist()
-    images[0] = b"not a jpeg"
-    table = table.set_column(table.schema.get_field_index("image_jpeg"), "image_jpeg", pa.array(images, pa.binary()))
-    write_table(table, shard)
-    return out, table.column("window_id")[0].as_py()
 
 
 def _submit(ray_cli, address, dataset, planner, actor, mano_dir, out, *extra):

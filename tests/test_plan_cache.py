@@ -3,32 +3,16 @@ gets the frozen planner's own plan (equal to decoding it directly), a corrupt wi
 quarantined with its reason, a rerun is a no-op, and another planner is refused."""
 
 import json
-import shutil
 import subprocess
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-import pytest
 import torch
 
 from conftest import REPO
 from empire.data.plan_cache import INPUT_COLUMNS, PlanStage, load_plans
-from empire.data.schema import load_windows, write_table
-
-
-@pytest.fixture(scope="module")
-def dataset_with_a_corrupt_window(tmp_path_factory, annotated_dataset):
-    """The annotated dataset with the first training window's image replaced by junk bytes."""
-    out = tmp_path_factory.mktemp("corrupt") / "dataset"
-    shutil.copytree(annotated_dataset, out)
-    shard = sorted((out / "windows" / "part1").glob("*.parquet"))[0]
-    table = pq.read_table(shard)
-    images = table.column("image_jpeg").to_pylist()
-    images[0] = b"not a jpeg"
-    table = table.set_column(table.schema.get_field_index("image_jpeg"), "image_jpeg", pa.array(images, pa.binary()))
-    write_table(table, shard)
-    return out, table.column("window_id")[0].as_py()
+from empire.data.schema import load_windows
 
 
 def _submit(ray_cli, address, dataset, bundle, out):
