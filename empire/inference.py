@@ -28,7 +28,7 @@ from empire.data.plan_cache import planner_fingerprint
 from empire.eval.motion import medoid
 from empire.hands.representation import representation
 from empire.hands.state import state_to_joints
-from empire.models.actor import load_actor
+from empire.models.actor import load_actor, pad_spans
 from empire.device import device_and_dtype
 from empire.models.planner import Planner, PlanOutput
 
@@ -78,13 +78,22 @@ class PlanDecoder:
         batch = {k: v.to(self.device) for k, v in self.processor(rows, with_plans=False).items()}
         return self.planner.generate(batch, self.processor, max_new_tokens=max_new_tokens, keep_hidden=keep_hidden)
 
+    @torch.no_grad()
+    def prefix(self, rows: list[dict]) -> PlanOutput:
+        """No plan: the prefix's hidden states (the caption-only baseline's condition)."""
+        batch = {k: v.to(self.device) for k, v in self.processor(rows, with_plans=False).items()}
+        hidden = self.planner.encode_prefix(batch)
+        return PlanOutput([""] * len(rows), [torch.zeros(0, dtype=torch.long)] * len(rows), hidden, [False] * len(rows))
+
 
 class PlanThenAct:
-    def __init__(self, decoder: PlanDecoder, actor, normaliser, hands, depth_encoder=None, info: dict | None = None):
+    def __init__(self, decoder: PlanDecoder, actor, normaliser, hands, depth_encoder=None, info: dict | None = None,
+                 condition: str = "plan"):
         self.decoder, self.planner, self.device = decoder, decoder.planner, decoder.device
         self.actor, self.normaliser, self.hands, self.depth_encoder = actor, normaliser, hands, depth_encoder
         self.representation = representation(actor.cfg.representation)
         self.info = info or {}
+        self.condition = condition  # "plan" (EMPIRE) or "prefix" (the caption-only baseline: no plan)
 
     @classmethod
     def load(cls, planner_bundle: str | Path, actor_bundle: str | Path, mano_dir: str | Path,
@@ -107,8 +116,8 @@ class PlanThenAct:
             encoder = DepthFeatureEncoder(str(depth_model), cfg.depth_grid, cfg.depth_layer, decoder.device)
         info = {"planner": str(planner_bundle), "planner_fingerprint": fingerprint, "actor": str(actor_bundle),
                 "representation": actor.cfg.representation, "mano_dir": str(mano_dir), "device": str(decoder.device),
-                "dtype": str(next(decoder.planner.parameters()).dtype)}
-        return cls(decoder, actor, normaliser, load_two_hands(str(mano_dir)), encoder, info)
+                "dtype": str(next(decoder.planner.parameters()).dtype), "condition": meta.get("condition_kind", "plan")}
+        return cls(decoder, actor, normaliser, load_two_hands(str(mano_dir)), encoder, info, info["condition"])
 
     # ---- the stages
     def depth(self, rows: list[dict]) -> list[dict]:
@@ -143,13 +152,12 @@ class PlanThenAct:
         encoded = self.representation.from_pose(state)  # s_0 in the representation's absolute form
         z_state = self.normaliser.normalise(torch.from_numpy(encoded).float(), "state").to(self.device)
         mask = torch.from_numpy(np.repeat(state_valid, d, axis=-1).astype(np.float32)).to(self.device)
-        length = max(1, max(len(h) for h in hidden))
-        plan = torch.zeros(len(rows), length, self.actor.plan_dim, device=self.device)
-        plan_mask = torch.zeros(len(rows), length, dtype=torch.bool, device=self.device)
-        for i, h in enumerate(hidden):
-            plan[i, : len(h)], plan_mask[i, : len(h)] = h.float(), True
+        plan, plan_mask = pad_spans(hidden, self.actor.plan_dim, self.device)
+        depth = None
+        if self.actor.depth_dim:  # the depth cross-attention ablation reads the features directly
+            depth = torch.from_numpy(np.stack([np.asarray(r["depth_features"], np.float32) for r in rows])).to(self.device)
         return self.actor.sample(z_state, mask, plan, plan_mask, num_samples=k, steps=steps, cfg_scale=cfg_scale,
-                                 generator=generator, null=null)
+                                 generator=generator, null=null, depth=depth)
 
     def trajectories(self, rows: list[dict], samples: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
         state, valid = self.current_state(rows)
@@ -171,8 +179,8 @@ class PlanThenAct:
         lap("preprocess")
         rows = self.depth(rows)
         lap("depth")
-        plans = self.decoder(rows)
-        lap("plan")
+        plans = self.decoder.prefix(rows) if self.condition == "prefix" else self.decoder(rows)
+        lap("plan")  # for the caption-only baseline: the prefix encoding
         generator = torch.Generator(device=self.device).manual_seed(seed) if seed is not None else None
         samples = self.act(rows, plans.hidden, k, steps, cfg_scale, generator)
         lap("actor")

@@ -23,7 +23,11 @@ Steps (each resumable: a rerun reuses what is already written):
   8. the evaluation (jobs/evaluate.py) of planner + actor on the held-out windows: best-of-K
      (oracle) and deployable MPJPE, wrist, finger-relative and FDE beside the constant pose, per
      task, predictions, plots and renders under OUT/evaluation;
-  9. a summary (`summary.json`) and an MLflow run with the counts.
+  9. the caption-only single-stage baseline (the paper's VITRA row, configs/paper/
+     table4_caption_only.yaml on this preset): VLM and actor trained together from the base VLM,
+     no plan, no depth (jobs/stage2.py, OUT/caption_only), evaluated the same way
+     (OUT/evaluation_caption_only); the closing table puts both beside the constant pose;
+ 10. a summary (`summary.json`) and an MLflow run with the counts.
 Serving extends this job next.
 """
 
@@ -38,10 +42,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
-from empire.config import config_to_dict, load_config
+from empire.config import config_to_dict, load_config, row_overrides
 from empire.data import list_recordings
 from empire.data.synthetic import generate, load_annotations
 from empire.data.windows import iter_windows, summarize
+from empire.eval.tables import comparison, markdown, ordering
 from empire.tracking import mlflow_run
 from annotate import annotate  # jobs/ is this script's folder
 from build_dataset import build
@@ -52,6 +57,7 @@ from evaluate import summary_line as evaluation_line
 from stage2 import stage2, summary_line
 
 logger = logging.getLogger("empire.demo")
+CAPTION_ONLY = Path(__file__).resolve().parents[1] / "configs" / "paper" / "table4_caption_only.yaml"
 
 
 def synthetic_data(cfg, out: Path) -> Path:
@@ -138,6 +144,19 @@ def main(argv: list[str] | None = None) -> dict:
                                      **{k: metrics[k] for k in ("mpjpe_mm", "num_windows", "k", "s_per_window")},
                                      "deployable_mpjpe_mm": metrics["deployable"]["mpjpe_mm"],
                                      "constant_pose_mpjpe_mm": metrics["constant_pose"]["mpjpe_mm"]}
+            # The caption-only baseline: the row's own fields on this preset (its data stay the demo's).
+            co_cfg = load_config(args.config, [*args.overrides, f"annotate.sidecar_path={sidecar}",
+                                               *row_overrides(CAPTION_ONLY, skip=("data.",))])
+            stage2(co_cfg, args.out / "annotated", None, args.out / "caption_only", None, str(mano_dir))
+            baseline = evaluate(co_cfg, args.out / "annotated", args.out / "caption_only" / "planner",
+                                args.out / "caption_only" / "actor", str(mano_dir), args.out / "evaluation_caption_only")
+            methods = {"EMPIRE (tiny)": metrics, "caption-only (tiny)": baseline}
+            summary["comparison"] = {"table": markdown(comparison(methods)),
+                                     "deployable_order": ordering(methods, "deployable"),
+                                     "oracle_order": ordering(methods, "oracle")}
+            summary["caption_only"] = {"bundle": str(args.out / "caption_only" / "actor"),
+                                       "mpjpe_mm": baseline["mpjpe_mm"],
+                                       "deployable_mpjpe_mm": baseline["deployable"]["mpjpe_mm"]}
             if "motion" in evaluation:
                 summary["stage2"]["mpjpe_mm"] = {k: evaluation["motion"][k]["all"]["deployable" if k != "constant_pose"
                                                                                    else "best_of_k"]["mpjpe"]
@@ -151,7 +170,7 @@ def main(argv: list[str] | None = None) -> dict:
         mlflow.log_metrics({f"dataset.{k}": v for k, v in manifest["counts"].items() if isinstance(v, int)})
         if "stage2" in summary and "mpjpe_mm" in summary["stage2"]:
             mlflow.log_metrics({f"stage2.mpjpe_mm.{k}": v for k, v in summary["stage2"]["mpjpe_mm"].items()})
-        for stage in ("annotation", "plan_cache", "evaluation"):
+        for stage in ("annotation", "plan_cache", "evaluation", "caption_only"):
             if stage in summary:
                 mlflow.log_metrics({f"{stage}.{k}": v for k, v in summary[stage].items() if isinstance(v, (int, float))})
         for side, stats in manifest["fit_error_mm"].items():
@@ -191,6 +210,10 @@ def main(argv: list[str] | None = None) -> dict:
     if "evaluation" in summary:
         e = summary["evaluation"]
         print(f"{e['line']}\n  table: {e['path']}/metrics.json, per_task.csv, plots/, renders/")
+    if "comparison" in summary:
+        c = summary["comparison"]
+        print(f"held-out synthetic windows, K = {summary['evaluation']['k']}:\n{c['table']}")
+        print("deployable MPJPE order: " + " < ".join(f"{n} {v:.1f}" for n, v in c["deployable_order"]))
     print(f"summary: {args.out / 'summary.json'}; MLflow run {summary['mlflow_run_id']}")
     return summary
 

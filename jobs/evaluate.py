@@ -69,6 +69,16 @@ def protocol(cfg, planner: Path, actor: Path) -> dict:
             "seed": cfg.eval.seed}
 
 
+def trained_planner(actor: Path) -> Path:
+    """The planner bundle an actor bundle names (Stage II writes it into actor.json)."""
+    meta = actor / "actor.json"
+    named = json.loads(meta.read_text()).get("planner") if meta.exists() else None
+    if not named:
+        raise Refused(f"--actor {actor} names no planner bundle{'' if meta.exists() else ' (no actor.json)'}; "
+                      f"pass --planner")
+    return Path(named)
+
+
 def check_inputs(cfg, dataset: Path, planner: Path, actor: Path, mano_dir: str) -> list[Path]:
     if not (planner / "planner.json").exists():
         raise Refused(f"--planner {planner} is not a planner bundle (no planner.json); jobs/stage1.py writes OUT/planner")
@@ -384,7 +394,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", default="tiny")
     parser.add_argument("--dataset", type=Path, required=True, help="annotated dataset (jobs/annotate.py's output)")
-    parser.add_argument("--planner", type=Path, help="Stage I planner bundle")
+    parser.add_argument("--planner", type=Path, help="planner bundle (default: the one the actor was trained with)")
     parser.add_argument("--actor", type=Path, help="Stage II actor bundle")
     parser.add_argument("--predictions", type=Path, help="score another method's predictions (.npz) instead")
     parser.add_argument("--reference", type=Path, help="a reference evaluation's metrics.json (difficulty buckets)")
@@ -400,11 +410,12 @@ def main(argv: list[str] | None = None) -> dict:
             metrics = score_external(cfg, args.dataset, args.predictions, args.out, args.reference)
         else:
             mano_dir = args.mano_dir or cfg.hands.mano_dir
-            if not (args.planner and args.actor):
-                raise Refused("--planner and --actor are required (or --predictions for another method's)")
+            if not args.actor:
+                raise Refused("--actor is required (or --predictions for another method's)")
+            planner = args.planner or trained_planner(args.actor)
             if not mano_dir:
                 raise Refused("--mano-dir is required (or hands.mano_dir): predicted states become joints through MANO")
-            metrics = evaluate(cfg, args.dataset, args.planner, args.actor, mano_dir, args.out, args.depth_model,
+            metrics = evaluate(cfg, args.dataset, planner, args.actor, mano_dir, args.out, args.depth_model,
                                args.reference)
     except (Refused, ConfigError) as e:
         print(f"jobs/evaluate.py: {e}", file=sys.stderr)

@@ -29,19 +29,12 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
 from empire.config import load_config, save_config  # noqa: E402
+from empire.models.tiny import base_checkpoint  # noqa: E402
 from empire.tracking import mlflow_run  # noqa: E402
 from empire.train.engine import fit  # noqa: E402
 from empire.train.stage1 import TRAIN_COLUMNS, Stage1Task, held_out_rows, split_files  # noqa: E402
 
 logger = logging.getLogger("empire.stage1")
-
-
-def base_checkpoint(cfg, out: Path, base: str | None) -> str:
-    if base or cfg.planner.pretrained:
-        return str(base or cfg.planner.pretrained)
-    from empire.models.tiny import save_tiny_paligemma
-
-    return str(save_tiny_paligemma(out / "base", cfg.planner, seed=cfg.train.seed))
 
 
 def stage1(cfg, dataset: Path, out: Path, base: str | None = None) -> dict:

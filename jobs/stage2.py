@@ -2,6 +2,8 @@
 
     python jobs/stage2.py --config tiny --dataset ANNOTATED --plans PLAN_CACHE --planner RUN/planner \
         --out OUT [--mano-dir DIR] [key=value ...]
+    python jobs/stage2.py --config configs/paper/table4_caption_only.yaml --dataset ANNOTATED --out OUT \
+        [--base PALIGEMMA]            # the caption-only single-stage baseline: no planner, no plans
     ray job submit --working-dir . -- python jobs/stage2.py --config paper --dataset ... --plans ... \
         --planner ... --out ...
 
@@ -16,6 +18,7 @@ counted and named in OUT/coverage.json), and that the options fit together. Writ
   coverage.json             windows with and without a cached plan
   ray/stage2/checkpoint_*/  DeepSpeed state + trainer_state.json, every stage2.checkpoint_every_steps
   actor/                    the actor bundle (docs/CHECKPOINTS.md), loadable with nothing else
+  planner/                  with stage2.planner=trainable: the planner trained with the actor
   eval.json                 held-out flow loss (untrained, trained, null condition) and, with
                             --mano-dir, K-sample MPJPE beside the constant pose and the null condition
   config.yaml, mlflow_run.json
@@ -37,6 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 from empire.config import ConfigError, load_config, save_config  # noqa: E402
 from empire.data.plan_cache import planner_fingerprint  # noqa: E402
 from empire.hands.representation import representation  # noqa: E402
+from empire.models.tiny import base_checkpoint, text_width  # noqa: E402
 from empire.tracking import mlflow_run  # noqa: E402
 from empire.train.engine import fit  # noqa: E402
 from empire.train.stage2 import (  # noqa: E402
@@ -67,11 +71,13 @@ def plan_cache_manifest(plans: Path, fingerprint: str, planner: Path) -> dict:
     return meta
 
 
-def stage2(cfg, dataset: Path, planner: Path, out: Path, plans: Path | None = None, mano_dir: str | None = None) -> dict:
+def stage2(cfg, dataset: Path, planner: Path | None, out: Path, plans: Path | None = None, mano_dir: str | None = None,
+           base_vlm: str | None = None) -> dict:
     import mlflow
     import ray
 
-    out, dataset, planner = out.resolve(), dataset.resolve(), planner.resolve()
+    out, dataset = out.resolve(), dataset.resolve()
+    planner = planner.resolve() if planner else None
     plans = plans.resolve() if plans else None
     stage = cfg.stage2
     if mano_dir:  # checked here, before any work; the workers read it from another directory
@@ -83,16 +89,30 @@ def stage2(cfg, dataset: Path, planner: Path, out: Path, plans: Path | None = No
                 find_mano_file(mano_dir, side)
         except Exception as e:  # noqa: BLE001 - the loader's message names the file and the fix
             raise Refused(f"--mano-dir: {e}") from None
-    if not (planner / "planner.json").exists():
-        raise Refused(f"--planner {planner} is not a planner bundle (no planner.json); jobs/stage1.py writes OUT/planner")
-    fingerprint = planner_fingerprint(planner)
-    plan_dim = json.loads((planner / "planner.json").read_text())["planner"]["text_hidden_size"]
+    base = ""
+    if stage.single_stage:  # the caption-only baseline starts from the base VLM, not from Stage I
+        if planner is not None:
+            raise Refused(f"stage2.condition=prefix with stage2.planner=trainable is the single-stage baseline: it "
+                          f"trains the VLM from its base (--base or planner.pretrained), not from --planner {planner}; "
+                          f"drop --planner, or set stage2.planner=frozen to condition on that planner's prefix")
+        base = base_checkpoint(cfg, out, base_vlm)
+        fingerprint, plan_dim = None, text_width(base, cfg.planner)
+    else:
+        if planner is None:
+            raise Refused("--planner (jobs/stage1.py's OUT/planner) is needed unless this is the single-stage "
+                          "baseline (stage2.condition=prefix stage2.planner=trainable)")
+        if not (planner / "planner.json").exists():
+            raise Refused(f"--planner {planner} is not a planner bundle (no planner.json); jobs/stage1.py writes OUT/planner")
+        fingerprint = planner_fingerprint(planner)
+        plan_dim = json.loads((planner / "planner.json").read_text())["planner"]["text_hidden_size"]
     cached_hidden = False
-    if stage.plan_source == "predicted":
+    with_plans = stage.condition != "prefix"
+    if with_plans and stage.plan_source == "predicted":
         if plans is None:
             raise Refused("stage2.plan_source=predicted needs --plans (jobs/plan_cache.py's output), or set "
                           "stage2.plan_source=annotated for the ground-truth-plan row")
-        cached_hidden = bool(plan_cache_manifest(plans, fingerprint, planner).get("hidden")) and stage.condition == "auto"
+        cached_hidden = bool(plan_cache_manifest(plans, fingerprint, planner).get("hidden")) \
+            and stage.condition == "auto" and stage.planner == "frozen"
     if stage.flip_prob > 0 and cached_hidden:
         raise Refused(f"stage2.flip_prob={stage.flip_prob} mirrors the image, but the condition comes from the cached "
                       f"H_plan of {plans}, which a flip cannot change; set stage2.condition=reencode (the frozen "
@@ -101,7 +121,7 @@ def stage2(cfg, dataset: Path, planner: Path, out: Path, plans: Path | None = No
     if not train_splits:
         raise Refused(f"no training windows under {dataset}/windows/<{'|'.join(cfg.data.train_splits)}>; "
                       f"run jobs/annotate.py first, or set data.train_splits")
-    source = plans if stage.plan_source == "predicted" else None
+    source = plans if with_plans and stage.plan_source == "predicted" else None
     pairs = shard_pairs(dataset, source, train_splits)
 
     out.mkdir(parents=True, exist_ok=True)
@@ -135,7 +155,8 @@ def stage2(cfg, dataset: Path, planner: Path, out: Path, plans: Path | None = No
     if not held_out_windows:
         logger.warning("no held-out windows with a plan (splits %s): no held-out flow loss, empty eval.json; "
                        "cache the test split's plans too (plan_cache.splits)", cfg.data.test_splits)
-    task = Stage2Task(cfg, out, str(planner), fingerprint, statistics, cached_hidden, held_out, mano_dir, plan_dim)
+    task = Stage2Task(cfg, out, str(planner or ""), fingerprint, statistics, cached_hidden, held_out, mano_dir, plan_dim,
+                      base)
     if task.finished():
         logger.info("Stage II already finished in %s", out)
         return json.loads((out / "eval.json").read_text())
@@ -146,8 +167,10 @@ def stage2(cfg, dataset: Path, planner: Path, out: Path, plans: Path | None = No
     train_ds = ray.data.from_items(pairs, override_num_blocks=len(pairs)).map_batches(
         join_batch, fn_kwargs={"columns": WINDOW_COLUMNS, "with_hidden": cached_hidden}, batch_size=1,
         batch_format="numpy", num_cpus=0.25)
-    params = {"dataset": str(dataset), "plans": str(plans), "planner": str(planner), "planner_fingerprint": fingerprint,
-              "condition": "cached H_plan" if cached_hidden else "re-encoded", "train_windows": coverage["windows"],
+    params = {"dataset": str(dataset), "plans": str(plans), "planner": str(planner or base),
+              "planner_fingerprint": fingerprint, "planner_training": stage.planner,
+              "condition": "prefix" if not with_plans else "cached H_plan" if cached_hidden else "re-encoded",
+              "train_windows": coverage["windows"],
               "train_windows_with_plan": coverage["with_plan"], "heldout_windows": held_out_windows}
     run_id = fit(task, {"train": train_ds}, params)
     evaluation = json.loads((out / "eval.json").read_text()) if (out / "eval.json").exists() else {}
@@ -192,7 +215,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--config", default="tiny", help="preset name or YAML path")
     parser.add_argument("--dataset", type=Path, required=True, help="jobs/annotate.py output")
     parser.add_argument("--plans", type=Path, help="jobs/plan_cache.py output (stage2.plan_source=predicted)")
-    parser.add_argument("--planner", type=Path, required=True, help="the frozen Stage I planner bundle")
+    parser.add_argument("--planner", type=Path, help="the Stage I planner bundle (all but the single-stage baseline)")
+    parser.add_argument("--base", help="single-stage baseline: the VLM to start from (default: planner.pretrained)")
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--mano-dir", help="MANO folder for eval.json's MPJPE (default: hands.mano_dir)")
     parser.add_argument("overrides", nargs="*", help="key=value config overrides")
@@ -200,7 +224,8 @@ def main(argv: list[str] | None = None) -> dict:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     try:
         cfg = load_config(args.config, args.overrides)
-        result = stage2(cfg, args.dataset, args.planner, args.out, args.plans, args.mano_dir or cfg.hands.mano_dir or None)
+        result = stage2(cfg, args.dataset, args.planner, args.out, args.plans, args.mano_dir or cfg.hands.mano_dir or None,
+                        args.base)
     except (Refused, ConfigError) as e:
         print(f"jobs/stage2.py: {e}", file=sys.stderr)
         raise SystemExit(2) from None

@@ -1,29 +1,25 @@
 """The Stage II actor: paper-scale size, causality, plan masking, and that flow matching learns
 plan-conditioned trajectories that its 4-step Euler sampler reproduces."""
 
-from dataclasses import replace
-
 import numpy as np
-
 import pytest
 import torch
 
+from conftest import REPO
 from empire.config import load_config
 from empire.models.actor import HORIZON, Actor, actor_parameters
 
 ACTION_DIM = 102  # the absolute representation: 2 hands x 51
 
 
-@pytest.mark.parametrize("size, expected", [((12, 768, 12), 182e6), ((12, 384, 6), 46e6), ((24, 1024, 16), 637e6)])
-def test_dit_sizes_match_the_paper_on_meta(size, expected):
-    """DiT-B (the paper preset) 182M; the ablation's DiT-M 46M and DiT-L 637M."""
-    cfg = load_config("paper")
-    depth, width, heads = size
-    actor_cfg = replace(cfg.actor, depth=depth, width=width, heads=heads)
-    if size == (12, 768, 12):
-        assert actor_cfg == cfg.actor
+@pytest.mark.parametrize("row, expected", [("table6_dit_b", 182e6), ("table6_dit_m", 46e6), ("table6_dit_l", 637e6)])
+def test_dit_sizes_match_the_paper_on_meta(row, expected):
+    """Table 6's rows (configs/paper/): DiT-B (the paper preset) 182M, DiT-M 46M, DiT-L 637M."""
+    cfg = load_config(str(REPO / "configs" / "paper" / f"{row}.yaml"))
+    if row == "table6_dit_b":
+        assert cfg.actor == load_config("paper").actor
     with torch.device("meta"):
-        actor = Actor(actor_cfg, plan_dim=cfg.planner.text_hidden_size)
+        actor = Actor(cfg.actor, plan_dim=cfg.planner.text_hidden_size)
     assert abs(actor_parameters(actor) - expected) / expected < 0.01, actor_parameters(actor)
 
 

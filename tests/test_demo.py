@@ -46,6 +46,14 @@ def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     evaluation = summary["evaluation"]
     assert evaluation["num_windows"] == summary["dataset"]["windows_by_split"]["test"] and evaluation["k"] == 8
     assert evaluation["line"] in done.stdout and (out / "evaluation" / "metrics.json").exists()
+    # The caption-only single stage, evaluated the same way, and the closing table.
+    baseline = json.loads((out / "evaluation_caption_only" / "metrics.json").read_text())
+    assert baseline["num_windows"] == evaluation["num_windows"] and baseline["k"] == 8
+    assert json.loads((out / "caption_only" / "actor" / "actor.json").read_text())["condition_kind"] == "prefix"
+    table = summary["comparison"]["table"]
+    assert table in done.stdout and "caption-only (tiny): deployable" in table and "constant pose" in table
+    assert sorted(n for n, _ in summary["comparison"]["deployable_order"]) == \
+        ["EMPIRE (tiny)", "caption-only (tiny)", "constant pose"]
 
     import mlflow
 

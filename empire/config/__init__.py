@@ -1,10 +1,12 @@
-"""Typed configs and their YAML presets (`tiny`, `paper`)."""
+"""Typed configs and their YAML presets (`tiny`, `paper`); the paper-table rows are in configs/paper/."""
 
 from empire.config.loader import (
     ConfigError,
     available_presets,
     config_to_dict,
     load_config,
+    row_fields,
+    row_overrides,
     save_config,
 )
 from empire.config.schema import (
@@ -25,5 +27,5 @@ from empire.config.schema import (
 __all__ = [
     "ActorConfig", "AnnotateConfig", "ConfigError", "DataConfig", "EmpireConfig", "EvalConfig", "HandsConfig",
     "PlanCacheConfig", "PlannerConfig", "ServeConfig", "SyntheticConfig", "TrackingConfig", "TrainConfig",
-    "available_presets", "config_to_dict", "load_config", "save_config",
+    "available_presets", "config_to_dict", "load_config", "row_fields", "row_overrides", "save_config",
 ]

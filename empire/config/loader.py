@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import json
 import os
 import re
 import typing
@@ -175,6 +176,28 @@ def load_config(name_or_path: str | os.PathLike = "tiny", overrides: list[str] |
     tree = _expand_env(tree, source.stem)
     tree.setdefault("preset", source.stem)
     return _build(EmpireConfig, tree)
+
+
+def row_fields(path: str | os.PathLike) -> dict[str, Any]:
+    """The dotted fields a config file sets itself (its `inherit` chain left out): what a
+    paper-table row (configs/paper/) changes. A row file must inherit the paper preset."""
+    raw = yaml.safe_load(Path(path).read_text()) or {}
+    if raw.pop("inherit", None) != "paper":
+        raise ConfigError(f"{path}: a table row must say `inherit: paper`")
+
+    def flat(tree: dict, prefix: str = "") -> dict:
+        out = {}
+        for key, value in tree.items():
+            out.update(flat(value, f"{prefix}{key}.") if isinstance(value, dict) else {f"{prefix}{key}": value})
+        return out
+
+    return flat(raw)
+
+
+def row_overrides(path: str | os.PathLike, skip: tuple[str, ...] = ()) -> list[str]:
+    """A row's fields as `key=value` overrides onto another preset (the tiny runs of a paper
+    row: `load_config("tiny", row_overrides(row, skip=("data.",)))`), fields under `skip` left out."""
+    return [f"{k}={json.dumps(v)}" for k, v in row_fields(path).items() if not k.startswith(skip)]
 
 
 def config_to_dict(cfg: Any) -> dict:

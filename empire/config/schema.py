@@ -123,6 +123,16 @@ class PlannerConfig:
     vision_heads: int = 16
     patch_size: int = 14
     depth_mapper_hidden: int = 4608  # the release's MLP 1024 -> 4608 -> 2304
+    # The parts of the multimodal prefix Z, in eq. 1's order (the ablations leave some out:
+    # the caption-only baseline sees ("rgb", "caption"), the plan-without-depth rows no depth).
+    prefix: tuple[str, ...] = ("rgb", "depth", "caption", "fov")
+
+    def __post_init__(self) -> None:
+        parts = ("rgb", "depth", "caption", "fov")
+        if "caption" not in self.prefix or any(p not in parts for p in self.prefix) \
+                or list(self.prefix) != [p for p in parts if p in self.prefix]:
+            raise ValueError(f"planner.prefix {list(self.prefix)} must hold 'caption' and keep eq. 1's order "
+                             f"{list(parts)} (each at most once)")
 
 
 @dataclass(frozen=True)
@@ -142,6 +152,9 @@ class ActorConfig:
     # evaluation script uses 10 steps with guidance 5).
     euler_steps: int = 4
     cfg_scale: float = 0.0
+    # The actor's cross-attention also reads the window's depth features, through a projection
+    # of its own (Table 4's "+ depth (cross-attention)" row; the planner's prefix then has no depth).
+    depth_cross_attention: bool = False
 
     def __post_init__(self) -> None:
         from empire.hands.representation import REPRESENTATIONS  # the one list of names
@@ -228,9 +241,17 @@ class Stage2Config(StageConfig):
     # `predicted`: the plan cache's plans (the paper's default); `annotated`: the dataset's
     # ground-truth plans (the paper's ground-truth-plan row), re-encoded by the frozen planner.
     plan_source: str = "predicted"
-    # `auto`: the cached H_plan where the cache holds it, else the frozen planner re-encodes
-    # prefix + plan on each worker; `reencode` forces the latter.
+    # `auto`: the cached H_plan where the cache holds it, else the planner re-encodes prefix +
+    # plan on each worker; `reencode` forces the latter; `prefix`: no plan at all, the actor
+    # conditions on the VLM's hidden states of the prefix (the caption-only single-stage baseline).
     condition: str = "auto"
+    # `frozen`: the Stage-I planner, eval mode, no gradient (the paper); `trainable`: the VLM is
+    # trained with the actor by the motion loss (Table 5's trainable rows and the single stage).
+    planner: str = "frozen"
+    # With a trainable planner: L = L_act + plan_loss_weight * L_plan on the annotated plan
+    # (Table 5's "two-stage, trainable": 0.5; the single stage has no plan: 0).
+    plan_loss_weight: float = 0.0
+    planner_lr: float = 0.0  # a trainable planner's learning rate (0 = stage2.lr, as the paper's baseline)
     # The job refuses to start when fewer than this share of the training windows has a plan.
     min_plan_coverage: float = 0.99
     # Independent (tau, eps) draws per window sharing one plan encoding (public code: 8).
@@ -246,13 +267,21 @@ class Stage2Config(StageConfig):
     final_eval_windows: int = 256
 
     def __post_init__(self) -> None:
-        choices = {"plan_source": ("predicted", "annotated"), "condition": ("auto", "reencode"),
-                   "loss_weighting": ("component", "flat")}
+        choices = {"plan_source": ("predicted", "annotated"), "condition": ("auto", "reencode", "prefix"),
+                   "planner": ("frozen", "trainable"), "loss_weighting": ("component", "flat")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"stage2.{name} '{getattr(self, name)}' is not one of {list(allowed)}")
         if self.repeats < 1:
             raise ValueError(f"stage2.repeats must be at least 1, got {self.repeats}")
+        if self.plan_loss_weight and (self.planner != "trainable" or self.condition == "prefix"):
+            raise ValueError(f"stage2.plan_loss_weight={self.plan_loss_weight} trains the planner on plans: it needs "
+                             f"stage2.planner=trainable and a plan condition (not stage2.condition=prefix)")
+
+    @property
+    def single_stage(self) -> bool:
+        """The caption-only baseline: no plan, the VLM trained with the actor from its base."""
+        return self.condition == "prefix" and self.planner == "trainable"
 
 
 @dataclass(frozen=True)

@@ -76,6 +76,18 @@ class LearnedTokens(nn.Module):
         return self.tokens.expand(batch, -1, -1)
 
 
+def pad_spans(spans: list[torch.Tensor], dim: int, device: torch.device | str = "cpu"
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-window H_plan spans (L_i, dim) -> the actor's condition (B, L, dim) float32 and its
+    validity (B, L); L = max(1, longest span), so a window without a plan is all padding."""
+    length = max(1, max(len(h) for h in spans))
+    hidden = torch.zeros(len(spans), length, dim, device=device)
+    mask = torch.zeros(len(spans), length, dtype=torch.bool, device=device)
+    for i, h in enumerate(spans):
+        hidden[i, : len(h)], mask[i, : len(h)] = h.float(), True
+    return hidden, mask
+
+
 def _mlp(inputs: int, width: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(inputs, width), nn.SiLU(), nn.Linear(width, width))
 
@@ -146,14 +158,20 @@ class ActorBlock(nn.Module):
 class Actor(nn.Module):
     """V_theta(A_tau, tau, Z_state, Z_plan): the velocity of the future trajectory (B, 60, 2d)."""
 
-    def __init__(self, cfg: ActorConfig, plan_dim: int, horizon: int = HORIZON, action_dim: int | None = None):
+    def __init__(self, cfg: ActorConfig, plan_dim: int, horizon: int = HORIZON, action_dim: int | None = None,
+                 depth_dim: int = 0):
         super().__init__()
         action_dim = action_dim or action_size(cfg)
+        if cfg.depth_cross_attention and not depth_dim:
+            raise ValueError("actor.depth_cross_attention needs the depth features' width (depth_dim)")
         self.cfg, self.horizon, self.action_dim, self.plan_dim = cfg, horizon, action_dim, plan_dim
+        self.depth_dim = depth_dim if cfg.depth_cross_attention else 0
         width = cfg.width
         self.action_in = _mlp(2 * action_dim, width)  # noisy action ++ its validity mask
         self.state_in = _mlp(2 * action_dim, width)  # E_state on [s_0 * mask, mask]
         self.plan_proj = _mlp(plan_dim, width)  # G_psi
+        # Table 4's depth cross-attention row: depth tokens join Z_plan as keys and values.
+        self.depth_proj = _mlp(depth_dim, width) if self.depth_dim else None
         self.null_plan = LearnedTokens(1, width)  # the dropped condition
         self.position = nn.Parameter(torch.zeros(1, 1 + horizon, width))
         nn.init.normal_(self.position, std=0.02)
@@ -177,14 +195,23 @@ class Actor(nn.Module):
         return [slice(h * d + part.start, h * d + part.stop) for h in range(2) for part in (rep.wrist, rep.fingers)]
 
     def condition(self, plan_hidden: torch.Tensor, plan_mask: torch.Tensor, drop: torch.Tensor | None = None,
-                  repeats: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+                  repeats: int = 1, depth: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Z_plan (B * repeats, 1 + L, width) and its padding mask (True = padding) from H_plan
         (B, L, plan_dim) and its validity (B, L). Column 0 is the learned null token, attended
         only by rows with `drop` (or without any plan token); G_psi runs once per window and
-        its tokens are repeated, repeat-major as the public code tiles them."""
+        its tokens are repeated, repeat-major as the public code tiles them. With
+        `actor.depth_cross_attention`, the projected depth tokens (B, N, depth_dim) follow the
+        plan tokens (dropped with them)."""
         z = self.plan_proj(plan_hidden)
-        z = torch.cat([self.null_plan(z.shape[0]).to(z.dtype), z], dim=1)
         plan_mask = plan_mask.bool()
+        if self.depth_proj is not None:
+            if depth is None:
+                raise ValueError("this actor cross-attends to depth features: pass depth (B, N, depth_dim)")
+            dz = self.depth_proj(depth.to(z.dtype))
+            z = torch.cat([z, dz], dim=1)
+            has_plan = plan_mask.any(1, keepdim=True)  # a row without plan tokens stays on the null token
+            plan_mask = torch.cat([plan_mask, has_plan.expand(-1, dz.shape[1])], dim=1)
+        z = torch.cat([self.null_plan(z.shape[0]).to(z.dtype), z], dim=1)
         if repeats > 1:
             z, plan_mask = z.repeat(repeats, 1, 1), plan_mask.repeat(repeats, 1)
         dropped = ~plan_mask.any(1) if drop is None else (drop.bool() | ~plan_mask.any(1))
@@ -219,8 +246,8 @@ class Actor(nn.Module):
     def loss(self, actions: torch.Tensor, mask: torch.Tensor, state: torch.Tensor, state_mask: torch.Tensor,
              plan_hidden: torch.Tensor, plan_mask: torch.Tensor, drop: torch.Tensor | None = None,
              generator: torch.Generator | None = None, repeats: int = 1, weighting: str = "flat",
-             tau: torch.Tensor | None = None, eps: torch.Tensor | None = None, parts: dict | None = None
-             ) -> torch.Tensor:
+             tau: torch.Tensor | None = None, eps: torch.Tensor | None = None, parts: dict | None = None,
+             depth: torch.Tensor | None = None) -> torch.Tensor:
         """L_act on normalised futures A* (B, T, D) with validity mask (B, T, D).
 
         `repeats` independent (tau, eps) draws per window share its plan encoding (`condition`);
@@ -233,7 +260,7 @@ class Actor(nn.Module):
         if drop is None:
             drop = (torch.rand(n, device=actions.device, generator=generator) < self.cfg.condition_dropout) \
                 if self.training else torch.zeros(n, dtype=torch.bool, device=actions.device)
-        z, padding = self.condition(plan_hidden, plan_mask, drop, repeats)
+        z, padding = self.condition(plan_hidden, plan_mask, drop, repeats, depth)
         tile = lambda x: x.repeat(repeats, *([1] * (x.dim() - 1)))  # noqa: E731 - repeat-major
         actions, mask, state, state_mask = map(tile, (actions, mask, state, state_mask))
         eps = torch.randn(actions.shape, device=actions.device, dtype=actions.dtype, generator=generator) \
@@ -252,7 +279,7 @@ class Actor(nn.Module):
     def sample(self, state: torch.Tensor, state_mask: torch.Tensor, plan_hidden: torch.Tensor, plan_mask: torch.Tensor,
                num_samples: int = 1, steps: int | None = None, cfg_scale: float | None = None,
                mask: torch.Tensor | None = None, generator: torch.Generator | None = None,
-               null: bool = False) -> torch.Tensor:
+               null: bool = False, depth: torch.Tensor | None = None) -> torch.Tensor:
         """(B, num_samples, T, D) trajectories: Euler from noise (tau = 0) to data (tau = 1).
 
         The plan condition is projected once and shared by every sample and step (the paper:
@@ -262,7 +289,7 @@ class Actor(nn.Module):
         steps = steps or self.cfg.euler_steps
         cfg_scale = self.cfg.cfg_scale if cfg_scale is None else cfg_scale
         b, k = state.shape[0], num_samples
-        plan, padding = self.condition(plan_hidden, plan_mask)
+        plan, padding = self.condition(plan_hidden, plan_mask, depth=depth)
         if null:
             padding = self.null_padding(padding)
         plan, padding = plan.repeat_interleave(k, 0), padding.repeat_interleave(k, 0)
@@ -300,7 +327,7 @@ def save_actor(actor: Actor, out: Path | str, statistics: dict, config: dict | N
     save_file({k: v.detach().contiguous().cpu() for k, v in actor.state_dict().items()}, str(out / "actor.safetensors"))
     (out / "statistics.json").write_text(json.dumps(statistics, indent=2))
     meta = {"format": BUNDLE_FORMAT, "version": BUNDLE_VERSION, "actor": config_to_dict(actor.cfg),
-            "representation": actor.cfg.representation, "plan_dim": actor.plan_dim, "horizon": actor.horizon,
+            "representation": actor.cfg.representation, "plan_dim": actor.plan_dim, "depth_dim": actor.depth_dim, "horizon": actor.horizon,
             "action_dim": actor.action_dim, "config": config or {}, **(extra or {})}
     (out / "actor.json").write_text(json.dumps(meta, indent=2))
     return out
@@ -316,7 +343,7 @@ def load_actor(path: Path | str, device: str | torch.device = "cpu") -> tuple[Ac
     path = Path(path)
     meta = read_bundle_meta(path, "actor", BUNDLE_FORMAT, BUNDLE_VERSION)
     actor = Actor(build_dataclass(ActorConfig, meta["actor"], "actor"), meta["plan_dim"], meta["horizon"],
-                  meta["action_dim"])
+                  meta["action_dim"], meta.get("depth_dim", 0))
     actor.load_state_dict(load_file(str(path / "actor.safetensors")))
     return actor.to(device).eval(), Normaliser(json.loads((path / "statistics.json").read_text()))
 

@@ -185,6 +185,12 @@ class Planner(nn.Module):
         self.depth_mapper = DepthMapper(cfg.depth_feature_dim, cfg.depth_mapper_hidden, width)
         self.fov_encoder = FovEncoder(width)
         self.vlm.model.vision_tower.requires_grad_(False)
+        # Adapters of prefix parts an ablation leaves out stay in the bundle but never train
+        # (DeepSpeed would otherwise wait for their gradients).
+        self.depth_mapper.requires_grad_("depth" in cfg.prefix)
+        self.fov_encoder.requires_grad_("fov" in cfg.prefix)
+        if "rgb" not in cfg.prefix:
+            self.vlm.model.multi_modal_projector.requires_grad_(False)
         text = vlm.config.text_config
         self.softcap = getattr(text, "final_logit_softcapping", None)
         self.pad_id = text.pad_token_id if text.pad_token_id is not None else vlm.config.pad_token_id
@@ -235,16 +241,24 @@ class Planner(nn.Module):
         return logits
 
     def prefixes(self, batch: dict) -> list[torch.Tensor]:
-        """Z per row, (|Z_i|, d): [rgb; depth; caption; fov] (eq. 1)."""
+        """Z per row, (|Z_i|, d): [rgb; depth; caption; fov] (eq. 1), the parts `planner.prefix` names."""
         dtype = self.vlm.lm_head.weight.dtype
-        with torch.no_grad():  # SigLIP is frozen
-            vision = self.vlm.model.vision_tower(batch["pixel_values"].to(dtype)).last_hidden_state
-        rgb = self.vlm.model.multi_modal_projector(vision)
-        depth = self.depth_mapper(batch["depth_features"].to(dtype))
-        fov = self.fov_encoder(batch["fov"].to(dtype))
+        parts = self.cfg.prefix
+        rgb = depth = fov = None
+        if "rgb" in parts:
+            with torch.no_grad():  # SigLIP is frozen
+                vision = self.vlm.model.vision_tower(batch["pixel_values"].to(dtype)).last_hidden_state
+            rgb = self.vlm.model.multi_modal_projector(vision)
+        if "depth" in parts:
+            depth = self.depth_mapper(batch["depth_features"].to(dtype))
+        if "fov" in parts:
+            fov = self.fov_encoder(batch["fov"].to(dtype))
         caption = self.embed(batch["caption_ids"])
-        return [torch.cat([rgb[i], depth[i], caption[i, : int(n)], fov[i]])
-                for i, n in enumerate(batch["caption_lengths"])]
+        out = []
+        for i, n in enumerate(batch["caption_lengths"]):
+            pieces = {"rgb": rgb, "depth": depth, "fov": fov}
+            out.append(torch.cat([caption[i, : int(n)] if p == "caption" else pieces[p][i] for p in parts]))
+        return out
 
     def layout(self, prefixes: list[torch.Tensor], plan_ids: torch.Tensor | None = None,
                plan_lengths: torch.Tensor | None = None):
@@ -280,16 +294,41 @@ class Planner(nn.Module):
         return out.last_hidden_state
 
     # ---- Stage I objective
+    def plan_pass(self, batch: dict, plan_ids: torch.Tensor, plan_lengths: torch.Tensor,
+                  span_lengths: torch.Tensor | None = None, with_loss: bool = True):
+        """One teacher-forced pass over prefix + plan -> (L_plan or None, H_plan per row).
+
+        L_plan is eq. 2 over the `plan_lengths` target tokens (the processor's ids, `<eos>`
+        included); H_plan is the final-layer state of each row's first `span_lengths` plan
+        tokens (default: all of them). Plan tokens attend causally, so a state does not depend
+        on the tokens after it: the span of a plan without its `<eos>` is the same either way.
+        """
+        embeds, valid, positions, P, ids = self.layout(self.prefixes(batch), plan_ids, plan_lengths)
+        hidden = self.run_decoder(embeds, prefix_lm_mask(torch.full_like(plan_lengths, P), valid), positions)
+        span_lengths = plan_lengths if span_lengths is None else span_lengths
+        spans = [hidden[i, P: P + int(n)] for i, n in enumerate(span_lengths)]
+        loss = None
+        if with_loss:
+            # Only columns P-1 .. L-1 predict plan tokens: no (B, |Z|, vocab) logits for the prefix.
+            plan_mask = valid & (torch.arange(ids.shape[1], device=ids.device) >= P)[None]
+            logits = self.logits(hidden[:, P - 1:]).float()  # the cross-entropy in fp32 under bf16 training
+            loss = plan_loss(logits, ids[:, P - 1:], plan_mask[:, P - 1:])
+        return loss, spans
+
     def forward(self, pixel_values, depth_features, fov, caption_ids, caption_lengths, plan_ids, plan_lengths):
         """L_plan over a batch (next-token cross-entropy on plan tokens only, eq. 2)."""
         batch = {"pixel_values": pixel_values, "depth_features": depth_features, "fov": fov,
                  "caption_ids": caption_ids, "caption_lengths": caption_lengths}
-        embeds, valid, positions, P, ids = self.layout(self.prefixes(batch), plan_ids, plan_lengths)
-        hidden = self.run_decoder(embeds, prefix_lm_mask(torch.full_like(plan_lengths, P), valid), positions)
-        # Only columns P-1 .. L-1 predict plan tokens: no (B, |Z|, vocab) logits for the prefix.
-        plan_mask = valid & (torch.arange(ids.shape[1], device=ids.device) >= P)[None]
-        logits = self.logits(hidden[:, P - 1:]).float()  # the cross-entropy in fp32 under bf16 training
-        return plan_loss(logits, ids[:, P - 1:], plan_mask[:, P - 1:])
+        return self.plan_pass(batch, plan_ids, plan_lengths)[0]
+
+    def encode_prefix(self, batch: dict) -> list[torch.Tensor]:
+        """The final-layer hidden states of each row's prefix Z (bidirectional), (|Z_i|, d): the
+        condition of the caption-only baseline, which has no plan."""
+        prefixes = self.prefixes(batch)
+        embeds, valid, positions, P, _ = self.layout(prefixes)
+        hidden = self.run_decoder(embeds, prefix_lm_mask(torch.full((len(prefixes),), P, device=embeds.device),
+                                                         valid), positions)
+        return [hidden[i, P - p.shape[0]: P] for i, p in enumerate(prefixes)]
 
     # ---- plan generation (deployment, plan cache)
     @torch.no_grad()
@@ -354,16 +393,17 @@ class Planner(nn.Module):
             span = [h[i, : int(lengths[i])] for i in range(B)]
         return PlanOutput(text, ids, span, closed)
 
+    def encode(self, batch: dict, plan_ids: list[torch.Tensor]) -> list[torch.Tensor]:
+        """H_plan by re-encoding prefix + plan (with gradients when the planner trains)."""
+        if not any(len(t) for t in plan_ids):
+            return [self.vlm.lm_head.weight.new_zeros(0, self.decoder.config.hidden_size) for _ in plan_ids]
+        padded, lengths = _pad([t.tolist() for t in plan_ids], self.pad_id)
+        return self.plan_pass(batch, padded, lengths, with_loss=False)[1]
+
     @torch.no_grad()
     def encode_plan(self, batch: dict, plan_ids: list[torch.Tensor]) -> list[torch.Tensor]:
         """H_plan by re-encoding prefix + plan (the second pass; Stage II's view of a cached plan)."""
-        prefixes = self.prefixes(batch)
-        padded, lengths = _pad([t.tolist() for t in plan_ids], self.pad_id) if any(len(t) for t in plan_ids) else (None, None)
-        if padded is None:
-            return [prefixes[0].new_zeros(0, prefixes[0].shape[-1]) for _ in plan_ids]
-        embeds, valid, positions, P, _ = self.layout(prefixes, padded, lengths)
-        hidden = self.run_decoder(embeds, prefix_lm_mask(torch.full((len(prefixes),), P), valid), positions)
-        return [hidden[i, P: P + int(n)] for i, n in enumerate(lengths)]
+        return self.encode(batch, plan_ids)
 
     # ---- the checkpoint bundle (docs/CHECKPOINTS.md)
     def save_pretrained(self, out: Path | str, processor: PlannerProcessor, statistics: dict | None = None,

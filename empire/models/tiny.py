@@ -38,3 +38,19 @@ def save_tiny_paligemma(out: Path | str, cfg: PlannerConfig, seed: int = 0) -> P
         "resample": 3}, indent=2))
     tmp.rename(out)
     return out
+
+
+def base_checkpoint(cfg, out: Path, base: str | None = None) -> str:
+    """The VLM a run starts from: `base`, else `planner.pretrained`, else (tiny presets) a tiny
+    random-initialised PaliGemma saved once under OUT/base (Stage I; the single-stage baseline)."""
+    if base or cfg.planner.pretrained:
+        return str(base or cfg.planner.pretrained)
+    return str(save_tiny_paligemma(Path(out) / "base", cfg.planner, seed=cfg.train.seed))
+
+
+def text_width(base: str, cfg: PlannerConfig) -> int:
+    """The decoder width of a base checkpoint folder (its config.json), else the config's."""
+    config = Path(base) / "config.json"
+    if config.exists():
+        return int(json.loads(config.read_text())["text_config"]["hidden_size"])
+    return cfg.text_hidden_size

@@ -232,7 +232,7 @@ def train_loop_per_worker(loop: dict) -> None:
             engine.backward(loss)
             boundary = engine.is_gradient_accumulation_boundary()
             engine.step()
-            losses.append(float(loss))
+            losses.append(float(loss.detach()))
             for k, v in named.items():
                 parts.setdefault(k, []).append(v)
             state["micro_batches_in_epoch"] = index + 1

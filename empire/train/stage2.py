@@ -9,7 +9,12 @@ the frozen Stage-I planner's plan-span hidden states (paper, Stage II):
   prefix + plan on each worker (H = M_phi(Z, P^), eval mode, no gradient, outside DeepSpeed);
 - the training details of the public code, each a config field (docs/STAGE2.md): repeated
   (tau, eps) draws per window sharing one plan encoding, the per-component loss, the state
-  token's mask, state masking, the hand-swapping flip, the action representation.
+  token's mask, state masking, the hand-swapping flip, the action representation;
+- the paper's ablations, also config fields (docs/ABLATIONS.md): a trainable planner
+  (`stage2.planner=trainable`, the motion loss reaches the VLM, optionally with
+  `stage2.plan_loss_weight` x L_plan: Table 5), the caption-only single stage (`stage2.condition
+  =prefix`: no plan, the VLM's prefix states condition the actor, VLM and actor trained together
+  from the base checkpoint: VITRA's row), and the actor's depth cross-attention (Table 4).
 
 Its parts: the joined window + plan rows, the batch (representation, normalisation, masks,
 condition), L_act, the held-out flow loss, the actor bundle and eval.json (K-sample MPJPE on
@@ -20,6 +25,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +36,7 @@ from torch import nn
 from empire.config import config_to_dict
 from empire.hands.representation import mirror_states, representation
 from empire.hands.state import load_two_hands
+from empire.models.actor import Actor, Normaliser, pad_spans, save_actor
 from empire.train.engine import Task, WorkerContext, parameter_groups
 
 WINDOW_COLUMNS = ["window_id", "split", "task", "image_jpeg", "fov", "depth_features", "depth_shape", "caption",
@@ -147,31 +154,58 @@ def flip_row(row: dict) -> dict:
 
 
 # --------------------------------------------------------------------------- the task
-class ActorLoss(nn.Module):
-    """What DeepSpeed trains: the actor, with L_act as its forward (inputs cast to its dtype)."""
+class Stage2Model(nn.Module):
+    """What DeepSpeed trains: the actor, and with `stage2.planner=trainable` the planner too;
+    the forward is L_act (+ plan_loss_weight * L_plan), inputs cast to the actor's dtype.
 
-    def __init__(self, actor):
+    With a frozen planner the batch carries H_plan (cached or re-encoded outside the model).
+    With a trainable one it carries the planner's inputs, and H (the plan span, or the prefix
+    for the caption-only baseline) is computed here, so the motion loss reaches the VLM; L_plan
+    (Table 5's LM loss) takes one more teacher-forced pass over the annotated plan."""
+
+    def __init__(self, actor, planner=None, condition: str = "reencode", plan_loss_weight: float = 0.0):
         super().__init__()
-        self.actor = actor
+        self.actor, self.planner = actor, planner
+        self.condition_kind, self.plan_loss_weight = condition, plan_loss_weight
 
-    def forward(self, actions, mask, state, state_mask, plan_hidden, plan_mask, **options):
+    def hidden(self, planner_batch: dict, plan_ids: list | None) -> list:
+        """H per window: the prefix's states (caption-only) or the plan span's."""
+        if self.condition_kind == "prefix":
+            return self.planner.encode_prefix(planner_batch)
+        return self.planner.encode(planner_batch, plan_ids)
+
+    def forward(self, actions, mask, state, state_mask, plan_hidden=None, plan_mask=None, planner_batch=None,
+                plan_ids=None, depth=None, **options):
+        plan_loss = None
+        if planner_batch is not None:
+            plan_hidden, plan_mask = pad_spans(self.hidden(planner_batch, plan_ids), self.actor.plan_dim,
+                                               actions.device)
+            if self.plan_loss_weight:
+                plan_loss = self.planner(**planner_batch)
         dtype = self.actor.out.weight.dtype
         cast = [x.to(dtype) for x in (actions, mask, state, state_mask, plan_hidden)]
         for key in ("tau", "eps"):
             if options.get(key) is not None:
                 options[key] = options[key].to(dtype)
-        return self.actor.loss(cast[0], cast[1], cast[2], cast[3], cast[4], plan_mask, **options)
+        loss = self.actor.loss(cast[0], cast[1], cast[2], cast[3], cast[4], plan_mask,
+                               depth=None if depth is None else depth.to(dtype), **options)
+        if plan_loss is not None:
+            if options.get("parts") is not None:
+                options["parts"]["plan_loss"] = float(plan_loss.detach())
+            loss = loss + self.plan_loss_weight * plan_loss
+        return loss
 
 
 class Stage2Task(Task):
     name = "stage2"
 
-    def __init__(self, cfg, out: Path, planner_bundle: str, fingerprint: str, statistics: dict,
-                 cached_hidden: bool, held_out: list[dict], mano_dir: str | None, plan_dim: int):
+    def __init__(self, cfg, out: Path, planner_bundle: str, fingerprint: str | None, statistics: dict,
+                 cached_hidden: bool, held_out: list[dict], mano_dir: str | None, plan_dim: int, base: str = ""):
         super().__init__(cfg, out)
         self.planner_bundle, self.fingerprint, self.statistics = planner_bundle, fingerprint, statistics
         self.cached_hidden, self.held_out = cached_hidden, held_out  # held-out shard pairs, read on the workers
-        self.mano_dir, self.plan_dim = mano_dir, plan_dim
+        self.mano_dir, self.plan_dim, self.base = mano_dir, plan_dim, base  # base: the single stage's VLM
+        self.trainable = cfg.stage2.planner == "trainable"
         self.eval_rows: list[dict] = []
         self.final_rows: list[dict] = []
 
@@ -182,25 +216,41 @@ class Stage2Task(Task):
         return (self.bundle_path() / "actor.json").exists() and (self.out / "eval.json").exists()
 
     # ---- worker side
-    def build(self, ctx: WorkerContext):
-        from empire.models.actor import Actor, Normaliser
+    def new_actor(self):
+        return Actor(self.cfg.actor, plan_dim=self.plan_dim, depth_dim=self.cfg.planner.depth_feature_dim)
 
+    def load_planner(self, ctx: WorkerContext):
+        """The VLM: the Stage-I bundle, or (single stage) the base checkpoint with new adapters."""
+        from empire.models.planner import Planner
+
+        if self.base:
+            planner, processor = Planner.from_base(self.base, self.cfg.planner, dtype=ctx.dtype)
+            return planner.to(ctx.device), processor
+        planner, processor, _ = Planner.from_pretrained(self.planner_bundle, dtype=ctx.dtype, device=ctx.device)
+        return planner, processor
+
+    def build(self, ctx: WorkerContext):
         self.device = ctx.device
         self.normaliser = Normaliser(self.statistics)
         self.representation = representation(self.cfg.actor.representation)
         self.rng = np.random.default_rng(self.cfg.train.seed + 1 + ctx.rank)
-        actor = Actor(self.cfg.actor, plan_dim=self.plan_dim)
-        return ActorLoss(actor), parameter_groups(list(actor.named_parameters()), self.stage.lr,
-                                                  self.cfg.train.weight_decay, no_decay_1d=False)
+        actor = self.new_actor()
+        planner = None
+        if self.trainable:
+            planner, self.processor = self.load_planner(ctx)
+            planner.train()
+            if ctx.on_gpu and self.cfg.train.activation_checkpointing:
+                planner.enable_activation_checkpointing()
+        self.planner = planner  # trainable: the one inside the model (ZeRO keeps the instance); eval batches use it
+        model = Stage2Model(actor, planner, self.stage.condition, self.stage.plan_loss_weight)
+        special = {"planner.": self.stage.planner_lr} if self.trainable else None
+        return model, parameter_groups(list(model.named_parameters()), self.stage.lr, self.cfg.train.weight_decay,
+                                       no_decay_1d=False, special=special)
 
     def setup(self, ctx: WorkerContext, engine) -> None:
-        from empire.models.planner import Planner
-
-        self.planner, self.processor = None, None
-        if not self.cached_hidden:  # the frozen planner: eval mode, no gradient, never in the optimizer
-            self.planner, self.processor, _ = Planner.from_pretrained(self.planner_bundle, dtype=ctx.dtype,
-                                                                      device=ctx.device)
-            self.planner.requires_grad_(False)
+        if self.planner is None and not self.cached_hidden:  # frozen: eval mode, no gradient, no optimizer
+            self.planner, self.processor = self.load_planner(ctx)
+            self.planner.requires_grad_(False).eval()
         stage = self.stage
         limit = max(stage.eval_windows, stage.final_eval_windows) if stage.final_eval_windows else None
         rows = joined_rows(self.held_out, EVAL_COLUMNS, self.cached_hidden, limit) if self.held_out else []
@@ -219,8 +269,16 @@ class Stage2Task(Task):
                 out.append(torch.tensor(self.processor.tokenizer.encode(text, add_special_tokens=False)))
         return out
 
+    def planner_inputs(self, rows: list[dict]) -> tuple[dict, list | None]:
+        """The planner's batch (with the annotated plans when L_plan is trained) and the plan ids
+        whose span conditions the actor (None for the caption-only prefix)."""
+        batch = self.processor(rows, with_plans=bool(self.stage.plan_loss_weight))
+        batch = {k: v.to(self.device) for k, v in batch.items()}
+        ids = None if self.stage.condition == "prefix" else [t.to(self.device) for t in self.plan_ids(rows)]
+        return batch, ids
+
     def condition(self, rows: list[dict]):
-        """H_plan (B, L, d) and its validity (B, L): cached, or re-encoded by the frozen planner."""
+        """H (B, L, d) and its validity (B, L): cached, or computed by the planner without gradient."""
         import torch
 
         if self.cached_hidden:
@@ -228,14 +286,10 @@ class Stage2Task(Task):
                      for r in rows]
         else:
             with torch.no_grad():
-                batch = {k: v.to(self.device) for k, v in self.processor(rows, with_plans=False).items()}
-                spans = [s.float() for s in self.planner.encode_plan(batch, self.plan_ids(rows))]
-        length = max(1, max(len(s) for s in spans))
-        hidden = torch.zeros(len(rows), length, self.plan_dim)
-        mask = torch.zeros(len(rows), length, dtype=torch.bool)
-        for i, s in enumerate(spans):
-            hidden[i, : len(s)], mask[i, : len(s)] = s.cpu(), True
-        return hidden, mask
+                batch, ids = self.planner_inputs(rows)
+                batch.pop("plan_ids", None), batch.pop("plan_lengths", None)
+                spans = self.planner.encode_prefix(batch) if ids is None else self.planner.encode_plan(batch, ids)
+        return pad_spans([s.float().cpu() for s in spans], self.plan_dim)
 
     def batch(self, rows: list[dict], ctx: WorkerContext | None = None, train: bool = True) -> dict:
         import torch
@@ -251,12 +305,18 @@ class Stage2Task(Task):
         if train and stage.state_mask_prob > 0:  # the whole current state hidden (public code)
             state_mask[self.rng.random(len(rows)) < stage.state_mask_prob] = 0.0
         action_mask = np.repeat(valid[:, 1:], d, axis=-1).astype(np.float32)  # (B, 60, 2d)
-        hidden, plan_mask = self.condition(rows)
         norm = self.normaliser
         batch = {"actions": norm.normalise(torch.from_numpy(actions).float(), "action"),
                  "mask": torch.from_numpy(action_mask), "state": norm.normalise(torch.from_numpy(state).float(), "state"),
-                 "state_mask": torch.from_numpy(state_mask), "plan_hidden": hidden, "plan_mask": plan_mask}
-        return {k: v.to(self.device) for k, v in batch.items()}
+                 "state_mask": torch.from_numpy(state_mask)}
+        if self.cfg.actor.depth_cross_attention:
+            batch["depth"] = torch.from_numpy(np.stack([np.asarray(r["depth_features"], np.float32) for r in rows]))
+        if not (train and self.trainable):
+            batch["plan_hidden"], batch["plan_mask"] = self.condition(rows)
+        batch = {k: v.to(self.device) for k, v in batch.items()}
+        if train and self.trainable:  # H is computed inside the model, with gradients
+            batch["planner_batch"], batch["plan_ids"] = self.planner_inputs(rows)
+        return batch
 
     def loss(self, engine, batch: dict):
         parts: dict[str, float] = {}
@@ -294,12 +354,27 @@ class Stage2Task(Task):
                 "flow_loss_null_condition": self.held_out_loss(engine.module, self.eval_rows, null=True)}
 
     def export(self, module, out: Path) -> None:
-        from empire.models.actor import save_actor
+        """The actor bundle; with a trainable planner also the planner it was trained with
+        (OUT/planner), whose fingerprint the actor then names."""
+        from empire.data.plan_cache import planner_fingerprint
 
+        planner_bundle, fingerprint = self.planner_bundle, self.fingerprint
+        if module.planner is not None:
+            final = self.out / "planner"
+            tmp = final.with_name("planner.tmp")
+            module.planner.save_pretrained(tmp, self.processor, {}, config_to_dict(self.cfg),
+                                           {"stage": "stage2", "trained_with": "actor", "base": self.base or
+                                            self.planner_bundle, "condition": self.stage.condition})
+            shutil.rmtree(final, ignore_errors=True)
+            tmp.rename(final)
+            planner_bundle, fingerprint = str(final), planner_fingerprint(final)
+        condition = {"prefix": "prefix hidden states (no plan)"}.get(
+            self.stage.condition, "cached H_plan" if self.cached_hidden else "H_plan re-encoded by the planner")
         save_actor(module.actor, out, self.statistics, config_to_dict(self.cfg),
-                   {"stage": "stage2", "planner": self.planner_bundle, "planner_fingerprint": self.fingerprint,
-                    "plan_source": self.stage.plan_source,
-                    "condition": "cached H_plan" if self.cached_hidden else "re-encoded by the frozen planner"})
+                   {"stage": "stage2", "planner": planner_bundle, "planner_fingerprint": fingerprint,
+                    "plan_source": None if self.stage.condition == "prefix" else self.stage.plan_source,
+                    "condition_kind": "prefix" if self.stage.condition == "prefix" else "plan",
+                    "planner_training": self.stage.planner, "condition": condition})
 
     def finish(self, engine, ctx: WorkerContext) -> None:
         result = self.final_evaluation(engine.module) if self.final_rows else {}
@@ -310,10 +385,8 @@ class Stage2Task(Task):
         """Held-out flow loss (trained, untrained, null condition) and K-sample MPJPE."""
         import torch
 
-        from empire.models.actor import Actor
-
         torch.manual_seed(self.cfg.train.seed)  # the initialisation training started from
-        untrained = ActorLoss(Actor(self.cfg.actor, plan_dim=self.plan_dim)).to(self.device).eval()
+        untrained = Stage2Model(self.new_actor()).to(self.device).eval()
         rows = self.final_rows
         result = {"windows": len(rows),
                   "flow_loss": {"untrained": self.held_out_loss(untrained, rows),
@@ -342,7 +415,7 @@ class Stage2Task(Task):
             for kind in ("plan", "null_condition"):
                 z = actor.sample(batch["state"], batch["state_mask"], batch["plan_hidden"], batch["plan_mask"],
                                  num_samples=k, steps=sampling.euler_steps, cfg_scale=sampling.cfg_scale,
-                                 generator=generator, null=kind == "null_condition")
+                                 generator=generator, null=kind == "null_condition", depth=batch.get("depth"))
                 joints = self.joints(hands, z, chunk)  # (B, K, 60, 2, 21, 3)
                 for row, pred in zip(chunk, joints):
                     scores[kind].append(window_scores(pred, row["joints"][1:], scored(row)))

@@ -1,0 +1,230 @@
+"""The paper's tables in miniature on the synthetic benchmark, written to docs/RESULTS.md.
+
+    python jobs/paper_tables.py --demo runs/demo --out runs/paper_tables [--write docs/RESULTS.md]
+
+Starts from a finished `make demo` (its annotated dataset, MANO stand-in, Stage I planner, plan
+cache, Stage II actor and both evaluations) and runs every row of configs/paper/ on the `tiny`
+preset: the row's own fields (`empire.config.row_overrides`) on top of tiny, except its `data.*`
+fields (the benchmark is the demo's) and, for Table 6, the DiT sizes, which are scaled to the
+tiny actor with the paper's ratios (MINIATURE). Runs are keyed by the config sections they
+depend on, so rows that are the same model (Table 4's default and Table 7's predicted-plan row,
+the single stage and the caption-only row) train once; each is resumable like the jobs it calls
+(jobs/stage1.py, plan_cache.py, stage2.py, evaluate.py). The Markdown puts the paper's numbers
+beside the measured ones, with the config and run folder of every row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
+
+from empire.config import config_to_dict, load_config, row_overrides  # noqa: E402
+from empire.eval.analysis import difficulty  # noqa: E402
+from empire.eval.tables import comparison, markdown  # noqa: E402
+from evaluate import evaluate, trained_planner  # noqa: E402
+from plan_cache import plan_cache  # noqa: E402
+from stage1 import stage1  # noqa: E402
+from stage2 import stage2  # noqa: E402
+
+logger = logging.getLogger("empire.paper_tables")
+REPO = Path(__file__).resolve().parents[1]
+ROWS = REPO / "configs" / "paper"
+# Table 6 on the tiny actor (2 blocks, width 64, 4 heads, head width 16): DiT-M halves the width
+# (768 -> 384), DiT-L doubles the depth and takes 4/3 of the width (12/768 -> 24/1024); heads keep
+# the head width.
+MINIATURE = {"table6_dit_m": ["actor.width=32", "actor.heads=2"],
+             "table6_dit_l": ["actor.depth=4", "actor.width=96", "actor.heads=6"]}
+TABLE6_SIZE_FIELDS = ("actor.depth", "actor.width", "actor.heads")
+
+# The paper's numbers (mm; Table 1 adds wrist, finger-relative and s/window; Tables 4 and 6
+# overall / seen / unseen; Table 5 and Table 7 one number).
+PAPER = {
+    "table1_vitra_caption_only": {"mpjpe": 105.37, "wrist": 91.42, "finger_relative": 45.37, "s": 0.4},
+    "table1_empire": {"mpjpe": 84.53, "wrist": 73.25, "finger_relative": 38.97, "s": 1.0},
+    "table4_caption_only": (124.52, 92.71, 129.73), "table4_plus_plan": (102.26, 90.87, 104.80),
+    "table4_plus_depth_cross_attention": (104.71, 110.10, 103.51), "table4_plus_depth_concat": (95.42, 99.33, 94.55),
+    "table5_single_stage": 124.52, "table5_two_stage_trainable": 118.44, "table5_two_stage_frozen": 94.67,
+    "table6_dit_m": (107.93, 114.15, 106.55), "table6_dit_b": (95.42, 99.33, 94.55),
+    "table6_dit_l": (100.08, 95.37, 101.13),
+    "table7_gt_plan_part1": 94.67, "table7_predicted_plan_part1": 93.40, "table7_gt_plan_all": 90.22,
+    "table7_predicted_plan_all": 84.53,
+}
+TABLES = {
+    "Table 1: main results": ["table1_vitra_caption_only", "table1_empire"],
+    "Table 4: model components": ["table4_caption_only", "table4_plus_plan", "table4_plus_depth_cross_attention",
+                                  "table4_plus_depth_concat"],
+    "Table 5: motion-gradient isolation": ["table5_single_stage", "table5_two_stage_trainable",
+                                           "table5_two_stage_frozen"],
+    "Table 6: DiT capacity": ["table6_dit_m", "table6_dit_b", "table6_dit_l"],
+    "Table 7 (appendix): predicted vs ground-truth plans": ["table7_gt_plan_part1", "table7_predicted_plan_part1",
+                                                             "table7_gt_plan_all", "table7_predicted_plan_all"],
+}
+
+
+def key(cfg, sections: tuple[str, ...], *parents: str) -> str:
+    """The runs a row needs are named by the config sections they depend on."""
+    tree = config_to_dict(cfg)
+    blob = json.dumps([parents, {s: tree[s] for s in sections}], sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:10]
+
+
+def row_config(row: str, sidecar: str):
+    skip = ("data.",) + (TABLE6_SIZE_FIELDS if row in MINIATURE else ())
+    overrides = [f"annotate.sidecar_path={sidecar}", *row_overrides(ROWS / f"{row}.yaml", skip=skip),
+                 *MINIATURE.get(row, [])]
+    return load_config("tiny", overrides), overrides
+
+
+def demo_runs(demo: Path, sidecar: str) -> dict[str, tuple[Path, Path]]:
+    """The Stage II runs `make demo` already made (EMPIRE and the caption-only baseline), by key."""
+    empire = load_config("tiny", [f"annotate.sidecar_path={sidecar}"])
+    caption_only = load_config("tiny", [f"annotate.sidecar_path={sidecar}",
+                                        *row_overrides(ROWS / "table4_caption_only.yaml", skip=("data.",))])
+    s1 = key(empire, ("planner", "stage1", "train"))
+    return {s1: (demo / "stage1" / "planner", demo / "plan_cache"),
+            key(empire, STAGE2_SECTIONS, s1): (demo / "stage2", demo / "evaluation"),
+            key(caption_only, STAGE2_SECTIONS, ""): (demo / "caption_only", demo / "evaluation_caption_only")}
+
+
+STAGE2_SECTIONS = ("planner", "actor", "stage2", "train")
+
+
+def run_row(row: str, demo: Path, out: Path, sidecar: str, mano_dir: str, seconds: dict) -> dict:
+    """Train (or reuse) what the row needs and evaluate it; -> the evaluation's metrics and paths."""
+    cfg, overrides = row_config(row, sidecar)
+    dataset, known = demo / "annotated", demo_runs(demo, sidecar)
+    s1 = key(cfg, ("planner", "stage1", "train"))
+    s2 = key(cfg, STAGE2_SECTIONS, "" if cfg.stage2.single_stage else s1)
+    planner = plans = None
+    if not cfg.stage2.single_stage:
+        planner, plans = known.get(s1, (out / "stage1" / s1 / "planner", out / "plan_cache" / s1))
+        if s1 not in known:  # Stage I and its plan cache for a planner the demo did not train
+            started = time.time()
+            stage1(cfg, dataset, planner.parent)
+            plan_cache(cfg, dataset, planner, plans)
+            seconds.setdefault(f"stage1 {s1}", time.time() - started)
+    stage2_dir, evaluation_dir = known.get(s2, (out / "stage2" / s2, out / "evaluation" / s2))
+    started = time.time()
+    stage2(cfg, dataset, planner, stage2_dir, plans if cfg.stage2.plan_source == "predicted" else None, mano_dir)
+    metrics = evaluate(cfg, dataset, trained_planner(stage2_dir / "actor"), stage2_dir / "actor", mano_dir,
+                       evaluation_dir)
+    seconds.setdefault(f"stage2+evaluation {s2}", time.time() - started)
+    return {"metrics": metrics, "overrides": overrides, "stage2": str(stage2_dir), "evaluation": str(evaluation_dir),
+            "planner": str(planner) if planner else "trained with the actor (single stage)"}
+
+
+def _mm(value) -> str:
+    return "-" if value is None else f"{value:.1f}"
+
+
+def results_markdown(results: dict, demo: Path, seconds: dict) -> str:
+    def measured(row):
+        m = results[row]["metrics"]
+        su = m["analysis"]["seen_unseen"]["deployable"]
+        return m, su
+
+    lines = ["# Results: the paper's tables in miniature", "",
+             "Written by `jobs/paper_tables.py` from evaluation runs (do not edit by hand). Every row is the config "
+             "file of `configs/paper/` of that name, run on the `tiny` preset (its own fields on top of tiny; its "
+             "`data.*` fields left out, Table 6's sizes scaled to the tiny actor) on the synthetic benchmark of "
+             f"`make demo` ({demo}), then scored by `jobs/evaluate.py` on the held-out windows with the paper's "
+             "protocol (K = 8 samples, 4 Euler steps).", "",
+             "What this is and is not: tiny random-initialised models trained for a few hundred steps on a few dozen "
+             "synthetic windows. The numbers test that every row is a real, different configuration that trains "
+             "and is scored by the same code; they are not a reproduction of the paper's numbers, which need "
+             "EMPIRE-651K and the paper preset on GPUs. On the synthetic benchmark the hands start and end each "
+             "task at rest, so the constant pose has a near-zero final-frame error (FDE) and a strong MPJPE. The "
+             "synthetic test split holds only tasks that part 1 also holds, so every test task is \"seen\": the "
+             "unseen column is empty here.", "",
+             "Columns: `deployable` is the medoid of the K samples (chosen without ground truth); `best-of-K` is "
+             "the oracle selection the paper reports (the sample nearest the ground truth).", ""]
+    first = results.get("table1_empire")
+    if first and results.get("table1_vitra_caption_only"):
+        rows = comparison({"EMPIRE (tiny)": first["metrics"], "caption-only (tiny)":
+                           results["table1_vitra_caption_only"]["metrics"]})
+        lines += ["## All metrics, EMPIRE vs caption-only vs constant pose", "", markdown(rows), ""]
+    for title, rows in TABLES.items():
+        lines += [f"## {title}", "", "| row (configs/paper/) | paper (mm) | best-of-K (mm) | deployable (mm) | "
+                  "seen, deployable (mm) | unseen, deployable (mm) |", "|---|---|---|---|---|---|"]
+        for row in rows:
+            if row not in results:
+                continue
+            m, su = measured(row)
+            paper = PAPER[row]
+            if isinstance(paper, dict):
+                paper = f"{paper['mpjpe']:.2f} (wrist {paper['wrist']}, finger-rel. {paper['finger_relative']}, " \
+                        f"{paper['s']} s/window)"
+            elif isinstance(paper, tuple):
+                paper = f"{paper[0]:.2f} (seen {paper[1]:.2f}, unseen {paper[2]:.2f})"
+            else:
+                paper = f"{paper:.2f}"
+            lines.append(f"| `{row}` | {paper} | {_mm(m['mpjpe_mm'])} | {_mm(m['deployable']['mpjpe_mm'])} | "
+                         f"{_mm(su['seen']['mpjpe_mm'])} | {_mm(su['unseen']['mpjpe_mm'])} |")
+        lines.append("")
+    ours, ref = results.get("table1_empire"), results.get("table1_vitra_caption_only")
+    if ours and ref:
+        per = lambda r: {t: v["deployable"]["mpjpe_mm"] for t, v in r["metrics"]["per_task"].items()}  # noqa: E731
+        d = difficulty(per(ours), per(ref))
+        lines += ["## Table 3: planning benefit by task difficulty (deployable; reference: caption-only)", "",
+                  "| difficulty (reference MPJPE) | tasks | mean delta (mm) | plan helps |", "|---|---|---|---|"]
+        for name in ("easy", "medium", "hard", "all"):
+            b = d[name]
+            lines.append(f"| {name} | {b['tasks']} | {_mm(b['mean_delta_mm'])} | {b['plan_helps']}/{b['tasks']} |")
+        r = d["pearson_reference_vs_delta"]
+        lines += ["", f"Pearson r (reference MPJPE vs delta): {'-' if r is None else f'{r:.3f}'} (paper: -0.567).", ""]
+    lines += ["## What was run", "", "| row | overrides on `tiny` | Stage II run | evaluation |", "|---|---|---|---|"]
+    for row, r in results.items():
+        lines.append(f"| `{row}` | `{' '.join(o for o in r['overrides'] if not o.startswith('annotate.'))}` | "
+                     f"{r['stage2']} | {r['evaluation']} |")
+    lines += ["", "Seconds this invocation spent per run (Stage II with its evaluation; a few seconds where the run "
+              "had finished before): "
+              + ", ".join(f"{k} {v:.0f}" for k, v in seconds.items()), ""]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--demo", type=Path, default=Path("runs/demo"), help="a finished `make demo` output")
+    parser.add_argument("--out", type=Path, default=Path("runs/paper_tables"))
+    parser.add_argument("--rows", nargs="*", help="row names (default: every file in configs/paper/)")
+    parser.add_argument("--write", type=Path, help="write the Markdown here (e.g. docs/RESULTS.md)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    demo, out = args.demo.resolve(), args.out.resolve()
+    summary = demo / "summary.json"
+    if not summary.exists() or "evaluation" not in json.loads(summary.read_text()):
+        print(f"jobs/paper_tables.py: {demo} is not a finished demo (no summary.json with an evaluation); "
+              f"run `make demo` first or pass --demo", file=sys.stderr)
+        raise SystemExit(2)
+    if not (os.environ.get("MLFLOW_TRACKING_URI")):
+        os.environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{demo / 'mlflow.db'}"
+    meta = json.loads(summary.read_text())
+    sidecar, mano_dir = meta["data_root"], str(demo / "mano")
+    rows = args.rows or sorted(p.stem for p in ROWS.glob("*.yaml"))
+    unknown = [r for r in rows if r not in PAPER]
+    if unknown:
+        print(f"jobs/paper_tables.py: unknown rows {unknown}; rows: {sorted(PAPER)}", file=sys.stderr)
+        raise SystemExit(2)
+    results, seconds = {}, {}
+    for row in rows:
+        logger.info("row %s", row)
+        results[row] = run_row(row, demo, out, sidecar, mano_dir, seconds)
+    text = results_markdown(results, demo, seconds)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "RESULTS.md").write_text(text)
+    if args.write:
+        args.write.write_text(text)
+    print(text)
+    return results
+
+
+if __name__ == "__main__":
+    main()
