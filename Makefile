@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test clean
+.PHONY: demo test clean browser
 
 $(STAMP): pyproject.toml Makefile
 	$(PYTHON) -m venv $(VENV)
@@ -19,8 +19,14 @@ $(STAMP): pyproject.toml Makefile
 demo: $(STAMP)
 	$(PY) jobs/demo.py --config tiny --out runs/demo
 
-test: $(STAMP)
+test: $(STAMP) browser
 	$(PY) -m pytest -q tests
+
+# The serving page's test drives a real headless Chromium (Debian's chromium-headless-shell).
+browser:
+	@command -v chromium-headless-shell >/dev/null || command -v chromium >/dev/null || \
+		{ apt-get update -qq && apt-get install -y -qq chromium-headless-shell >/dev/null; } || \
+		echo "could not install chromium-headless-shell: tests/test_serve.py's page test will fail"
 
 clean:
 	rm -rf runs .pytest_cache

@@ -9,7 +9,12 @@ Random-initialised at the preset's architecture (no checkpoint is needed). Measu
   3. a Stage II step: the actor's flow-matching loss, forward + backward, at
      stage2.micro_batch windows conditioned on that H_plan;
   4. deployment: eval.num_samples trajectories of eval.euler_steps Euler steps sharing one plan
-     condition.
+     condition;
+  5. plan then act end to end (empire.inference.PlanThenAct, with a MANO-format stand-in): the
+     seconds per window by stage (preprocess, depth, plan, actor, joints) at K = eval.num_samples,
+     batch 1 and batched (eval.batch_size), for EMPIRE and for the caption-only baseline (prefix
+     encoding instead of plan decoding), depth features given as the dataset stores them; the
+     paper: 1.0 s and 0.4 s per window on one GPU, its depth network included.
 Prints every shape, parameter count, time and the peak accelerator memory. On a machine
 without a GPU it runs on the CPU in fp32 (`--config tiny`: seconds; a test does that).
 """
@@ -142,6 +147,38 @@ def main(argv: list[str] | None = None) -> None:
                                                            steps=cfg.eval.euler_steps))
     print(f"4. deployment: {cfg.eval.num_samples} samples x {cfg.eval.euler_steps} Euler steps -> "
           f"{tuple(samples.shape)}, {took}")
+
+    # 5. Plan then act, per stage, batch 1 and batched, EMPIRE and the caption-only baseline.
+    plan_then_act(cfg, planner, processor, actor, device, rows)
+
+
+def plan_then_act(cfg, planner, processor, actor, device, rows) -> None:
+    import tempfile
+
+    from empire.hands.representation import representation
+    from empire.hands.state import load_two_hands
+    from empire.hands.synthetic_mano import write_synthetic_mano
+    from empire.inference import Acting, PlanDecoder, Planning, PlanThenAct
+    from empire.models.actor import Normaliser
+
+    d = representation(cfg.actor.representation).dim
+    unit = {"mean": np.zeros((2, d)).tolist(), "std": np.ones((2, d)).tolist()}
+    with tempfile.TemporaryDirectory() as tmp:
+        write_synthetic_mano(tmp)
+        hands = load_two_hands(tmp, cfg.hands.num_pca_comps)  # on the CPU, as PlanThenAct.load keeps it
+    actor.eval()
+    k, batch = cfg.eval.num_samples, max(1, cfg.eval.batch_size)
+    for name, condition in (("EMPIRE", "plan"), ("caption-only", "prefix")):
+        model = PlanThenAct(Planning(PlanDecoder(planner, processor, device), None, condition),
+                            Acting(actor, Normaliser({"state": unit, "action": unit}), hands, device))
+        for b in (1, batch):
+            windows = [{**r, "state": np.zeros((2, 51)), "state_valid": np.ones(2, bool)} for r in rows(b)]
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda" and cfg.eval.bf16):
+                model(windows[:1], k=k)  # warm-up: kernels, caches
+                forecast = model(windows, k=k)
+            per = {stage: s / b for stage, s in forecast.seconds.items()}
+            print(f"5. plan then act, {name}, batch {b}, K = {k}: {sum(per.values()):.3f} s per window ("
+                  + ", ".join(f"{stage} {s:.3f}" for stage, s in per.items()) + f"), joints {forecast.joints.shape}")
 
 
 if __name__ == "__main__":

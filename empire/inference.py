@@ -10,14 +10,20 @@ depth encoder. It maps a batch of observations in the window-row format (docs/DA
 `image_jpeg` (JPEG bytes or an RGB array), `fov`, `caption`, optionally `depth_features`, and
 the current state `states[0]` with `valid[0]`, or `state` (2, 51) with `state_valid` (2,)) to a
 `Forecast`: the plans, H_plan, K trajectories as MANO states and joints, the deployable choice
-(the medoid: no ground truth) and the seconds spent in each stage. `PlanDecoder`, the batched
-planner decoding, is also the plan cache's; the device/dtype rule is `empire.device`.
+(the medoid: no ground truth) and the seconds spent in each stage. The current hands may also
+be given as 21 joints per hand (`state_joints` (2, 21, 3) with `state_valid`), fitted to MANO.
+
+It is two halves, each usable alone: `Planning` (depth features, then the plan and H_plan, or
+the caption-only baseline's prefix states) and `Acting` (K samples from H and s_0, MANO
+joints, the medoid); the Serve deployments run one each (serve/app.py). `PlanDecoder`, the
+batched planner decoding, is also the plan cache's; the device/dtype rule is `empire.device`.
 """
 
 from __future__ import annotations
 
 import json
 import time
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,6 +34,8 @@ from empire.data.plan_cache import planner_fingerprint
 from empire.eval.motion import medoid
 from empire.hands.representation import representation
 from empire.hands.state import state_to_joints
+from empire.config import HandsConfig
+from empire.config.loader import build_dataclass
 from empire.models.actor import load_actor, pad_spans
 from empire.device import device_and_dtype
 from empire.models.planner import Planner, PlanOutput
@@ -86,85 +94,134 @@ class PlanDecoder:
         return PlanOutput([""] * len(rows), [torch.zeros(0, dtype=torch.long)] * len(rows), hidden, [False] * len(rows))
 
 
-class PlanThenAct:
-    def __init__(self, decoder: PlanDecoder, actor, normaliser, hands, depth_encoder=None, info: dict | None = None,
-                 condition: str = "plan"):
-        self.decoder, self.planner, self.device = decoder, decoder.planner, decoder.device
-        self.actor, self.normaliser, self.hands, self.depth_encoder = actor, normaliser, hands, depth_encoder
-        self.representation = representation(actor.cfg.representation)
-        self.info = info or {}
-        self.condition = condition  # "plan" (EMPIRE) or "prefix" (the caption-only baseline: no plan)
-
-    @classmethod
-    def load(cls, planner_bundle: str | Path, actor_bundle: str | Path, mano_dir: str | Path,
-             depth_model: str | None = None, device: str | torch.device | None = None, bf16: bool = True) -> PlanThenAct:
-        from empire.hands.state import load_two_hands
-
-        planner_bundle, actor_bundle = Path(planner_bundle), Path(actor_bundle)
-        meta = json.loads((actor_bundle / "actor.json").read_text()) if (actor_bundle / "actor.json").exists() else {}
-        fingerprint = planner_fingerprint(planner_bundle)
-        if meta.get("planner_fingerprint") not in (None, fingerprint):
-            raise BundleMismatch(f"actor {actor_bundle} was trained against planner {meta['planner_fingerprint']} "
-                                 f"({meta.get('planner')}), not {planner_bundle} ({fingerprint}); pass that planner")
-        decoder = PlanDecoder.load(planner_bundle, device, bf16)
-        actor, normaliser = load_actor(actor_bundle, decoder.device)
-        encoder = None
-        if depth_model:
-            from empire.depth import DepthFeatureEncoder
-
-            cfg = decoder.planner.cfg
-            encoder = DepthFeatureEncoder(str(depth_model), cfg.depth_grid, cfg.depth_layer, decoder.device)
-        info = {"planner": str(planner_bundle), "planner_fingerprint": fingerprint, "actor": str(actor_bundle),
-                "representation": actor.cfg.representation, "mano_dir": str(mano_dir), "device": str(decoder.device),
-                "dtype": str(next(decoder.planner.parameters()).dtype), "condition": meta.get("condition_kind", "plan")}
-        return cls(decoder, actor, normaliser, load_two_hands(str(mano_dir)), encoder, info, info["condition"])
-
-    # ---- the stages
-    def depth(self, rows: list[dict]) -> list[dict]:
-        """Rows without `depth_features` get them from the depth encoder."""
-        missing = [i for i, r in enumerate(rows) if r.get("depth_features") is None]
-        if not missing:
-            return rows
-        if self.depth_encoder is None:
-            raise ValueError(f"observation {rows[missing[0]].get('window_id', missing[0])} has no depth features and "
-                             f"no depth encoder was loaded (PlanThenAct.load(..., depth_model=...))")
-        from empire.data.build import decode_jpeg
-
-        rows = [dict(r) for r in rows]
-        for i in missing:
-            image = rows[i]["image_jpeg"]
-            rgb = decode_jpeg(image) if isinstance(image, (bytes, bytearray)) else np.asarray(image)
-            rows[i]["depth_features"] = self.depth_encoder(rgb[None])[0]
+def add_depth_features(rows: list[dict], encoder) -> list[dict]:
+    """Rows without `depth_features` get them from the depth encoder (one image at a time: the
+    observations of a batch may differ in size)."""
+    missing = [i for i, r in enumerate(rows) if r.get("depth_features") is None]
+    if not missing:
         return rows
+    if encoder is None:
+        raise ValueError(f"observation {rows[missing[0]].get('window_id', missing[0])} has no depth features and "
+                         f"no depth encoder was loaded (PlanThenAct.load(..., depth_model=...))")
+    from empire.data.build import decode_jpeg
+
+    rows = [dict(r) for r in rows]
+    for i in missing:
+        image = rows[i]["image_jpeg"]
+        rgb = decode_jpeg(image) if isinstance(image, (bytes, bytearray)) else np.asarray(image)
+        rows[i]["depth_features"] = encoder(rgb[None])[0]
+    return rows
+
+
+def window_seed(seed: int, window_id: str) -> int:
+    """A window's own sampling seed: the same wherever and with whatever it is batched."""
+    return (zlib.crc32(str(window_id).encode()) + 1000003 * int(seed)) % (2**31)
+
+
+def initial_noise(seeds: list[int], k: int, shape: tuple[int, int], device: torch.device) -> torch.Tensor:
+    """The sampler's starting noise (B * K, T, D): each window's K draws from its own seed, so a
+    window's trajectories do not depend on what it is batched with (the served and the batch
+    paths give the same answer for the same seed)."""
+    out = []
+    for seed in seeds:
+        generator = torch.Generator(device=device).manual_seed(int(seed))
+        out.append(torch.randn((k, *shape), generator=generator, device=device))
+    return torch.cat(out)
+
+
+class Planning:
+    """The first half: observations -> the condition (plan text and H_plan, or for the
+    caption-only baseline the prefix's hidden states). The Serve Planner deployment runs this."""
+
+    def __init__(self, decoder: PlanDecoder, depth_encoder=None, condition: str = "plan"):
+        self.decoder, self.depth_encoder, self.condition = decoder, depth_encoder, condition
+
+    def depth(self, rows: list[dict]) -> list[dict]:
+        return add_depth_features(rows, self.depth_encoder)
+
+    def __call__(self, rows: list[dict]) -> PlanOutput:
+        return self.decoder.prefix(rows) if self.condition == "prefix" else self.decoder(rows)
+
+
+class Acting:
+    """The second half: the condition and the current state -> K trajectories per window, as
+    MANO states and joints, and the deployable choice. The Serve Actor deployment runs this."""
+
+    def __init__(self, actor, normaliser, hands, device: torch.device, fitter=None):
+        self.actor, self.normaliser, self.hands, self.device, self.fitter = actor, normaliser, hands, device, fitter
+        self.representation = representation(actor.cfg.representation)
 
     def current_state(self, rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
-        """(B, 2, 51) s_0 and (B, 2) its validity."""
-        state = np.stack([np.asarray(r["state"] if "state" in r else r["states"][0], np.float64) for r in rows])
+        """(B, 2, 51) s_0 and (B, 2) its validity: `state`/`state_valid`, `states[0]`/`valid[0]`,
+        or `state_joints` (2, 21, 3) with `state_valid`, fitted to MANO here."""
+        joints = [i for i, r in enumerate(rows) if "state" not in r and "states" not in r]
+        state = np.zeros((len(rows), 2, 51))
         valid = np.stack([np.asarray(r["state_valid"] if "state_valid" in r else r["valid"][0], bool) for r in rows])
+        for i, r in enumerate(rows):
+            if i not in joints:
+                state[i] = np.asarray(r["state"] if "state" in r else r["states"][0], np.float64)
+        if joints:
+            if self.fitter is None:
+                raise ValueError("observations give the current hands as joints, but no MANO fitter was loaded")
+            from empire.hands.fit import states_from_joints
+
+            fitted, _ = states_from_joints(self.fitter, np.stack([rows[i]["state_joints"] for i in joints]),
+                                           valid[joints])
+            state[joints] = fitted
         return state, valid
 
     @torch.no_grad()
     def act(self, rows: list[dict], hidden: list[torch.Tensor], k: int = 8, steps: int | None = None,
-            cfg_scale: float | None = None, generator: torch.Generator | None = None, null: bool = False):
-        """K normalised trajectories per window (B, K, 60, 2d) from H_plan and s_0."""
-        state, state_valid = self.current_state(rows)
+            cfg_scale: float | None = None, seeds: list[int] | None = None, null: bool = False,
+            state: tuple[np.ndarray, np.ndarray] | None = None) -> torch.Tensor:
+        """K normalised trajectories per window (B, K, 60, 2d) from H and s_0 (seeds: one per window)."""
+        s0, state_valid = state if state is not None else self.current_state(rows)
         d = self.representation.dim
-        encoded = self.representation.from_pose(state)  # s_0 in the representation's absolute form
+        encoded = self.representation.from_pose(s0)  # s_0 in the representation's absolute form
         z_state = self.normaliser.normalise(torch.from_numpy(encoded).float(), "state").to(self.device)
         mask = torch.from_numpy(np.repeat(state_valid, d, axis=-1).astype(np.float32)).to(self.device)
-        plan, plan_mask = pad_spans(hidden, self.actor.plan_dim, self.device)
+        plan, plan_mask = pad_spans([h.to(self.device) for h in hidden], self.actor.plan_dim, self.device)
         depth = None
         if self.actor.depth_dim:  # the depth cross-attention ablation reads the features directly
             depth = torch.from_numpy(np.stack([np.asarray(r["depth_features"], np.float32) for r in rows])).to(self.device)
+        noise = None
+        if seeds is not None:
+            noise = initial_noise(seeds, k, (self.actor.horizon, self.actor.action_dim), self.device)
         return self.actor.sample(z_state, mask, plan, plan_mask, num_samples=k, steps=steps, cfg_scale=cfg_scale,
-                                 generator=generator, null=null, depth=depth)
+                                 null=null, depth=depth, noise=noise)
 
-    def trajectories(self, rows: list[dict], samples: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-        state, valid = self.current_state(rows)
-        return trajectories(self.normaliser, self.representation, self.hands, samples, state, valid)
+    def __call__(self, rows: list[dict], hidden: list[torch.Tensor], k: int = 8, steps: int | None = None,
+                 cfg_scale: float | None = None, seeds: list[int] | None = None, lap=None):
+        """-> (states (B, K, 60, 2, 51), joints (B, K, 60, 2, 21, 3), deployable (B,))."""
+        state = self.current_state(rows)
+        samples = self.act(rows, hidden, k, steps, cfg_scale, seeds, state=state)
+        if lap:
+            lap("actor")
+        states, joints = trajectories(self.normaliser, self.representation, self.hands, samples, *state)
+        return states, joints, np.array([medoid(j) for j in joints])
+
+
+class PlanThenAct:
+    def __init__(self, planning: Planning, acting: Acting, info: dict | None = None):
+        self.planning, self.acting = planning, acting
+        self.decoder, self.planner, self.device = planning.decoder, planning.decoder.planner, planning.decoder.device
+        self.actor, self.condition = acting.actor, planning.condition
+        self.info = info or {}
+
+    @classmethod
+    def load(cls, planner_bundle: str | Path, actor_bundle: str | Path, mano_dir: str | Path,
+             depth_model: str | None = None, device: str | torch.device | None = None, bf16: bool = True) -> PlanThenAct:
+        planning, meta = load_planning(planner_bundle, actor_bundle, depth_model, device, bf16)
+        acting = load_acting(actor_bundle, mano_dir, planning.decoder.device)
+        info = {"planner": str(planner_bundle), "planner_fingerprint": meta["fingerprint"], "actor": str(actor_bundle),
+                "representation": acting.actor.cfg.representation, "mano_dir": str(mano_dir),
+                "device": str(planning.decoder.device), "dtype": str(next(planning.decoder.planner.parameters()).dtype),
+                "condition": planning.condition}
+        return cls(planning, acting, info)
 
     def __call__(self, rows: list[dict], k: int = 8, steps: int | None = None, cfg_scale: float | None = None,
-                 seed: int | None = 0) -> Forecast:
+                 seed: int | None = 0, seeds: list[int] | None = None) -> Forecast:
+        """Plan then act on a batch; window i's noise comes from `seeds[i]` (default: seed + i)."""
         seconds, t = {}, time.perf_counter()
 
         def lap(name: str) -> None:
@@ -177,14 +234,46 @@ class PlanThenAct:
 
         rows = list(rows)
         lap("preprocess")
-        rows = self.depth(rows)
+        rows = self.planning.depth(rows)
         lap("depth")
-        plans = self.decoder.prefix(rows) if self.condition == "prefix" else self.decoder(rows)
+        plans = self.planning(rows)
         lap("plan")  # for the caption-only baseline: the prefix encoding
-        generator = torch.Generator(device=self.device).manual_seed(seed) if seed is not None else None
-        samples = self.act(rows, plans.hidden, k, steps, cfg_scale, generator)
-        lap("actor")
-        states, joints = self.trajectories(rows, samples)
-        deployable = np.array([medoid(j) for j in joints])
+        if seeds is None and seed is not None:
+            seeds = [seed + i for i in range(len(rows))]
+        states, joints, deployable = self.acting(rows, plans.hidden, k, steps, cfg_scale, seeds, lap)
         lap("joints")
         return Forecast(plans.text, plans.closed, plans.hidden, states, joints, deployable, seconds)
+
+
+def load_planning(planner_bundle: str | Path, actor_bundle: str | Path, depth_model: str | None = None,
+                  device: str | torch.device | None = None, bf16: bool = True) -> tuple[Planning, dict]:
+    """The planner half for an actor bundle: refused when the actor was trained against another
+    planner; the condition kind (plan or prefix) is the actor's."""
+    planner_bundle, actor_bundle = Path(planner_bundle), Path(actor_bundle)
+    meta = json.loads((actor_bundle / "actor.json").read_text()) if (actor_bundle / "actor.json").exists() else {}
+    fingerprint = planner_fingerprint(planner_bundle)
+    if meta.get("planner_fingerprint") not in (None, fingerprint):
+        raise BundleMismatch(f"actor {actor_bundle} was trained against planner {meta['planner_fingerprint']} "
+                             f"({meta.get('planner')}), not {planner_bundle} ({fingerprint}); pass that planner")
+    decoder = PlanDecoder.load(planner_bundle, device, bf16)
+    encoder = None
+    if depth_model:
+        from empire.depth import DepthFeatureEncoder
+
+        cfg = decoder.planner.cfg
+        encoder = DepthFeatureEncoder(str(depth_model), cfg.depth_grid, cfg.depth_layer, decoder.device)
+    return Planning(decoder, encoder, meta.get("condition_kind", "plan")), {"fingerprint": fingerprint, **meta}
+
+
+def load_acting(actor_bundle: str | Path, mano_dir: str | Path, device: torch.device | str = "cpu") -> Acting:
+    """The actor half: the actor bundle, the two-hand MANO and a fitter for joint-given states."""
+    from empire.hands.fit import HandFitter
+    from empire.hands.mano import load_mano
+    from empire.hands.state import load_two_hands
+
+    actor, normaliser = load_actor(actor_bundle, device)
+    meta = json.loads((Path(actor_bundle) / "actor.json").read_text())
+    hands_cfg = build_dataclass(HandsConfig, meta.get("config", {}).get("hands", {}), "hands")
+    fitter = HandFitter({s: load_mano(str(mano_dir), s) for s in ("left", "right")}, hands_cfg)
+    return Acting(actor, normaliser, load_two_hands(str(mano_dir), hands_cfg.num_pca_comps), torch.device(device),
+                  fitter)

@@ -27,8 +27,10 @@ Steps (each resumable: a rerun reuses what is already written):
      table4_caption_only.yaml on this preset): VLM and actor trained together from the base VLM,
      no plan, no depth (jobs/stage2.py, OUT/caption_only), evaluated the same way
      (OUT/evaluation_caption_only); the closing table puts both beside the constant pose;
- 10. a summary (`summary.json`) and an MLflow run with the counts.
-Serving extends this job next.
+ 10. serving (serve/app.py, docs/SERVING.md): planner and actor as Ray Serve deployments behind
+     HTTP on 127.0.0.1, one real request (a held-out window's image, caption, intrinsics and
+     current hands) answered with its plan, K trajectories and per-stage seconds, then shut down;
+ 11. a summary (`summary.json`) and an MLflow run with the counts.
 """
 
 from __future__ import annotations
@@ -90,6 +92,43 @@ def tiny_depth_encoder(cfg, out: Path) -> Path:
     if not (folder / "config.json").exists():
         save_tiny_depth_encoder(folder, cfg.planner.depth_feature_dim, cfg.planner.depth_grid)
     return folder
+
+
+def serve_one_request(out: Path, mano_dir: str, depth_model: str) -> dict:
+    """Serve the demo's planner and actor (serve/config.yaml's deployments, on a free loopback
+    port), send one held-out window as a client would, shut Serve down; -> the answer's gist."""
+    import socket
+
+    import numpy as np
+    import yaml
+    from ray import serve as ray_serve
+
+    from empire.data.schema import load_windows
+    from serve.app import build_app
+    from serve.client import Client
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    args = yaml.safe_load((Path(__file__).resolve().parents[1] / "serve" / "config.yaml").read_text())
+    args = {**args["applications"][0]["args"], "planner": str(out / "stage1" / "planner"),
+            "actor": str(out / "stage2" / "actor"), "mano_dir": str(mano_dir), "depth_model": str(depth_model)}
+    window = next(iter(load_windows(out / "annotated", split="test",
+                                    columns=["window_id", "image_jpeg", "intrinsics", "caption", "states", "valid"])))
+    hands = {side: {"mano": np.asarray(window["states"][0][h]).tolist()}
+             for h, side in enumerate(("left", "right")) if window["valid"][0][h]}
+    ray_serve.start(http_options={"host": "127.0.0.1", "port": port})
+    try:
+        ray_serve.run(build_app(args), name="empire", route_prefix="/")
+        client = Client(f"http://127.0.0.1:{port}")
+        client.wait_ready(timeout=600)
+        answer = client.forecast(window["image_jpeg"], window["caption"], intrinsics=np.asarray(window["intrinsics"]),
+                                 hand_state=hands, num_samples=8)
+    finally:
+        ray_serve.shutdown()
+    return {"url": f"http://127.0.0.1:{port}", "window_id": window["window_id"], "caption": window["caption"],
+            "plan": answer["plan"], "num_samples": answer["num_samples"], "deployable": answer["deployable"],
+            "seconds": answer["seconds"]}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -157,6 +196,7 @@ def main(argv: list[str] | None = None) -> dict:
             summary["caption_only"] = {"bundle": str(args.out / "caption_only" / "actor"),
                                        "mpjpe_mm": baseline["mpjpe_mm"],
                                        "deployable_mpjpe_mm": baseline["deployable"]["mpjpe_mm"]}
+            summary["serve"] = serve_one_request(args.out, str(mano_dir), str(depth_model))
             if "motion" in evaluation:
                 summary["stage2"]["mpjpe_mm"] = {k: evaluation["motion"][k]["all"]["deployable" if k != "constant_pose"
                                                                                    else "best_of_k"]["mpjpe"]
@@ -173,6 +213,8 @@ def main(argv: list[str] | None = None) -> dict:
         for stage in ("annotation", "plan_cache", "evaluation", "caption_only"):
             if stage in summary:
                 mlflow.log_metrics({f"{stage}.{k}": v for k, v in summary[stage].items() if isinstance(v, (int, float))})
+        if "serve" in summary:
+            mlflow.log_metrics({f"serve.seconds.{k}": v for k, v in summary["serve"]["seconds"].items()})
         for side, stats in manifest["fit_error_mm"].items():
             if stats["mean"] is not None:
                 mlflow.log_metrics({f"fit_error_mm.{side}.mean": stats["mean"], f"fit_error_mm.{side}.p95": stats["p95"]})
@@ -214,6 +256,11 @@ def main(argv: list[str] | None = None) -> dict:
         c = summary["comparison"]
         print(f"held-out synthetic windows, K = {summary['evaluation']['k']}:\n{c['table']}")
         print("deployable MPJPE order: " + " < ".join(f"{n} {v:.1f}" for n, v in c["deployable_order"]))
+    if "serve" in summary:
+        r = summary["serve"]
+        print(f"served at {r['url']} (Ray Serve, then shut down): POST /v1/forecast for {r['window_id']} "
+              f"(\"{r['caption']}\") -> plan: {r['plan']}\n  {r['num_samples']} trajectories, deployable "
+              f"{r['deployable']}; seconds " + ", ".join(f"{k} {v:.3f}" for k, v in r["seconds"].items()))
     print(f"summary: {args.out / 'summary.json'}; MLflow run {summary['mlflow_run_id']}")
     return summary
 

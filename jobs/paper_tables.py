@@ -117,12 +117,28 @@ def run_row(row: str, demo: Path, out: Path, sidecar: str, mano_dir: str, second
     metrics = evaluate(cfg, dataset, trained_planner(stage2_dir / "actor"), stage2_dir / "actor", mano_dir,
                        evaluation_dir)
     seconds.setdefault(f"stage2+evaluation {s2}", time.time() - started)
-    return {"metrics": metrics, "overrides": overrides, "stage2": str(stage2_dir), "evaluation": str(evaluation_dir),
-            "planner": str(planner) if planner else "trained with the actor (single stage)"}
+    return {"metrics": metrics, "overrides": overrides, "stage2": _shown(stage2_dir), "evaluation": _shown(evaluation_dir),
+            "planner": _shown(planner) if planner else "trained with the actor (single stage)"}
+
+
+def _shown(path) -> str:
+    """A path as the reader would type it: relative to the current directory when inside it."""
+    path = Path(path)
+    try:
+        return str(path.relative_to(Path.cwd()))
+    except ValueError:
+        return str(path)
 
 
 def _mm(value) -> str:
     return "-" if value is None else f"{value:.1f}"
+
+
+def commit() -> str:
+    import subprocess
+
+    done = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=REPO)
+    return done.stdout.strip() or "unknown"
 
 
 def results_markdown(results: dict, demo: Path, seconds: dict) -> str:
@@ -135,8 +151,8 @@ def results_markdown(results: dict, demo: Path, seconds: dict) -> str:
              "Written by `jobs/paper_tables.py` from evaluation runs (do not edit by hand). Every row is the config "
              "file of `configs/paper/` of that name, run on the `tiny` preset (its own fields on top of tiny; its "
              "`data.*` fields left out, Table 6's sizes scaled to the tiny actor) on the synthetic benchmark of "
-             f"`make demo` ({demo}), then scored by `jobs/evaluate.py` on the held-out windows with the paper's "
-             "protocol (K = 8 samples, 4 Euler steps).", "",
+             f"`make demo` ({_shown(demo)}), then scored by `jobs/evaluate.py` on the held-out windows with the paper's "
+             f"protocol (K = 8 samples, 4 Euler steps). Code: commit {commit()}.", "",
              "What this is and is not: tiny random-initialised models trained for a few hundred steps on a few dozen "
              "synthetic windows. The numbers test that every row is a real, different configuration that trains "
              "and is scored by the same code; they are not a reproduction of the paper's numbers, which need "

@@ -4,7 +4,6 @@ depth cross-attention (Table 4), and one config file per table row that differs 
 paper preset only in the fields it names."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest

@@ -54,6 +54,10 @@ def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     assert table in done.stdout and "caption-only (tiny): deployable" in table and "constant pose" in table
     assert sorted(n for n, _ in summary["comparison"]["deployable_order"]) == \
         ["EMPIRE (tiny)", "caption-only (tiny)", "constant pose"]
+    # One real request to the served models (tests/test_serve.py checks the answer itself).
+    served = summary["serve"]
+    assert "served at http://127.0.0.1:" in done.stdout and served["plan"] and served["plan"] in done.stdout
+    assert served["num_samples"] == 8 and served["seconds"]["total"] > 0
 
     import mlflow
 

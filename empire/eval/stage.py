@@ -13,6 +13,7 @@ import pyarrow as pa
 
 from empire.eval.motion import METRICS
 from empire.eval.predictions import ARRAYS, SCHEMA, STAGES, records_to_table, window_record
+from empire.inference import window_seed
 
 STAGE_SCHEMA = SCHEMA.append(pa.field("error", pa.string()))
 INPUT_COLUMNS = ["window_id", "split", "task", "image_jpeg", "fov", "depth_features", "depth_shape", "caption",
@@ -35,7 +36,7 @@ class EvaluateStage:
 
     def predict(self, rows: list[dict]) -> list[dict]:
         forecast = self.model(rows, k=self.k, steps=self.steps, cfg_scale=self.cfg_scale,
-                              seed=self.seed + sum(map(ord, rows[0]["window_id"])))
+                              seeds=[window_seed(self.seed, r["window_id"]) for r in rows])
         seconds = [forecast.seconds.get(stage, 0.0) / len(rows) for stage in STAGES]
         return [{**window_record(row, forecast.plans[i], forecast.closed[i], forecast.joints[i],
                                  int(forecast.deployable[i]), seconds), "error": ""}

@@ -215,3 +215,29 @@ class HandFitter:
             error=error.cpu().numpy(),
             final_loss=loss.T.cpu().numpy(),
         )
+
+
+def states_from_joints(fitter: HandFitter, joints: np.ndarray, valid: np.ndarray,
+                       iterations: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """MANO states (N, 2, 51) of single frames of 21 joints per hand (N, 2, 21, 3), camera frame,
+    OpenPose order, metres; `valid` (N, 2) says which hands are given. -> (states, fit error mm (N, 2)).
+
+    Without an ARKit wrist transform the wrist frame is the camera frame moved to the wrist
+    joint, so the fit's constant rotation is the hand's global orientation in the camera frame;
+    the wrist translation is the given wrist joint. An absent hand gets a zero state."""
+    from empire.hands.state import hand_state
+
+    joints = np.asarray(joints, np.float64)
+    valid = np.asarray(valid, bool)
+    n = len(joints)
+    wrist = np.tile(np.eye(4), (n, 2, 1, 1))
+    wrist[..., :3, 3] = joints[:, :, 0]
+    targets = wrist_frame_targets(joints, wrist)[:, :, None]  # (N, 2, T = 1, 21, 3)
+    mask = np.repeat(valid[:, :, None, None], 21, axis=-1)
+    result = fitter.fit(targets, mask, iterations)
+    states = np.stack([hand_state(wrist[i][None], result.wrist_to_mano[i], result.hand_pose[i].transpose(1, 0, 2))[0]
+                       for i in range(n)])
+    states[~valid] = 0.0
+    with np.errstate(invalid="ignore"):
+        error = np.where(valid, np.nanmean(result.error[:, :, 0], axis=-1) * 1000, np.nan)
+    return states, error

@@ -279,12 +279,14 @@ class Actor(nn.Module):
     def sample(self, state: torch.Tensor, state_mask: torch.Tensor, plan_hidden: torch.Tensor, plan_mask: torch.Tensor,
                num_samples: int = 1, steps: int | None = None, cfg_scale: float | None = None,
                mask: torch.Tensor | None = None, generator: torch.Generator | None = None,
-               null: bool = False, depth: torch.Tensor | None = None) -> torch.Tensor:
+               null: bool = False, depth: torch.Tensor | None = None, noise: torch.Tensor | None = None
+               ) -> torch.Tensor:
         """(B, num_samples, T, D) trajectories: Euler from noise (tau = 0) to data (tau = 1).
 
         The plan condition is projected once and shared by every sample and step (the paper:
         one planner pass conditions all K samples). `null` samples with the dropped condition
-        instead of the plan (what the actor does without a plan).
+        instead of the plan (what the actor does without a plan). `noise` (B * num_samples, T, D)
+        is the starting point (default: drawn with `generator`).
         """
         steps = steps or self.cfg.euler_steps
         cfg_scale = self.cfg.cfg_scale if cfg_scale is None else cfg_scale
@@ -297,7 +299,11 @@ class Actor(nn.Module):
         shape = (b * k, self.horizon, self.action_dim)
         mask = torch.ones(shape, device=state.device, dtype=state.dtype) if mask is None \
             else mask.repeat_interleave(k, 0)
-        noise = torch.randn(shape, device=state.device, dtype=state.dtype, generator=generator)
+        if noise is None:
+            noise = torch.randn(shape, device=state.device, dtype=state.dtype, generator=generator)
+        elif tuple(noise.shape) != shape:
+            raise ValueError(f"noise {tuple(noise.shape)} is not (B * num_samples, T, D) = {shape}")
+        noise = noise.to(state)
 
         def velocity(x, tau):
             return self(x, mask, tau, state, state_mask, plan, padding)

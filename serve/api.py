@@ -1,0 +1,241 @@
+"""The HTTP API's requests and answers, without Ray or a model (docs/SERVING.md).
+
+`parse_forecast(body, limits)` checks a `POST /v1/forecast` body before any model runs and
+turns it into an observation row of `empire.inference` (the same row format the evaluation
+scores); every problem is an `ApiError` with an HTTP status, the field it names and the reason.
+`forecast_answer(...)` shapes the models' output as the JSON answer. Nothing here unpickles:
+the body is JSON, the image base64 JPEG or PNG decoded by OpenCV.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import json
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+HANDS = ("left", "right")  # hand 0 = left, as everywhere in EMPIRE
+FIELDS = ("image", "caption", "intrinsics", "fov_deg", "hand_state", "num_samples", "seed", "arrays")
+ARRAYS = ("lists", "base64")  # how the answer's trajectories are written
+
+
+@dataclass(frozen=True)
+class Limits:
+    max_body_bytes: int = 16 * 2**20
+    max_image_side: int = 4096
+    max_caption_chars: int = 2000
+    max_samples: int = 32
+    observation_width: int = 640  # the dataset's observation width: images are resized to it
+
+
+def observation_width(planner_bundle) -> int:
+    """The observation width the planner was trained on (its run's data.observation_width)."""
+    from pathlib import Path
+
+    meta = json.loads((Path(planner_bundle) / "planner.json").read_text())
+    return int(meta.get("config", {}).get("data", {}).get("observation_width", Limits.observation_width))
+
+
+class ApiError(ValueError):
+    def __init__(self, status: int, field: str, reason: str):
+        super().__init__(f"{field}: {reason}")
+        self.status, self.field, self.reason = status, field, reason
+
+    def body(self) -> dict:
+        return {"error": self.reason, "field": self.field}
+
+
+def _numbers(value, shape: tuple[int, ...], field: str) -> np.ndarray:
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ApiError(422, field, f"must be numbers of shape {list(shape)}") from None
+    if array.shape != shape:
+        raise ApiError(422, field, f"must have shape {list(shape)}, got {list(array.shape)}")
+    if not np.isfinite(array).all():
+        raise ApiError(422, field, "must be finite numbers (no NaN or infinity)")
+    return array
+
+
+def header_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a PNG's IHDR or a JPEG's frame header; None when it is neither."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24 and data[12:16] == b"IHDR":
+        return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    if data[:2] != b"\xff\xd8":
+        return None
+    i = 2
+    while i + 9 < len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # markers without a length
+            i += 2
+            continue
+        length = int.from_bytes(data[i + 2:i + 4], "big")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # a start-of-frame header
+            return int.from_bytes(data[i + 7:i + 9], "big"), int.from_bytes(data[i + 5:i + 7], "big")
+        i += 2 + length
+    return None
+
+
+def decode_image(text, limits: Limits) -> np.ndarray:
+    """base64 JPEG or PNG (a `data:` URL prefix allowed) -> RGB uint8 (H, W, 3)."""
+    import cv2
+
+    if not isinstance(text, str) or not text:
+        raise ApiError(422, "image", "must be a base64 JPEG or PNG string")
+    if text.startswith("data:"):
+        text = text.split(",", 1)[-1]
+    try:
+        data = base64.b64decode(text, validate=True)
+    except (binascii.Error, ValueError):
+        raise ApiError(422, "image", "is not valid base64") from None
+    size = header_size(data)
+    if size is None:
+        raise ApiError(422, "image", "is not a JPEG or PNG")
+    if max(size) > limits.max_image_side:  # refused from the header, before decoding a pixel
+        raise ApiError(413, "image", f"is {size[0]} x {size[1]} px, more than {limits.max_image_side} on a side")
+    encoded = np.frombuffer(data, np.uint8)
+    bgr = cv2.imdecode(encoded, cv2.IMREAD_COLOR)
+    if bgr is None or bgr.shape[1::-1] != size:
+        raise ApiError(422, "image", "is not a decodable JPEG or PNG")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def parse_hand_state(value) -> tuple[dict, np.ndarray]:
+    """{"left": {"mano": [51]} | {"joints": [[x, y, z] x 21]}, "right": ...}, either hand may be
+    absent -> ({"state": (2, 51)} or {"state_joints": (2, 21, 3)}, valid (2,))."""
+    value = {} if value is None else value
+    if not isinstance(value, dict):
+        raise ApiError(422, "hand_state", "must be an object with optional `left` and `right`")
+    unknown = sorted(set(value) - set(HANDS))
+    if unknown:
+        raise ApiError(422, f"hand_state.{unknown[0]}", "is not a hand (use `left` and `right`)")
+    valid = np.zeros(2, bool)
+    state, joints = np.zeros((2, 51)), np.zeros((2, 21, 3))
+    kinds = set()
+    for h, side in enumerate(HANDS):
+        hand = value.get(side)
+        if hand is None:
+            continue
+        where = f"hand_state.{side}"
+        if not isinstance(hand, dict) or len(hand) != 1 or next(iter(hand)) not in ("mano", "joints"):
+            raise ApiError(422, where, "must be {\"mano\": [51 numbers]} or {\"joints\": [21 x [x, y, z]]}")
+        kind = next(iter(hand))
+        kinds.add(kind)
+        if kind == "mano":
+            state[h] = _numbers(hand["mano"], (51,), f"{where}.mano")
+        else:
+            joints[h] = _numbers(hand["joints"], (21, 3), f"{where}.joints")
+        valid[h] = True
+    if len(kinds) > 1:
+        raise ApiError(422, "hand_state", "give both hands the same way (both `mano` or both `joints`)")
+    return ({"state_joints": joints} if kinds == {"joints"} else {"state": state}), valid
+
+
+def parse_forecast(body: bytes, limits: Limits) -> tuple[dict, dict]:
+    """A request body -> (the observation row, the options {num_samples, seed})."""
+    import cv2
+
+    if len(body) > limits.max_body_bytes:
+        raise ApiError(413, "body", f"is {len(body)} bytes, more than {limits.max_body_bytes}")
+    try:
+        request = json.loads(body)  # NaN / Infinity parse, and each field's check names them
+    except (UnicodeDecodeError, json.JSONDecodeError, ValueError) as e:
+        raise ApiError(400, "body", f"is not JSON ({e})") from None
+    if not isinstance(request, dict):
+        raise ApiError(422, "body", "must be a JSON object")
+    unknown = sorted(set(request) - set(FIELDS))
+    if unknown:
+        raise ApiError(422, unknown[0], f"is not a field of /v1/forecast (fields: {', '.join(FIELDS)})")
+    for required in ("image", "caption"):
+        if required not in request:
+            raise ApiError(422, required, "is required")
+    caption = request["caption"]
+    if not isinstance(caption, str) or not caption.strip():
+        raise ApiError(422, "caption", "must be a non-empty string")
+    if len(caption) > limits.max_caption_chars:
+        raise ApiError(422, "caption", f"is longer than {limits.max_caption_chars} characters")
+    k = request.get("num_samples", 8)
+    if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= limits.max_samples:
+        raise ApiError(422, "num_samples", f"must be an integer from 1 to {limits.max_samples}")
+    seed = request.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**31:
+        raise ApiError(422, "seed", "must be an integer from 0 to 2^31 - 1")
+    arrays = request.get("arrays", "lists")
+    if arrays not in ARRAYS:
+        raise ApiError(422, "arrays", f"must be one of {list(ARRAYS)}")
+    if ("intrinsics" in request) == ("fov_deg" in request):
+        raise ApiError(422, "intrinsics", "give exactly one of `intrinsics` (3 x 3) and `fov_deg` ([horizontal, vertical])")
+    hands, valid = parse_hand_state(request.get("hand_state"))
+    rgb = decode_image(request["image"], limits)
+    height, width = rgb.shape[:2]
+    if "intrinsics" in request:
+        k3 = _numbers(request["intrinsics"], (3, 3), "intrinsics")
+        if k3[0, 0] <= 0 or k3[1, 1] <= 0:
+            raise ApiError(422, "intrinsics", "needs positive focal lengths fx = [0][0] and fy = [1][1]")
+        fov = (2 * math.atan(width / (2 * k3[0, 0])), 2 * math.atan(height / (2 * k3[1, 1])))
+    else:
+        fov_deg = _numbers(request["fov_deg"], (2,), "fov_deg")
+        if not ((0 < fov_deg) & (fov_deg < 180)).all():
+            raise ApiError(422, "fov_deg", "must be two angles between 0 and 180 degrees")
+        fov = tuple(math.radians(float(a)) for a in fov_deg)
+        k3 = np.array([[width / (2 * math.tan(fov[0] / 2)), 0, width / 2],
+                       [0, height / (2 * math.tan(fov[1] / 2)), height / 2], [0, 0, 1]])
+    # The dataset's observation: resized to observation_width, aspect kept, intrinsics scaled.
+    scale = limits.observation_width / width
+    size = (limits.observation_width, max(1, int(round(height * scale))))
+    if size[0] != width:
+        rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+        k3 = k3.copy()
+        k3[:2] *= np.array([[size[0] / width], [size[1] / height]])
+    row = {"window_id": "request", "image_jpeg": np.ascontiguousarray(rgb), "fov": np.array(fov, np.float32),
+           "caption": caption, "intrinsics": k3, "state_valid": valid, **hands}
+    return row, {"num_samples": k, "seed": seed, "arrays": arrays}
+
+
+def project(joints: np.ndarray, intrinsics: np.ndarray) -> list:
+    """(..., 3) camera-frame points -> pixel [u, v] lists, None for points not in front of the camera."""
+    z = joints[..., 2]
+    uv = np.einsum("ij,...j->...i", np.asarray(intrinsics)[:2, :3], joints) / np.where(z > 1e-6, z, 1.0)[..., None]
+    out = np.where((z > 1e-6)[..., None], np.round(uv, 1), np.nan)
+    return json.loads(json.dumps(out.tolist()).replace("NaN", "null"))
+
+
+def encode_array(array: np.ndarray, arrays: str = "lists"):
+    """`lists`: nested JSON lists (5 decimals); `base64`: {"dtype": "float32", "shape", "base64"}
+    of the little-endian bytes (a fifth of the encoding time and half the size)."""
+    if arrays == "base64":
+        data = np.ascontiguousarray(array, dtype="<f4")
+        return {"dtype": "float32", "shape": list(data.shape), "base64": base64.b64encode(data.tobytes()).decode()}
+    return np.round(array, 5).tolist()
+
+
+def decode_array(value) -> np.ndarray:
+    """The inverse of `encode_array` (either form)."""
+    if isinstance(value, dict):
+        return np.frombuffer(base64.b64decode(value["base64"]), "<f4").reshape(value["shape"])
+    return np.asarray(value, np.float64)
+
+
+def forecast_answer(row: dict, plan: dict, acted: dict, seconds: dict, arrays: str = "lists") -> dict:
+    """The JSON answer of /v1/forecast."""
+    k = acted["joints"].shape[0]
+    best = int(acted["deployable"])
+    return {
+        "plan": plan["plan"], "plan_closed": bool(plan["closed"]), "condition": plan["condition"],
+        "num_samples": k, "deployable": best,
+        "hands_given": {side: bool(v) for side, v in zip(HANDS, row["state_valid"])},
+        "trajectories": {"states": encode_array(acted["states"], arrays),
+                         "joints": encode_array(acted["joints"], arrays)},
+        "deployable_pixels": project(acted["joints"][best], row["intrinsics"]),
+        "image_size": [int(row["image_jpeg"].shape[1]), int(row["image_jpeg"].shape[0])],
+        "seconds": {name: round(float(v), 6) for name, v in seconds.items()},
+        "units": "metres, camera frame of the observation; hand 0 = left; trajectories (K, 60, 2, 51) MANO "
+                 "states and (K, 60, 2, 21, 3) joints at 12 fps; deployable_pixels (60, 2, 21, [u, v]) of the "
+                 "deployable sample in the resized image (image_size); with arrays=base64 each trajectory array "
+                 "is {dtype, shape, base64} of little-endian float32",
+    }

@@ -1,0 +1,65 @@
+"""`serve run` of serve/config.yaml with other models, on a free loopback port, in its own
+process group: for the tests and the load benchmark (a local Ray cluster lives and dies with it).
+
+    with LocalService({"planner": ..., "actor": ..., "mano_dir": ..., "depth_model": ...}, folder) as client:
+        client.forecast(...)
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import yaml
+
+from serve.client import Client
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class LocalService:
+    def __init__(self, args: dict, folder: Path, name: str = "serve", timeout_s: float = 600.0):
+        """`args` update the application's args of serve/config.yaml (a dict value is merged)."""
+        self.folder, self.name, self.timeout_s = Path(folder), name, timeout_s
+        self.port = free_port()
+        config = yaml.safe_load((REPO / "serve" / "config.yaml").read_text())
+        config["http_options"]["port"] = self.port
+        base = config["applications"][0]["args"]
+        for key, value in args.items():
+            base[key] = {**base.get(key, {}), **value} if isinstance(value, dict) else str(value)
+        self.config = self.folder / f"{name}.yaml"
+        self.config.write_text(yaml.safe_dump(config))
+        self.log = self.folder / f"{name}.log"
+        self.client = Client(f"http://127.0.0.1:{self.port}", timeout=120)
+
+    def __enter__(self) -> Client:
+        self._log = open(self.log, "w")
+        env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}  # its own local cluster
+        self.process = subprocess.Popen([str(Path(sys.executable).with_name("serve")), "run", str(self.config)],
+                                        cwd=REPO, stdout=self._log, stderr=subprocess.STDOUT,
+                                        start_new_session=True, env=env)
+        try:
+            self.client.wait_ready(timeout=self.timeout_s)
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        return self.client
+
+    def __exit__(self, *exc) -> None:
+        os.killpg(self.process.pid, signal.SIGINT)  # serve run shuts Serve and its cluster down
+        try:
+            self.process.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.process.pid, signal.SIGKILL)
+            self.process.wait()
+        self._log.close()
