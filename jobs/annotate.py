@@ -26,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import pyarrow as pa  # noqa: E402
 import pyarrow.parquet as pq  # noqa: E402
 
+from empire.errors import user_errors  # noqa: E402
 from empire.annotate.backends import Clip, make_backend  # noqa: E402
 from empire.annotate.pipeline import annotate_clips  # noqa: E402
 from empire.annotate.table import read_annotations, write_part  # noqa: E402
@@ -118,6 +119,7 @@ def _merge(dataset: Path, out: Path, annotations: dict[str, dict]) -> int:
     return kept
 
 
+@user_errors("jobs/annotate.py")
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", default="tiny")

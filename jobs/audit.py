@@ -17,6 +17,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from empire.errors import user_errors  # noqa: E402
 from empire.annotate.audit import (  # noqa: E402
     AUDIT_SEED,
     audit_report,
@@ -64,6 +65,7 @@ def score(args) -> None:
     print(f"report: {out}")
 
 
+@user_errors("jobs/audit.py")
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)

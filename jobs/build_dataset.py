@@ -37,6 +37,9 @@ from empire.data.build import (  # noqa: E402
 )
 from empire.data.schema import SCHEMA_VERSION, encode_rows, load_windows, write_table  # noqa: E402
 
+from empire.cluster import Demand, require  # noqa: E402
+from empire.errors import UserError, user_errors  # noqa: E402
+
 logger = logging.getLogger("empire.build_dataset")
 
 
@@ -62,9 +65,15 @@ def build(cfg, data_root: Path, out: Path, mano_dir: str, depth_model: str) -> d
 
     out.mkdir(parents=True, exist_ok=True)
     save_config(cfg, out / "config.yaml")
-    paths = list_recordings(data_root)
+    paths = recordings(data_root)
     if not ray.is_initialized():
         ray.init(log_to_driver=False)
+    data = cfg.data  # the read tasks, the fit pool and the depth pool run at once
+    require([Demand("the read tasks", 1, data.cpus_per_actor, 0, ("", "data.cpus_per_actor", "")),
+             Demand("the MANO fit pool", data.fit_workers, data.cpus_per_actor, 0,
+                    ("data.fit_workers", "data.cpus_per_actor", "")),
+             Demand("the depth pool", data.depth_workers, data.cpus_per_actor, 0,
+                    ("data.depth_workers", "data.cpus_per_actor", ""))], "jobs/build_dataset.py")
     shards_dir = out / "shards"
     shards_dir.mkdir(exist_ok=True)
     ranges = shard_ranges(len(paths), cfg.data.recordings_per_shard)
@@ -96,6 +105,17 @@ def build(cfg, data_root: Path, out: Path, mano_dir: str, depth_model: str) -> d
         logger.info("shard %d/%d: %d recordings -> %d windows, %d quarantined (%.0f s)", index + 1, len(ranges),
                     len(names), len(windows), len(quarantine), summary["seconds"])
     return _write_manifest(cfg, data_root, out, paths, len(ranges))
+
+
+def recordings(data_root: Path) -> list[Path]:
+    """The recordings under a data root; none (or no such folder) is the user's mistake."""
+    if not Path(data_root).exists():
+        raise UserError(f"--data-root {data_root} does not exist")
+    paths = list_recordings(data_root)
+    if not paths:
+        raise UserError(f"--data-root {data_root} holds no recordings: EgoDex's layout is "
+                        f"<root>/<split>/<task>/<index>.hdf5 beside <index>.mp4 (the split is the first folder name)")
+    return paths
 
 
 def _error_stats(errors: list[np.ndarray]) -> dict:
@@ -148,6 +168,7 @@ def _write_manifest(cfg, data_root: Path, out: Path, paths: list[Path], num_shar
     return manifest
 
 
+@user_errors("jobs/build_dataset.py")
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", default="tiny")

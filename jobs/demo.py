@@ -45,13 +45,13 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
 from empire.config import config_to_dict, load_config, row_overrides
-from empire.data import list_recordings
+from empire.errors import user_errors
 from empire.data.synthetic import generate, load_annotations
 from empire.data.windows import iter_windows, summarize
 from empire.eval.tables import comparison, markdown, ordering
 from empire.tracking import mlflow_run
 from annotate import annotate  # jobs/ is this script's folder
-from build_dataset import build
+from build_dataset import build, recordings
 from plan_cache import plan_cache
 from stage1 import stage1
 from evaluate import evaluate
@@ -131,6 +131,7 @@ def serve_one_request(out: Path, mano_dir: str, depth_model: str) -> dict:
             "seconds": answer["seconds"]}
 
 
+@user_errors("jobs/demo.py")
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", default="tiny", help="preset name or YAML path")
@@ -148,7 +149,7 @@ def main(argv: list[str] | None = None) -> dict:
         os.environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{args.out.resolve() / 'mlflow.db'}"
 
     root = args.data_root or synthetic_data(cfg, args.out)
-    paths = list_recordings(root)
+    paths = recordings(root)
     logger.info("windowing %d recordings under %s", len(paths), root)
     results = list(iter_windows(paths, cfg.data, root=root))
     summary = {"data_root": str(root), **summarize(results)}

@@ -33,6 +33,8 @@ import pyarrow.compute as pc  # noqa: E402
 import pyarrow.parquet as pq  # noqa: E402
 
 from empire.config import ConfigError, load_config, save_config  # noqa: E402
+from empire.cluster import Demand, require  # noqa: E402
+from empire.errors import UserError  # noqa: E402
 from empire.data.plan_cache import planner_fingerprint  # noqa: E402
 from empire.data.schema import write_table  # noqa: E402
 from empire.eval.analysis import difficulty, seen_unseen  # noqa: E402
@@ -54,7 +56,7 @@ from empire.tracking import flatten, mlflow_run  # noqa: E402
 logger = logging.getLogger("empire.evaluate")
 
 
-class Refused(ValueError):
+class Refused(UserError):
     """The inputs do not fit together; the message names them and the fix."""
 
 
@@ -137,6 +139,7 @@ def evaluate(cfg, dataset: Path, planner: Path, actor: Path, mano_dir: str, out:
              "seed": cfg.eval.seed, "use_gpu": resources.use_gpu, "bf16": cfg.eval.bf16,
              "threads": 0 if resources.use_gpu else max(1, int(resources.cpus))}
     predictions = out / "predictions.parquet"  # a folder of Parquet files, one per input shard
+    checked = False
     for index, shard in enumerate(shards):
         split = shard.parent.name
         marker = out / "shards" / split / f"{shard.stem}.json"
@@ -147,6 +150,9 @@ def evaluate(cfg, dataset: Path, planner: Path, actor: Path, mano_dir: str, out:
         if not ray.is_initialized():
             ray.init(log_to_driver=False)
             ray.data.DataContext.get_current().enable_progress_bars = False
+        if index == 0 or not checked:
+            require([Demand.of(resources, "eval.resources"), Demand("the read tasks", 1, 1.0)], "jobs/evaluate.py")
+            checked = True
         started = time.time()
         table = _run_shard(shard, cfg, stage)
         errors = table.column("error").to_pylist()
@@ -417,7 +423,7 @@ def main(argv: list[str] | None = None) -> dict:
                 raise Refused("--mano-dir is required (or hands.mano_dir): predicted states become joints through MANO")
             metrics = evaluate(cfg, args.dataset, planner, args.actor, mano_dir, args.out, args.depth_model,
                                args.reference)
-    except (Refused, ConfigError) as e:
+    except (UserError, ConfigError) as e:
         print(f"jobs/evaluate.py: {e}", file=sys.stderr)
         raise SystemExit(2) from None
     print(summary_line(metrics))

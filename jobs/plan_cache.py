@@ -40,6 +40,9 @@ from empire.data.plan_cache import (  # noqa: E402
 from empire.data.schema import write_table  # noqa: E402
 from empire.tracking import mlflow_run  # noqa: E402
 
+from empire.cluster import Demand, require  # noqa: E402
+from empire.errors import UserError, user_errors  # noqa: E402
+
 logger = logging.getLogger("empire.plan_cache")
 
 
@@ -78,10 +81,12 @@ def plan_cache(cfg, dataset: Path, bundle: Path, out: Path) -> dict:
     for marker in sorted((out / "shards").glob("*/*.json")):  # before any work: never mix two planners
         planner = json.loads(marker.read_text())["planner"]
         if planner != fingerprint:
-            raise ValueError(f"{out} holds plans of planner {planner} ({marker}); this run's planner "
+            raise UserError(f"{out} holds plans of planner {planner} ({marker}); this run's planner "
                              f"{bundle} is {fingerprint}: use a new --out")
     if not ray.is_initialized():
         ray.init(log_to_driver=False)
+    require([Demand.of(cfg.plan_cache.resources, "plan_cache.resources"), Demand("the read tasks", 1, 1.0)],
+            "jobs/plan_cache.py")
     ray.data.DataContext.get_current().enable_progress_bars = False
     for index, shard in enumerate(shards):
         split = shard.parent.name
@@ -142,6 +147,7 @@ def _write_manifest(cfg, dataset: Path, bundle: Path, fingerprint: str, out: Pat
     return manifest
 
 
+@user_errors("jobs/plan_cache.py")
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", default="tiny")

@@ -26,9 +26,12 @@ import logging
 import sys
 from pathlib import Path
 
+import pyarrow.parquet as pq
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
 from empire.config import load_config, save_config  # noqa: E402
+from empire.errors import UserError, user_errors  # noqa: E402
 from empire.models.tiny import base_checkpoint  # noqa: E402
 from empire.tracking import mlflow_run  # noqa: E402
 from empire.train.engine import fit  # noqa: E402
@@ -46,12 +49,19 @@ def stage1(cfg, dataset: Path, out: Path, base: str | None = None) -> dict:
     save_config(cfg, out / "config.yaml")
     files = split_files(dataset, cfg.data.train_splits)
     if not files:
-        raise FileNotFoundError(f"no training windows under {dataset}/windows/<{'|'.join(cfg.data.train_splits)}>; "
-                                f"run jobs/annotate.py first")
+        found = sorted(p.name for p in (dataset / "windows").glob("*") if p.is_dir()) \
+            if (dataset / "windows").is_dir() else []
+        raise UserError(f"no training windows under {dataset}/windows/<{'|'.join(cfg.data.train_splits)}> (splits "
+                        f"found: {found or 'none'}): " + (f"set data.train_splits=[{','.join(found)}]" if found else
+                                                          "build it with jobs/build_dataset.py, then jobs/annotate.py"))
+    if not any(pq.read_table(f, columns=["plan"]).column("plan").to_pylist() != [""] * pq.read_metadata(f).num_rows
+               for f in files):
+        raise UserError(f"the windows under {dataset} have no plans (not annotated): run jobs/annotate.py "
+                        f"--dataset {dataset} --out ANNOTATED and train on ANNOTATED")
     base = base_checkpoint(cfg, out, base)
     statistics = json.loads((dataset / "statistics.json").read_text()) if (dataset / "statistics.json").exists() else {}
     task = Stage1Task(cfg, out, dataset, base, statistics, held_out_rows(dataset, cfg, cfg.stage1.eval_windows))
-    if task.finished():
+    if task.check_finished_run():
         logger.info("Stage I already finished in %s", out)
         return json.loads((out / "eval.json").read_text())
 
@@ -69,6 +79,7 @@ def stage1(cfg, dataset: Path, out: Path, base: str | None = None) -> dict:
     return evaluation
 
 
+@user_errors("jobs/stage1.py")
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", default="tiny", help="preset name or YAML path")

@@ -38,6 +38,7 @@ import pyarrow.parquet as pq  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
 from empire.config import ConfigError, load_config, save_config  # noqa: E402
+from empire.errors import UserError  # noqa: E402
 from empire.data.plan_cache import planner_fingerprint  # noqa: E402
 from empire.hands.representation import representation  # noqa: E402
 from empire.models.tiny import base_checkpoint, text_width  # noqa: E402
@@ -55,7 +56,7 @@ from empire.train.stage2 import (  # noqa: E402
 logger = logging.getLogger("empire.stage2")
 
 
-class Refused(ValueError):
+class Refused(UserError):
     """The inputs do not fit together; the message names them and the fix."""
 
 
@@ -157,7 +158,7 @@ def stage2(cfg, dataset: Path, planner: Path | None, out: Path, plans: Path | No
                        "cache the test split's plans too (plan_cache.splits)", cfg.data.test_splits)
     task = Stage2Task(cfg, out, str(planner or ""), fingerprint, statistics, cached_hidden, held_out, mano_dir, plan_dim,
                       base)
-    if task.finished():
+    if task.check_finished_run():
         logger.info("Stage II already finished in %s", out)
         return json.loads((out / "eval.json").read_text())
 
@@ -226,7 +227,7 @@ def main(argv: list[str] | None = None) -> dict:
         cfg = load_config(args.config, args.overrides)
         result = stage2(cfg, args.dataset, args.planner, args.out, args.plans, args.mano_dir or cfg.hands.mano_dir or None,
                         args.base)
-    except (Refused, ConfigError) as e:
+    except (UserError, ConfigError) as e:
         print(f"jobs/stage2.py: {e}", file=sys.stderr)
         raise SystemExit(2) from None
     print(summary_line(result))

@@ -6,6 +6,7 @@ import base64
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -171,7 +172,7 @@ def test_the_page_draws_a_forecast_in_a_real_browser(service, annotated_dataset,
     browser = subprocess.Popen([_chromium(), "--headless", "--no-sandbox", "--disable-gpu",
                                 f"--remote-debugging-port={port}", f"--user-data-dir={tmp_path / 'profile'}",
                                 "--window-size=1000,1400", "about:blank"],
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         with connect(_devtools(port), max_size=2**26) as ws:
             counter = iter(range(1, 10**6))
@@ -215,8 +216,8 @@ def test_the_page_draws_a_forecast_in_a_real_browser(service, annotated_dataset,
             plan = evaluate("document.getElementById('plan').textContent")
             shot = call("Page.captureScreenshot", format="png", captureBeyondViewport=True)
             canvas = evaluate("document.getElementById('canvas').toDataURL('image/png')")
-    finally:
-        browser.terminate()
+    finally:  # the wrapper script and the browser it starts: the whole group
+        os.killpg(browser.pid, signal.SIGTERM)
         browser.wait(timeout=30)
     screenshot = tmp_path / "page.png"
     screenshot.write_bytes(base64.b64decode(shot["data"]))

@@ -50,6 +50,7 @@ class Task:
     """What a stage supplies to the engine. Methods run on every worker unless they say not."""
 
     name = "task"  # also the Ray Train run name: OUT/ray/<name>/
+    data_cpus = 1.0  # what the task's Ray Data stream needs beside the workers (a read task's CPU)
 
     def __init__(self, cfg, out: Path):
         self.cfg, self.out = cfg, Path(out)
@@ -93,6 +94,31 @@ class Task:
 
     def finish(self, engine, ctx: WorkerContext) -> None:
         """Every rank, after the export: the final evaluation (rank 0 writes it)."""
+
+    def bundle_meta(self) -> Path:
+        """The exported bundle's metadata file, which records the run's config."""
+        raise NotImplementedError
+
+    def check_finished_run(self) -> bool:
+        """True when OUT holds this run finished; a finished run trained with other settings is the
+        user's mistake (it is never trained again): the fields that differ and the fix."""
+        if not self.finished():
+            return False
+        from empire.config import config_to_dict
+        from empire.errors import UserError
+
+        saved = json.loads(self.bundle_meta().read_text()).get("config", {})
+        now = config_to_dict(self.cfg)
+        ignored = {"resources", "log_every_steps", "checkpoint_every_steps", "eval_every_steps", "cache_shard"}
+        changed = [f"{section}.{key}={saved[section][key]!r} -> {value!r}"
+                   for section in ("train", self.name, "actor" if self.name == "stage2" else "planner")
+                   for key, value in now[section].items()
+                   if key not in ignored and section in saved and key in saved[section] and saved[section][key] != value
+                   and not (section == "train" and key in ("max_failures",))]
+        if changed:
+            raise UserError(f"{self.out} holds a finished {self.name} run with other settings ({'; '.join(changed)}); "
+                            f"a finished run is not trained again: use a new --out (or the old settings)")
+        return True
 
 
 # --------------------------------------------------------------------------- parameter groups
@@ -343,6 +369,11 @@ def fit(task: Task, datasets: dict, params: dict) -> str:
     resources = task.stage.resources
     if not ray.is_initialized():
         ray.init(log_to_driver=True)
+    # Before any work: workers that can never be placed would wait forever.
+    from empire.cluster import Demand, require
+
+    require([Demand.of(resources, f"{task.name}.resources"),
+              Demand(f"{task.name}'s data stream", 1, task.data_cpus)], f"jobs/{task.name}.py")
     trainer = TorchTrainer(
         train_loop_per_worker, train_loop_config=loop, datasets=datasets,
         scaling_config=ScalingConfig(num_workers=resources.workers, use_gpu=resources.use_gpu,

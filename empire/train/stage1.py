@@ -73,6 +73,9 @@ class Stage1Task(Task):
     def bundle_path(self) -> Path:
         return self.out / "planner"
 
+    def bundle_meta(self) -> Path:
+        return self.bundle_path() / "planner.json"
+
     def finished(self) -> bool:
         return (self.bundle_path() / "planner.json").exists() and (self.out / "eval.json").exists()
 

@@ -198,6 +198,7 @@ class Stage2Model(nn.Module):
 
 class Stage2Task(Task):
     name = "stage2"
+    data_cpus = 0.25  # the join tasks (jobs/stage2.py)
 
     def __init__(self, cfg, out: Path, planner_bundle: str, fingerprint: str | None, statistics: dict,
                  cached_hidden: bool, held_out: list[dict], mano_dir: str | None, plan_dim: int, base: str = ""):
@@ -211,6 +212,9 @@ class Stage2Task(Task):
 
     def bundle_path(self) -> Path:
         return self.out / "actor"
+
+    def bundle_meta(self) -> Path:
+        return self.bundle_path() / "actor.json"
 
     def finished(self) -> bool:
         return (self.bundle_path() / "actor.json").exists() and (self.out / "eval.json").exists()

@@ -1,0 +1,94 @@
+"""What a job will ask Ray for, checked against what the cluster has, before any work.
+
+A Ray job whose workers or actors can never be placed waits forever ("pending: 1 CPU"); instead
+`require(...)` refuses at once with the numbers and the overrides that would fit. A cluster that
+autoscales can still grow: set EMPIRE_WAIT_FOR_RESOURCES=1 and the job only logs what it waits for.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from dataclasses import dataclass
+
+from empire.errors import UserError
+
+logger = logging.getLogger("empire.cluster")
+
+
+class InsufficientResources(UserError):
+    """The cluster cannot place what the job asks for."""
+
+
+@dataclass(frozen=True)
+class Demand:
+    what: str  # what asks, e.g. "stage1.resources"
+    count: int  # workers or actors
+    cpus: float  # per worker
+    gpus: float = 0.0
+    keys: tuple[str, str, str] = ("", "", "")  # the overrides that set count, cpus, gpus
+
+    @classmethod
+    def of(cls, resources, what: str) -> Demand:
+        """From a `Resources` config section named `what` ("stage1.resources")."""
+        return cls(what, resources.workers, resources.cpus, resources.gpus,
+                   (f"{what}.workers", f"{what}.cpus", f"{what}.gpus"))
+
+    def overrides(self) -> tuple[str, str, str]:
+        return self.keys
+
+
+def _nodes() -> list[dict[str, float]]:
+    import ray
+
+    return [n["Resources"] for n in ray.nodes() if n.get("Alive")]
+
+
+def require(demands: list[Demand], job: str) -> None:
+    """Refuse (InsufficientResources) when `demands`, all at once, cannot fit the alive nodes."""
+    nodes = _nodes()
+    total_cpu = sum(n.get("CPU", 0.0) for n in nodes)
+    total_gpu = sum(n.get("GPU", 0.0) for n in nodes)
+    cpus = sum(d.count * d.cpus for d in demands)
+    gpus = sum(d.count * d.gpus for d in demands)
+    problems = []
+    for d in demands:  # one worker must fit on one node
+        workers_n, cpus_n, gpus_n = d.overrides()
+        if d.gpus and not any(n.get("GPU", 0) >= d.gpus and n.get("CPU", 0) >= d.cpus for n in nodes):
+            problems.append(f"{d.what} asks {d.gpus:g} GPU per worker and no node has it (set {gpus_n}=0 to run on CPU)")
+        elif not any(n.get("CPU", 0) >= d.cpus and n.get("GPU", 0) >= d.gpus for n in nodes):
+            biggest = max((n.get("CPU", 0) for n in nodes), default=0)
+            problems.append(f"{d.what} asks {d.cpus:g} CPU per worker, the largest node has {biggest:g} "
+                            f"(set {cpus_n}={biggest:g} or less)")
+    if not problems and (cpus > total_cpu + 1e-9 or gpus > total_gpu + 1e-9):
+        asks = " + ".join(f"{d.what} {d.count} x ({d.cpus:g} CPU" + (f", {d.gpus:g} GPU)" if d.gpus else ")")
+                          for d in demands)
+        fits = []
+        for d in demands:
+            workers_n, cpus_n, gpus_n = d.overrides()
+            others_cpu = cpus - d.count * d.cpus
+            others_gpu = gpus - d.count * d.gpus
+            limits = [math.floor((total_cpu - others_cpu) / d.cpus + 1e-9) if d.cpus else d.count,
+                      math.floor((total_gpu - others_gpu) / d.gpus + 1e-9) if d.gpus else d.count]
+            if min(limits) >= 1 and workers_n:
+                fits.append(f"{workers_n}={min(d.count, min(limits))}")
+        if not fits and cpus > total_cpu:  # no one pool can shrink enough: give every worker less CPU
+            factor = total_cpu / cpus
+            scaled: dict[str, float] = {}
+            for d in demands:
+                key = d.overrides()[1]
+                if key and d.cpus:
+                    value = math.floor(d.cpus * factor / 0.05 + 1e-9) * 0.05
+                    scaled[key] = min(scaled.get(key, value), value)
+            fits = [f"{k}={v:.2f}".rstrip("0").rstrip(".") for k, v in scaled.items() if v > 0]
+        hint = f"; for example {' '.join(fits)}" if fits else ""
+        problems.append(f"it asks {asks} = {cpus:g} CPU, {gpus:g} GPU at once; the cluster has {total_cpu:g} CPU, "
+                        f"{total_gpu:g} GPU{hint}")
+    if not problems:
+        return
+    message = "; ".join(problems)
+    if os.environ.get("EMPIRE_WAIT_FOR_RESOURCES") == "1":
+        logger.warning("%s: %s; waiting for the cluster to grow (EMPIRE_WAIT_FOR_RESOURCES=1)", job, message)
+        return
+    raise InsufficientResources(message + " (or set EMPIRE_WAIT_FOR_RESOURCES=1 where the cluster autoscales)")
