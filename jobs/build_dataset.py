@@ -186,6 +186,16 @@ def main(argv: list[str] | None = None) -> dict:
         parser.error("--mano-dir is required (or hands.mano_dir); python -m empire.hands.synthetic_mano makes a stand-in")
     if not depth_model:
         parser.error("--depth-model is required (or planner.depth_encoder)")
+    from empire.depth.encoder import check_depth_model
+    from empire.hands.mano import SIDE_FILES, find_mano_file
+
+    recordings(args.data_root)
+    check_depth_model(depth_model)
+    try:
+        for side in SIDE_FILES:
+            find_mano_file(mano_dir, side)
+    except Exception as e:  # noqa: BLE001 - the loader's message names the file and the fix
+        raise UserError(f"--mano-dir: {e}") from None
     manifest = build(cfg, args.data_root, args.out, mano_dir, depth_model)
     counts = manifest["counts"]
     print(f"{counts['recordings_seen']} recordings -> {counts['windows_written']} windows "

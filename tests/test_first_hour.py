@@ -91,3 +91,13 @@ def test_a_finished_run_rerun_with_other_settings_says_so(tmp_path, annotated_da
     again = _job("stage1.py", *args, timeout=300)
     assert again.returncode == 0 and "Stage I already finished" in again.stderr
     _refused(_job("stage1.py", *args, "stage1.max_steps=5"), "stage1.py", "stage1.max_steps=2 -> 5", "use a new --out")
+
+
+def test_missing_model_paths_are_named_before_any_work(tmp_path, synthetic_root, mano_dir, depth_model):
+    done = _job("build_dataset.py", "--data-root", str(synthetic_root), "--out", str(tmp_path / "a"),
+                "--mano-dir", str(mano_dir), "--depth-model", str(tmp_path / "no-such-encoder"))
+    _refused(done, "build_dataset.py", "--depth-model", "no-such-encoder does not exist", "hub id")
+    assert done.seconds < 60
+    done = _job("build_dataset.py", "--data-root", str(synthetic_root), "--out", str(tmp_path / "b"),
+                "--mano-dir", str(tmp_path), "--depth-model", str(depth_model))
+    _refused(done, "build_dataset.py", "--mano-dir", "MANO_")

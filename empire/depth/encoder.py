@@ -37,6 +37,28 @@ def _local(path_or_id: str) -> Path:
     return Path(snapshot_download(path_or_id))
 
 
+def check_depth_model(path_or_id: str, flag: str = "--depth-model") -> None:
+    """Before any work: a local path that does not exist is the user's mistake; a hub id that is
+    not in the local Hugging Face cache gets a warning (loading it needs the network)."""
+    from empire.errors import UserError
+
+    path = Path(path_or_id).expanduser()
+    if path.exists():
+        return
+    if path.is_absolute() or str(path_or_id).startswith((".", "~")) or str(path_or_id).count("/") != 1:
+        raise UserError(f"{flag} {path_or_id} does not exist (a local checkpoint folder, or a hub id such as "
+                        f"depth-anything/DA3METRIC-LARGE)")
+    try:
+        from huggingface_hub import snapshot_download
+
+        snapshot_download(path_or_id, local_files_only=True)
+    except Exception:  # noqa: BLE001 - not cached: the workers will need the network
+        import logging
+
+        logging.getLogger("empire.depth").warning(
+            "%s %s is not a local folder nor in the Hugging Face cache: loading it needs the network", flag, path_or_id)
+
+
 def _da3_network(model_name: str):
     from depth_anything_3.cfg import create_object, load_config
     from depth_anything_3.registry import MODEL_REGISTRY
