@@ -2,7 +2,7 @@
 
     python jobs/build_dataset.py --config paper --data-root /data/egodex --out /data/empire651k \
         --mano-dir /models/mano --depth-model /models/depth-anything-v2-metric-large [key=value ...]
-    ray job submit --working-dir . -- python jobs/build_dataset.py ...
+    .venv/bin/ray job submit --working-dir . -- "$PWD/.venv/bin/python" jobs/build_dataset.py ...
 
 Pipeline per shard of recordings: read and window (tasks) -> MANO fit (actor pool, batched)
 -> depth features (actor pool) -> Parquet under OUT/windows/<split>/shard-XXXXX.parquet.

@@ -2,7 +2,7 @@
 
     python jobs/evaluate.py --config tiny --dataset ANNOTATED --planner RUN/planner --actor RUN/actor \
         --mano-dir DIR --out OUT [--depth-model D] [key=value ...]
-    ray job submit --working-dir . -- python jobs/evaluate.py --config paper ...
+    .venv/bin/ray job submit --working-dir . -- "$PWD/.venv/bin/python" jobs/evaluate.py --config paper ...
 
 Per input shard (DATASET/windows/<split>/*.parquet, splits eval.splits or data.test_splits): Ray
 Data reads the windows -> a pool of eval.resources.workers inference actors (empire.eval.stage:

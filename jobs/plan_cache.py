@@ -1,7 +1,7 @@
 """Cache the frozen Stage-I planner's predicted plan for every training window (Ray Data).
 
     python jobs/plan_cache.py --config tiny --dataset ANNOTATED --planner RUN/planner --out OUT [key=value ...]
-    ray job submit --working-dir . -- python jobs/plan_cache.py ...
+    .venv/bin/ray job submit --working-dir . -- "$PWD/.venv/bin/python" jobs/plan_cache.py ...
 
 Stage II conditions on the planner's own predictions, not on the annotated plans (paper,
 Stage II). Per input shard (DATASET/windows/<split>/*.parquet, splits plan_cache.splits or

@@ -1,7 +1,7 @@
 """Stage I, Learn to Plan: train the planner on plan tokens with Ray Train + DeepSpeed ZeRO.
 
     python jobs/stage1.py --config tiny --dataset ANNOTATED --out OUT [--base PATH_OR_ID] [key=value ...]
-    ray job submit --working-dir . -- python jobs/stage1.py --config paper --dataset ... --out ...
+    .venv/bin/ray job submit --working-dir . -- "$PWD/.venv/bin/python" jobs/stage1.py --config paper --dataset ... --out ...
 
 ANNOTATED is jobs/annotate.py's output (consistent windows with caption and plan). The planner
 starts from `--base` (default `planner.pretrained`, e.g. google/paligemma2-3b-mix-224; the tiny

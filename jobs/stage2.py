@@ -4,7 +4,7 @@
         --out OUT [--mano-dir DIR] [key=value ...]
     python jobs/stage2.py --config configs/paper/table4_caption_only.yaml --dataset ANNOTATED --out OUT \
         [--base PALIGEMMA]            # the caption-only single-stage baseline: no planner, no plans
-    ray job submit --working-dir . -- python jobs/stage2.py --config paper --dataset ... --plans ... \
+    .venv/bin/ray job submit --working-dir . -- "$PWD/.venv/bin/python" jobs/stage2.py --config paper --dataset ... --plans ... \
         --planner ... --out ...
 
 Ray Train runs `stage2.resources.workers` workers, each a DeepSpeed engine (ZeRO `train.zero_stage`)
