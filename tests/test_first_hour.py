@@ -101,3 +101,13 @@ def test_missing_model_paths_are_named_before_any_work(tmp_path, synthetic_root,
     done = _job("build_dataset.py", "--data-root", str(synthetic_root), "--out", str(tmp_path / "b"),
                 "--mano-dir", str(tmp_path), "--depth-model", str(depth_model))
     _refused(done, "build_dataset.py", "--mano-dir", "MANO_")
+
+
+def test_load_plans_says_which_splits_it_holds(plan_cache):
+    from empire.data.plan_cache import load_plans
+
+    rows = list(load_plans(plan_cache, hidden=False))
+    assert rows and all(r["hidden"] is None for r in rows)  # the key is there, as docs/PLAN_CACHE.md says
+    assert all(r["hidden"] is not None for r in load_plans(plan_cache, split="part1"))
+    with pytest.raises(FileNotFoundError, match=r"no cached plans of split 'part9' .*splits cached: \['part1'"):
+        list(load_plans(plan_cache, split="part9"))

@@ -115,23 +115,26 @@ def records_to_table(records: list[dict], schema: pa.Schema = PLAN_SCHEMA) -> pa
 
 def load_plans(path: Path | str, split: str | None = None, hidden: bool = True) -> Iterator[dict]:
     """Cached plans of a plan-cache folder (or one of its Parquet files) as dicts:
-    window_id, plan, token_ids (int32 array), closed and, when cached, hidden (len, d) float16."""
+    window_id, plan, token_ids (int32 array), closed and hidden: (len, d) float16, or None when not
+    cached or `hidden=False`. A `split` the cache does not hold is an error naming those it holds."""
     path = Path(path)
     files = [path] if path.is_file() else sorted(path.glob("plans/*/*.parquet"))
     if not files:
         raise FileNotFoundError(f"no plan shards under {path} (expected {path}/plans/<split>/*.parquet)")
+    if split is not None and not path.is_file():
+        cached = sorted({f.parent.name for f in files})
+        files = [f for f in files if f.parent.name == split]
+        if not files:
+            raise FileNotFoundError(f"no cached plans of split '{split}' under {path} (splits cached: {cached}); "
+                                    f"cache it with jobs/plan_cache.py plan_cache.splits=[{split}]")
     columns = None if hidden else [f.name for f in PLAN_SCHEMA if f.name not in ("hidden", "hidden_dim")]
     for file in files:
-        if split is not None and file.parent.name != split:
-            continue
         table = pq.read_table(file, columns=columns)
         version = (pq.read_schema(file).metadata or {}).get(b"empire_plan_schema_version", b"?").decode()
         if version != str(PLAN_SCHEMA_VERSION):
             raise ValueError(f"{file} has plan schema version {version}; this code reads {PLAN_SCHEMA_VERSION}")
         for row in table.to_pylist():
             row["token_ids"] = np.asarray(row["token_ids"], np.int32)
-            if hidden:
-                h = row.pop("hidden")
-                d = row.pop("hidden_dim")
-                row["hidden"] = None if h is None else np.asarray(h, np.float16).reshape(-1, d)
+            h, d = row.pop("hidden", None), row.pop("hidden_dim", 0)
+            row["hidden"] = None if h is None else np.asarray(h, np.float16).reshape(-1, d)  # None: not read/cached
             yield row
