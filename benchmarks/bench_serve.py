@@ -37,7 +37,7 @@ from serve.client import Client  # noqa: E402
 from serve.local import LocalService  # noqa: E402
 
 
-def bodies(demo: Path, n: int) -> list[bytes]:
+def bodies(demo: Path, n: int) -> list[dict]:
     from empire.data.schema import load_windows
 
     out = []
@@ -45,9 +45,8 @@ def bodies(demo: Path, n: int) -> list[bytes]:
                           columns=["image_jpeg", "intrinsics", "caption", "states", "valid"]):
         hands = {side: {"mano": np.asarray(w["states"][0][h]).tolist()}
                  for h, side in enumerate(("left", "right")) if w["valid"][0][h]}
-        out.append(json.dumps({"image": base64.b64encode(w["image_jpeg"]).decode(), "caption": w["caption"],
-                               "intrinsics": np.asarray(w["intrinsics"]).tolist(), "hand_state": hands,
-                               }).encode())
+        out.append({"image": base64.b64encode(w["image_jpeg"]).decode(), "caption": w["caption"],
+                    "intrinsics": np.asarray(w["intrinsics"]).tolist(), "hand_state": hands})
         if len(out) == n:
             break
     if not out:
@@ -101,7 +100,7 @@ def small_models(folder: Path) -> tuple[dict, list[bytes]]:
 def demo_models(demo: Path) -> tuple[dict, list[dict]]:
     paths = {"planner": demo / "stage1" / "planner", "actor": demo / "stage2" / "actor", "mano_dir": demo / "mano",
              "depth_model": demo / "depth_encoder"}
-    return paths, [json.loads(b) for b in bodies(demo, 16)]
+    return paths, bodies(demo, 16)
 
 
 def load(client: Client, payloads: list[bytes], clients: int, per_client: int) -> dict:

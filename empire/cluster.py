@@ -35,8 +35,6 @@ class Demand:
         return cls(what, resources.workers, resources.cpus, resources.gpus,
                    (f"{what}.workers", f"{what}.cpus", f"{what}.gpus"))
 
-    def overrides(self) -> tuple[str, str, str]:
-        return self.keys
 
 
 def _nodes() -> list[dict[str, float]]:
@@ -54,7 +52,7 @@ def require(demands: list[Demand], job: str) -> None:
     gpus = sum(d.count * d.gpus for d in demands)
     problems = []
     for d in demands:  # one worker must fit on one node
-        workers_n, cpus_n, gpus_n = d.overrides()
+        workers_n, cpus_n, gpus_n = d.keys
         if d.gpus and not any(n.get("GPU", 0) >= d.gpus and n.get("CPU", 0) >= d.cpus for n in nodes):
             problems.append(f"{d.what} asks {d.gpus:g} GPU per worker and no node has it (set {gpus_n}=0 to run on CPU)")
         elif not any(n.get("CPU", 0) >= d.cpus and n.get("GPU", 0) >= d.gpus for n in nodes):
@@ -66,7 +64,7 @@ def require(demands: list[Demand], job: str) -> None:
                           for d in demands)
         fits = []
         for d in demands:
-            workers_n, cpus_n, gpus_n = d.overrides()
+            workers_n, cpus_n, gpus_n = d.keys
             others_cpu = cpus - d.count * d.cpus
             others_gpu = gpus - d.count * d.gpus
             limits = [math.floor((total_cpu - others_cpu) / d.cpus + 1e-9) if d.cpus else d.count,
@@ -77,7 +75,7 @@ def require(demands: list[Demand], job: str) -> None:
             factor = total_cpu / cpus
             scaled: dict[str, float] = {}
             for d in demands:
-                key = d.overrides()[1]
+                key = d.keys[1]
                 if key and d.cpus:
                     value = math.floor(d.cpus * factor / 0.05 + 1e-9) * 0.05
                     scaled[key] = min(scaled.get(key, value), value)

@@ -150,7 +150,7 @@ def evaluate(cfg, dataset: Path, planner: Path, actor: Path, mano_dir: str, out:
         if not ray.is_initialized():
             ray.init(log_to_driver=False)
             ray.data.DataContext.get_current().enable_progress_bars = False
-        if index == 0 or not checked:
+        if not checked:  # once, before the first shard that needs the pool
             require([Demand.of(resources, "eval.resources"), Demand("the read tasks", 1, 1.0)], "jobs/evaluate.py")
             checked = True
         started = time.time()
