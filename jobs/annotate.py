@@ -34,6 +34,7 @@ from empire.config import config_to_dict, load_config, save_config  # noqa: E402
 from empire.data import read_recording  # noqa: E402
 from empire.data.schema import ARROW_SCHEMA, load_windows, write_table  # noqa: E402
 from empire.tracking import mlflow_run  # noqa: E402
+from empire.provenance import config_with_assets, dataset_provenance  # noqa: E402
 
 logger = logging.getLogger("empire.annotate")
 
@@ -81,6 +82,7 @@ def annotate(cfg, dataset: Path, out: Path, data_root: Path | None = None) -> di
     rejected = Counter(r["reject_reason"].split(":")[0] for r in records if r["status"] == "rejected")
     manifest = {
         "dataset": str(dataset.resolve()),  # absolute: read from other working directories (Ray workers)
+        "provenance": dataset_provenance(dataset),  # what the windows were made from
         "backend": cfg.annotate.backend,
         "models": backend.model_ids,
         "prompt_versions": records[0]["prompt_versions"] if records else "",
@@ -129,7 +131,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    cfg = load_config(args.config, args.overrides)
+    cfg = config_with_assets(load_config(args.config, args.overrides), dataset_provenance(args.dataset))
     manifest = annotate(cfg, args.dataset, args.out, args.data_root)
     with mlflow_run(cfg, args.out, run_name="annotate"):
         import mlflow

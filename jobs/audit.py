@@ -1,6 +1,6 @@
 """Human audit of the annotations: export cases to review, then score a filled sheet.
 
-    python jobs/audit.py sample --annotated ANNOTATED --data-root EGODEX --out AUDIT [--per-part 20]
+    python jobs/audit.py sample --annotated ANNOTATED --data-root EGODEX --out AUDIT [--per-part 20] [key=value ...]
     python jobs/audit.py score --sheet AUDIT/sheet.csv [--out AUDIT/report.json]
 
 `sample` writes AUDIT/cases/<case>.html (self-contained: 4 frames, caption, plan, criteria),
@@ -17,7 +17,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from empire.errors import user_errors  # noqa: E402
+from empire.errors import UserError, user_errors  # noqa: E402
 from empire.annotate.audit import (  # noqa: E402
     AUDIT_SEED,
     audit_report,
@@ -35,7 +35,11 @@ META = ["window_id", "split", "task", "recording", "episode", "start_frame", "ca
 
 
 def sample(args) -> None:
-    cfg = load_config(args.config)
+    cfg = load_config(args.config, args.overrides)
+    for flag, path in (("--annotated", args.annotated), ("--data-root", args.data_root)):
+        if not path.is_dir():
+            raise UserError(f"{flag} {path} does not exist"
+                            + (" (give jobs/annotate.py's --out)" if flag == "--annotated" else ""))
     windows = list(load_windows(args.annotated, columns=META))
     parts = tuple(args.parts.split(",")) if args.parts else cfg.data.train_splits
     cases = sample_cases(windows, parts, args.per_part, args.seed)
@@ -56,6 +60,8 @@ def sample(args) -> None:
 
 
 def score(args) -> None:
+    if not args.sheet.is_file():
+        raise UserError(f"--sheet {args.sheet} does not exist: `jobs/audit.py sample` writes OUT/sheet.csv to fill")
     report = audit_report(*read_sheet(args.sheet))
     out = args.out or args.sheet.with_name("report.json")
     out.write_text(json.dumps(report, indent=2))
@@ -77,6 +83,7 @@ def main(argv: list[str] | None = None) -> None:
     s.add_argument("--per-part", type=int, default=20)
     s.add_argument("--seed", type=int, default=AUDIT_SEED)
     s.add_argument("--parts", help="comma-separated splits (default: data.train_splits)")
+    s.add_argument("overrides", nargs="*", help="key=value config overrides")
     s.set_defaults(func=sample)
     c = sub.add_parser("score")
     c.add_argument("--sheet", type=Path, required=True)

@@ -39,6 +39,8 @@ from empire.data.schema import SCHEMA_VERSION, encode_rows, load_windows, write_
 
 from empire.cluster import Demand, require  # noqa: E402
 from empire.errors import UserError, user_errors  # noqa: E402
+from empire.tracking import flatten, mlflow_run  # noqa: E402
+from empire.provenance import asset, config_with_assets, data_source, mano_asset  # noqa: E402
 
 logger = logging.getLogger("empire.build_dataset")
 
@@ -64,6 +66,8 @@ def build(cfg, data_root: Path, out: Path, mano_dir: str, depth_model: str) -> d
     import ray
 
     out.mkdir(parents=True, exist_ok=True)
+    provenance = {"source": data_source(data_root), "mano": mano_asset(mano_dir), "depth_encoder": asset(depth_model)}
+    cfg = config_with_assets(cfg, provenance)
     save_config(cfg, out / "config.yaml")
     paths = recordings(data_root)
     if not ray.is_initialized():
@@ -104,7 +108,7 @@ def build(cfg, data_root: Path, out: Path, mano_dir: str, depth_model: str) -> d
         marker.write_text(json.dumps(summary))
         logger.info("shard %d/%d: %d recordings -> %d windows, %d quarantined (%.0f s)", index + 1, len(ranges),
                     len(names), len(windows), len(quarantine), summary["seconds"])
-    return _write_manifest(cfg, data_root, out, paths, len(ranges))
+    return _write_manifest(cfg, data_root, out, paths, len(ranges), provenance)
 
 
 def recordings(data_root: Path) -> list[Path]:
@@ -118,6 +122,12 @@ def recordings(data_root: Path) -> list[Path]:
     return paths
 
 
+def quarantine_line(counts: dict) -> str:
+    """The quarantine in words: what was lost (recordings, windows) apart from what was never data."""
+    return (f"{counts['recordings_quarantined']} recordings and {counts['windows_quarantined']} windows quarantined, "
+            f"{counts['spans_left_out']} frame spans in no episode")
+
+
 def _error_stats(errors: list[np.ndarray]) -> dict:
     e = np.concatenate(errors) * 1000 if errors else np.zeros(0)
     if not e.size:
@@ -125,7 +135,7 @@ def _error_stats(errors: list[np.ndarray]) -> dict:
     return {"mean": float(e.mean()), "p95": float(np.percentile(e, 95)), "joints": int(e.size)}
 
 
-def _write_manifest(cfg, data_root: Path, out: Path, paths: list[Path], num_shards: int) -> dict:
+def _write_manifest(cfg, data_root: Path, out: Path, paths: list[Path], num_shards: int, provenance: dict) -> dict:
     shards = [json.loads((out / "shards" / f"shard-{i:05d}.json").read_text()) for i in range(num_shards)]
     windows_by_split: dict[str, int] = {}
     for s in shards:
@@ -136,19 +146,26 @@ def _write_manifest(cfg, data_root: Path, out: Path, paths: list[Path], num_shar
               for side in ("left", "right")}
     windows_written = sum(windows_by_split.values())
     window_quarantine = [q for q in quarantined if q["window_id"]]
+    used = {r for s in shards for r in s["recordings_used"]}
+    # A whole-recording entry names a recording that gave no window (unreadable, no video, too
+    # short); the others of a used recording are frame spans in no episode (nothing lost).
+    whole = [q for q in quarantined if not q["window_id"]]
     manifest = {
         "schema_version": SCHEMA_VERSION,
         "config": config_to_dict(cfg),
         "data_root": str(data_root.resolve()),  # absolute: read from other working directories
+        "provenance": provenance,
         "source_files": source_files(paths, data_root),
         "counts": {
             "recordings_seen": len(paths),
-            "recordings_used": len({r for s in shards for r in s["recordings_used"]}),
+            "recordings_used": len(used),
             "windows_in": windows_written + len(window_quarantine),
             "windows_written": windows_written,
             "windows_quarantined": len(window_quarantine),
             "windows_by_split": dict(sorted(windows_by_split.items())),
             "inputs_quarantined": len(quarantined),
+            "recordings_quarantined": len({q["source"] for q in whole} - used),
+            "spans_left_out": sum(1 for q in whole if q["source"] in used),
         },
         "fit_error_mm": {side: _error_stats(e) for side, e in errors.items()},
         "quarantined": quarantined,
@@ -198,8 +215,16 @@ def main(argv: list[str] | None = None) -> dict:
         raise UserError(f"--mano-dir: {e}") from None
     manifest = build(cfg, args.data_root, args.out, mano_dir, depth_model)
     counts = manifest["counts"]
+    with mlflow_run(config_with_assets(cfg, manifest["provenance"]), args.out, run_name="build_dataset"):
+        import mlflow
+
+        mlflow.log_metrics({k: v for k, v in counts.items() if isinstance(v, int)})
+        mlflow.log_metrics({f"fit_error_mm.{side}.{k}": v for side, e in manifest["fit_error_mm"].items()
+                            for k, v in e.items() if v is not None})
+        mlflow.set_tags(flatten({"provenance": manifest["provenance"]}))
+        mlflow.log_artifact(str(args.out / "manifest.json"))
     print(f"{counts['recordings_seen']} recordings -> {counts['windows_written']} windows "
-          f"{counts['windows_by_split']}; {counts['inputs_quarantined']} inputs quarantined; "
+          f"{counts['windows_by_split']}; {quarantine_line(counts)}; "
           f"fit error mm {json.dumps(manifest['fit_error_mm'])}")
     return manifest
 

@@ -51,7 +51,7 @@ from empire.data.windows import iter_windows, summarize
 from empire.eval.tables import comparison, markdown, ordering
 from empire.tracking import mlflow_run
 from annotate import annotate  # jobs/ is this script's folder
-from build_dataset import build, recordings
+from build_dataset import build, quarantine_line, recordings
 from plan_cache import plan_cache
 from stage1 import stage1
 from evaluate import evaluate
@@ -164,11 +164,27 @@ def main(argv: list[str] | None = None) -> dict:
     manifest = build(cfg, root, args.out / "dataset", str(mano_dir), str(depth_model))
     summary["dataset"] = {"path": str(args.out / "dataset"), **manifest["counts"], "fit_error_mm": manifest["fit_error_mm"]}
     sidecar = cfg.annotate.sidecar_path or ("" if args.data_root else str(root))
+    if not sidecar:
+        summary["not_run"] = {
+            "stages": "annotation, Stage I, plan cache, Stage II, evaluation, serving",
+            "why": f"the recordings under {root} come without captions and plans, and this demo annotates only "
+                   f"from a sidecar (annotate.sidecar_path); a VLM annotation of real video is a job of its own",
+            "next": f".venv/bin/python jobs/annotate.py --config {args.config} --dataset {args.out / 'dataset'} "
+                    f"--out {args.out / 'annotated'} annotate.backend=transformers (or openai, vllm; README "
+                    f"'Annotation'), then jobs/stage1.py --dataset {args.out / 'annotated'}; or rerun this demo "
+                    f"with annotate.sidecar_path=ANNOTATIONS.jsonl"}
     if sidecar:
         ann_cfg = load_config(args.config, [*args.overrides, f"annotate.sidecar_path={sidecar}"])
         summary["annotation"] = annotate(ann_cfg, args.out / "dataset", args.out / "annotated")["counts"]
 
-        if summary["annotation"]["windows_written"]:
+        if not summary["annotation"]["windows_written"]:
+            summary["not_run"] = {
+                "stages": "Stage I, plan cache, Stage II, evaluation, serving",
+                "why": f"no window of {args.out / 'dataset'} got a consistent annotation from {sidecar} "
+                       f"({summary['annotation']['rejected']} rejected, {summary['annotation']['inconsistent']} "
+                       f"inconsistent; reasons in {args.out / 'annotated' / 'manifest.json'})",
+                "next": "give annotate.sidecar_path a file with entries for these windows (docs/ANNOTATIONS.md)"}
+        else:
             result = stage1(ann_cfg, args.out / "annotated", args.out / "stage1")
             summary["stage1"] = {"bundle": str(args.out / "stage1" / "planner"),
                                  **{k: result[k] for k in ("planner", "chance") if k in result}}
@@ -207,7 +223,7 @@ def main(argv: list[str] | None = None) -> dict:
         import mlflow
 
         mlflow.log_metrics({k: summary[k] for k in ("recordings_seen", "recordings_used", "episodes",
-                                                    "windows", "recordings_skipped", "windows_skipped")})
+                                                    "windows", "recordings_skipped", "spans_left_out", "windows_skipped")})
         mlflow.log_metrics({f"dataset.{k}": v for k, v in manifest["counts"].items() if isinstance(v, int)})
         if "stage2" in summary and "mpjpe_mm" in summary["stage2"]:
             mlflow.log_metrics({f"stage2.mpjpe_mm.{k}": v for k, v in summary["stage2"]["mpjpe_mm"].items()})
@@ -224,13 +240,16 @@ def main(argv: list[str] | None = None) -> dict:
         mlflow.log_artifact(str(args.out / "summary.json"))
 
     print(f"{summary['recordings_seen']} recordings -> {summary['windows']} windows "
-          f"({summary['windows_by_split']}); {len(summary['skipped'])} skipped")
+          f"({summary['windows_by_split']}); skipped {summary['recordings_skipped']} recordings and "
+          f"{summary['windows_skipped']} windows; {summary['spans_left_out']} frame spans in no episode")
     for s in summary["skipped"]:
-        print(f"  skipped {s['window_id'] or s['source']}: {s['reason']}")
+        print(f"  {s['window_id'] or s['source']}: {s['reason']}")
     d = summary["dataset"]
     print(f"dataset {d['path']}: {d['windows_written']} windows {d['windows_by_split']}, "
-          f"{d['inputs_quarantined']} inputs quarantined; MANO fit error (mm) "
+          f"{quarantine_line(d)}; MANO fit error (mm) "
           + ", ".join(f"{s} mean {v['mean']:.2f} p95 {v['p95']:.2f}" for s, v in d["fit_error_mm"].items() if v["mean"]))
+    if "not_run" in summary:
+        print(f"not run: {summary['not_run']['stages']}: {summary['not_run']['why']}\n  next: {summary['not_run']['next']}")
     if "annotation" in summary:
         a = summary["annotation"]
         print(f"annotation: {a['consistent']} consistent, {a['inconsistent']} inconsistent, {a['rejected']} rejected; "

@@ -33,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 from empire.config import load_config, save_config  # noqa: E402
 from empire.errors import UserError, user_errors  # noqa: E402
 from empire.models.tiny import base_checkpoint  # noqa: E402
+from empire.provenance import config_with_assets, dataset_provenance  # noqa: E402
 from empire.tracking import mlflow_run  # noqa: E402
 from empire.train.engine import fit  # noqa: E402
 from empire.train.stage1 import TRAIN_COLUMNS, Stage1Task, held_out_rows, split_files  # noqa: E402
@@ -46,6 +47,8 @@ def stage1(cfg, dataset: Path, out: Path, base: str | None = None) -> dict:
 
     out, dataset = out.resolve(), dataset.resolve()
     out.mkdir(parents=True, exist_ok=True)
+    provenance = dataset_provenance(dataset)
+    cfg = config_with_assets(cfg, provenance)  # the depth features are the dataset's encoder's
     save_config(cfg, out / "config.yaml")
     files = split_files(dataset, cfg.data.train_splits)
     if not files:
@@ -60,7 +63,8 @@ def stage1(cfg, dataset: Path, out: Path, base: str | None = None) -> dict:
                         f"--dataset {dataset} --out ANNOTATED and train on ANNOTATED")
     base = base_checkpoint(cfg, out, base)
     statistics = json.loads((dataset / "statistics.json").read_text()) if (dataset / "statistics.json").exists() else {}
-    task = Stage1Task(cfg, out, dataset, base, statistics, held_out_rows(dataset, cfg, cfg.stage1.eval_windows))
+    task = Stage1Task(cfg, out, dataset, base, statistics, held_out_rows(dataset, cfg, cfg.stage1.eval_windows),
+                      provenance)
     if task.check_finished_run():
         logger.info("Stage I already finished in %s", out)
         return json.loads((out / "eval.json").read_text())

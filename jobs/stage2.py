@@ -42,6 +42,7 @@ from empire.errors import UserError  # noqa: E402
 from empire.data.plan_cache import planner_fingerprint  # noqa: E402
 from empire.hands.representation import representation  # noqa: E402
 from empire.models.tiny import base_checkpoint, text_width  # noqa: E402
+from empire.provenance import config_with_assets, dataset_provenance, mano_asset  # noqa: E402
 from empire.tracking import mlflow_run  # noqa: E402
 from empire.train.engine import fit  # noqa: E402
 from empire.train.stage2 import (  # noqa: E402
@@ -126,6 +127,14 @@ def stage2(cfg, dataset: Path, planner: Path | None, out: Path, plans: Path | No
     pairs = shard_pairs(dataset, source, train_splits)
 
     out.mkdir(parents=True, exist_ok=True)
+    provenance = dataset_provenance(dataset)
+    if mano_dir:
+        used = mano_asset(mano_dir)
+        if provenance.get("mano") and provenance["mano"]["fingerprint"] != used["fingerprint"]:
+            logger.warning("--mano-dir %s is not the MANO model the dataset was fitted with (%s): eval.json's joints "
+                           "come from another hand model", mano_dir, provenance["mano"]["path"])
+        provenance = {**provenance, "mano": used}
+    cfg = config_with_assets(cfg, provenance)
     save_config(cfg, out / "config.yaml")
     if source is not None:
         coverage = plan_coverage(pairs)
@@ -157,7 +166,7 @@ def stage2(cfg, dataset: Path, planner: Path | None, out: Path, plans: Path | No
         logger.warning("no held-out windows with a plan (splits %s): no held-out flow loss, empty eval.json; "
                        "cache the test split's plans too (plan_cache.splits)", cfg.data.test_splits)
     task = Stage2Task(cfg, out, str(planner or ""), fingerprint, statistics, cached_hidden, held_out, mano_dir, plan_dim,
-                      base)
+                      base, provenance)
     if task.check_finished_run():
         logger.info("Stage II already finished in %s", out)
         return json.loads((out / "eval.json").read_text())

@@ -88,7 +88,8 @@ def test_pipeline_statuses_retries_and_reasons(tmp_path):
     assert records["d"]["reject_reason"].startswith("plan: plan needs exactly one <cot>")
     assert records["e"]["reject_reason"].startswith("label: label is 'maybe'")
     assert records["c"]["attempts"] == 3 and records["a"]["attempts"] == 3  # 1 + 2 retries; 3 steps once
-    assert records["f"]["reject_reason"].startswith("caption:")  # no sidecar entry: an empty answer
+    assert records["f"]["reject_reason"] == f"sidecar: the window has no entry in the sidecar {sidecar}"
+    assert records["f"]["attempts"] == 0  # nothing was asked
     assert records["a"]["caption_raw"] == rows[0]["caption"] and records["a"]["prompt_versions"] == \
         "caption_v1,plan_v1,consistency_v1"
 

@@ -4,12 +4,13 @@ import json
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from conftest import REPO, SAMPLE_RECORDINGS
-from empire.config import SyntheticConfig
+from empire.config import SyntheticConfig, load_config
 from empire.data.schema import COLUMNS, load_windows
 from empire.data.synthetic import generate, load_annotations
 
@@ -61,6 +62,26 @@ def test_build_counts_schema_statistics_and_resume(tmp_path, data_root, mano_dir
         assert manifest["fit_error_mm"][side]["mean"] > 0 and manifest["fit_error_mm"][side]["p95"] > 0
     assert manifest["schema_version"] == 1 and len(manifest["source_files"]) == 9
     assert "fit error mm" in done.stdout
+    assert counts["recordings_quarantined"] == counts["recordings_seen"] - counts["recordings_used"] > 0
+    assert f"{counts['recordings_quarantined']} recordings and 0 windows quarantined" in done.stdout
+    # What the windows were made from, path and content, in the manifest and the saved config.
+    from empire.provenance import fingerprint, mano_asset
+
+    provenance = manifest["provenance"]
+    assert provenance["mano"] == mano_asset(mano_dir) and provenance["mano"]["path"] == str(Path(mano_dir).resolve())
+    assert provenance["depth_encoder"] == {"path": str(Path(depth_model).resolve()), "fingerprint": fingerprint(depth_model)}
+    assert provenance["source"] == ("synthetic" if (root / "synthetic.json").exists() else "egodex")
+    saved = load_config(out / "config.yaml")
+    assert saved.hands.mano_dir == manifest["config"]["hands"]["mano_dir"] == provenance["mano"]["path"]
+    assert saved.planner.depth_encoder == provenance["depth_encoder"]["path"]
+    # The standalone build is an MLflow run too (SQLite beside the output by default).
+    import mlflow
+
+    client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{out.resolve() / 'mlflow.db'}")
+    runs = client.search_runs([client.get_experiment_by_name(saved.tracking.experiment).experiment_id],
+                              "attributes.run_name = 'build_dataset'")
+    assert len(runs) == 1 and runs[0].data.metrics["windows_written"] == counts["windows_written"]
+    assert runs[0].data.tags["provenance.mano.fingerprint"] == provenance["mano"]["fingerprint"]
 
     windows = list(load_windows(out))
     assert {w["window_id"] for w in windows if w["split"] == "part1"} == set(annotations)

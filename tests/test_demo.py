@@ -15,6 +15,23 @@ def _run_demo(out, *extra):
     return done
 
 
+def readme_snippets_run_on(demo):
+    """Every ```python block of README.md, as written, each in a fresh namespace, from a folder
+    where `runs/demo` is this demo's output (what a user has after `make demo`)."""
+    import re
+
+    blocks = re.findall(r"```python\n(.*?)```", (REPO / "README.md").read_text(), re.S)
+    assert len(blocks) >= 5
+    (demo.parent / "runs").mkdir()
+    (demo.parent / "runs" / "demo").symlink_to(demo)
+    script = "import sys\nfor i, code in enumerate(sys.argv[1:]):\n    print(f'--- block {i}', flush=True)\n" \
+             "    exec(compile(code, f'README block {i}', 'exec'), {'__name__': '__main__'})\n"
+    done = subprocess.run([sys.executable, "-c", script, *blocks], capture_output=True, text=True, timeout=300,
+                          cwd=demo.parent)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert done.stdout.count("--- block") == len(blocks)
+
+
 def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     out = tmp_path / "demo"
     overrides = ["data.synthetic.recordings=3", "data.synthetic.width=96", "data.synthetic.height=54",
@@ -22,6 +39,13 @@ def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     done = _run_demo(out, *overrides)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["recordings_seen"] == 3 and summary["windows"] >= 2
+    # One vocabulary for what gave no window: skipped recordings and windows, frame spans in no episode.
+    assert summary["recordings_skipped"] + summary["spans_left_out"] + summary["windows_skipped"] == \
+        len(summary["skipped"])
+    assert f"{summary['spans_left_out']} frame spans in no episode" in done.stdout
+    c = summary["dataset"]
+    assert c["recordings_quarantined"] == c["recordings_seen"] - c["recordings_used"]
+    assert c["spans_left_out"] == summary["spans_left_out"] and "not_run" not in summary
     assert summary["annotated_windows_missing"] == [] and summary["unannotated_windows"] == []
     assert f"{summary['windows']} windows" in done.stdout
     assert (out / "config.yaml").exists()
@@ -70,6 +94,8 @@ def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     assert run.data.metrics["stage2.mpjpe_mm.plan"] == stage2["mpjpe_mm"]["plan"]
     assert run.data.params["data.window_frames"] == "150"
 
+    readme_snippets_run_on(out)
+
     mp4 = next((out / "egodex").rglob("*.mp4"))
     before = mp4.stat().st_mtime_ns
     done = _run_demo(out, *overrides)
@@ -91,6 +117,10 @@ def test_demo_on_the_real_sample(tmp_path, sample_root, planner_bundle, actor_bu
     assert summary["windows"] == 2 and summary["recordings_skipped"] == 4
     assert summary["dataset"]["windows_written"] == 2
     assert "has no video (1.mp4 is missing)" in done.stdout
+    # Real recordings carry no annotation: the demo says what it did not run, why, and what next.
+    assert "annotation" not in summary and "not_run" in summary
+    line = next(x for x in done.stdout.splitlines() if x.startswith("not run: annotation, Stage I"))
+    assert "without captions and plans" in line and "jobs/annotate.py" in done.stdout
 
     # The evaluation runs on the real windows, with renders on the observation and the video. (A
     # subprocess, as every Ray job here: a Ray driver inside pytest dies with the next `ray stop`.)

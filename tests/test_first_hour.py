@@ -111,3 +111,25 @@ def test_load_plans_says_which_splits_it_holds(plan_cache):
     assert all(r["hidden"] is not None for r in load_plans(plan_cache, split="part1"))
     with pytest.raises(FileNotFoundError, match=r"no cached plans of split 'part9' .*splits cached: \['part1'"):
         list(load_plans(plan_cache, split="part9"))
+
+
+def test_fingerprints_follow_the_content_not_the_name(tmp_path, mano_dir):
+    import shutil
+
+    from empire.provenance import asset, fingerprint, mano_asset
+
+    folder = tmp_path / "encoder"
+    folder.mkdir()
+    (folder / "config.json").write_text("{}")
+    (folder / "model.safetensors").write_bytes(b"\0" * 100)
+    before = fingerprint(folder)
+    assert len(before) == 16 and asset(folder) == {"path": str(folder.resolve()), "fingerprint": before}
+    (folder / "model.safetensors").write_bytes(b"\0" * 99 + b"\1")  # same size, other weights
+    assert fingerprint(folder) != before
+    # A hub id that is not in the local cache keeps its id and has no fingerprint (no network).
+    assert asset("no-such-org/no-such-model") == {"path": "no-such-org/no-such-model", "fingerprint": None}
+    # MANO: only the two hand files count, wherever the folder lives.
+    copy = tmp_path / "mano"
+    shutil.copytree(mano_dir, copy)
+    (copy / "README.txt").write_text("licence")
+    assert mano_asset(copy)["fingerprint"] == mano_asset(mano_dir)["fingerprint"]

@@ -55,7 +55,14 @@ def test_stage1_job_is_interrupted_and_resumes(tmp_path, annotated_dataset, ray_
     from empire.models.planner import Planner
 
     planner, processor, statistics = Planner.from_pretrained(out / "planner")
-    assert "state" in statistics and json.loads((out / "planner" / "planner.json").read_text())["stage"] == "stage1"
+    meta = json.loads((out / "planner" / "planner.json").read_text())
+    assert "state" in statistics and meta["stage"] == "stage1"
+    # The bundle names the depth encoder its features came from (through the annotated dataset).
+    from empire.provenance import dataset_provenance
+
+    provenance = dataset_provenance(annotated_dataset)
+    assert meta["provenance"] == provenance and provenance["depth_encoder"]["fingerprint"]
+    assert meta["planner"]["depth_encoder"] == provenance["depth_encoder"]["path"]
     evaluation = json.loads((out / "eval.json").read_text())
     assert evaluation["planner"]["windows"] > 0 and "template" in evaluation["chance"]
 

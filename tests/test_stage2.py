@@ -165,6 +165,8 @@ def test_stage2_job_is_interrupted_and_resumes(tmp_path, annotated_dataset, plan
     meta = json.loads((out / "actor" / "actor.json").read_text())
     assert meta["planner_fingerprint"] == planner_fingerprint(planner_bundle) and meta["stage"] == "stage2"
     assert meta["representation"] == "absolute" and normaliser.per_hand == 51
+    assert meta["provenance"]["mano"]["path"] == str(mano_dir.resolve()) and meta["provenance"]["source"] == "synthetic"
+    assert meta["config"]["hands"]["mano_dir"] == str(mano_dir.resolve())
     assert json.loads((out / "actor" / "statistics.json").read_text())["representation"] == "absolute"
     evaluation = json.loads((out / "eval.json").read_text())
     assert evaluation["flow_loss"]["trained"] < evaluation["flow_loss"]["untrained"]

@@ -64,6 +64,10 @@ class SidecarBackend:
         label = f"sidecar:{self.path.name}" if self.has_labels else "sidecar:assumed-consistent"
         return {"caption": f"sidecar:{self.path.name}", "plan": f"sidecar:{self.path.name}", "consistency": label}
 
+    def absent(self, window_ids: list[str]) -> dict[str, str]:
+        """The windows this sidecar has no entry for, with the reason."""
+        return {w: f"the window has no entry in the sidecar {self.path}" for w in window_ids if w not in self.rows}
+
     def _field(self, window_id: str, key: str) -> str:
         row = self.rows.get(window_id)
         return "" if row is None else str(row.get(key, ""))

@@ -52,7 +52,13 @@ def annotate_clips(backend, clips: list[Clip], max_retries: int, prompt_version:
         "prompt_versions": ",".join(prompts.prompt_id(n, prompt_version) for n in prompts.NAMES),
     } for c in clips]
     caption_prompt = prompts.caption_prompt(prompt_version)
-    everyone = list(range(len(clips)))
+    # A backend that can tell a window it knows nothing about (a sidecar without its entry) says
+    # so, rather than letting the empty answer fail the caption's format check.
+    absent = backend.absent([c.window_id for c in clips]) if hasattr(backend, "absent") else {}
+    for i, c in enumerate(clips):
+        if c.window_id in absent:
+            records[i].update(status="rejected", reject_reason=f"{backend.name}: {absent[c.window_id]}")
+    everyone = [i for i in range(len(clips)) if not records[i]["status"]]
     _ask("caption", everyone, lambda ids_: backend.caption([clips[i] for i in ids_], caption_prompt),
          parse_caption, max_retries, records)
     alive = [i for i in everyone if not records[i]["status"]]

@@ -100,6 +100,12 @@ class RecordingWindows:
     windows: list[Window] = field(default_factory=list)
     skipped: list[Skipped] = field(default_factory=list)
 
+    def __iter__(self):  # `for window in windows_from_recording(...)` reads as it should
+        return iter(self.windows)
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
 
 def make_window_id(split: str, task: str, recording_stem: str, start_frame: int) -> str:
     """Stable window key: `split/task/recording:start_frame`."""
@@ -342,7 +348,12 @@ def summarize(results: list[RecordingWindows]) -> dict:
         "windows": sum(len(r.windows) for r in results),
         "windows_by_split": dict(sorted(by_split.items())),
         "windows_by_task": dict(sorted(by_task.items())),
+        # Every entry of `skipped` is one of three kinds, counted apart (the sum is len(skipped)):
+        # a recording that could not be read or checked, a span of frames of a readable
+        # recording that belongs to no episode (no hand valid; its frames are simply not used),
+        # and a window cut from an episode but rejected.
         "recordings_skipped": sum(1 for r in results if not r.num_frames),
+        "spans_left_out": sum(1 for r in results if r.num_frames for s in r.skipped if s.window_id is None),
         "windows_skipped": sum(1 for s in skipped if s.window_id is not None),
         "skipped": [{"source": s.source, "window_id": s.window_id, "reason": s.reason} for s in skipped],
     }

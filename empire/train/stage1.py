@@ -66,9 +66,11 @@ def score_plans(predicted: list[str], rows: list[dict], dataset: Path, cfg) -> d
 class Stage1Task(Task):
     name = "stage1"
 
-    def __init__(self, cfg, out: Path, dataset: Path, base: str, statistics: dict, eval_rows: list[dict]):
+    def __init__(self, cfg, out: Path, dataset: Path, base: str, statistics: dict, eval_rows: list[dict],
+                 provenance: dict | None = None):
         super().__init__(cfg, out)
         self.dataset, self.base, self.statistics, self.eval_rows = Path(dataset), base, statistics, eval_rows
+        self.provenance = provenance or {}
 
     def bundle_path(self) -> Path:
         return self.out / "planner"
@@ -123,7 +125,8 @@ class Stage1Task(Task):
 
     def export(self, module, out: Path) -> None:
         module.save_pretrained(out, self.processor, self.statistics, config_to_dict(self.cfg),
-                               {"stage": "stage1", "base": self.base})
+                               {"stage": "stage1", "base": self.base, "dataset": str(self.dataset),
+                                "provenance": self.provenance})
 
     def finish(self, engine, ctx: WorkerContext) -> None:
         # The held-out evaluation runs here, on the workers' devices, not on the driver.

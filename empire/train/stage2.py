@@ -201,8 +201,10 @@ class Stage2Task(Task):
     data_cpus = 0.25  # the join tasks (jobs/stage2.py)
 
     def __init__(self, cfg, out: Path, planner_bundle: str, fingerprint: str | None, statistics: dict,
-                 cached_hidden: bool, held_out: list[dict], mano_dir: str | None, plan_dim: int, base: str = ""):
+                 cached_hidden: bool, held_out: list[dict], mano_dir: str | None, plan_dim: int, base: str = "",
+                 provenance: dict | None = None):
         super().__init__(cfg, out)
+        self.provenance = provenance or {}  # the dataset's assets (empire.provenance), kept in the bundles
         self.planner_bundle, self.fingerprint, self.statistics = planner_bundle, fingerprint, statistics
         self.cached_hidden, self.held_out = cached_hidden, held_out  # held-out shard pairs, read on the workers
         self.mano_dir, self.plan_dim, self.base = mano_dir, plan_dim, base  # base: the single stage's VLM
@@ -368,7 +370,8 @@ class Stage2Task(Task):
             tmp = final.with_name("planner.tmp")
             module.planner.save_pretrained(tmp, self.processor, {}, config_to_dict(self.cfg),
                                            {"stage": "stage2", "trained_with": "actor", "base": self.base or
-                                            self.planner_bundle, "condition": self.stage.condition})
+                                            self.planner_bundle, "condition": self.stage.condition,
+                                            "provenance": self.provenance})
             shutil.rmtree(final, ignore_errors=True)
             tmp.rename(final)
             planner_bundle, fingerprint = str(final), planner_fingerprint(final)
@@ -378,7 +381,8 @@ class Stage2Task(Task):
                    {"stage": "stage2", "planner": planner_bundle, "planner_fingerprint": fingerprint,
                     "plan_source": None if self.stage.condition == "prefix" else self.stage.plan_source,
                     "condition_kind": "prefix" if self.stage.condition == "prefix" else "plan",
-                    "planner_training": self.stage.planner, "condition": condition})
+                    "planner_training": self.stage.planner, "condition": condition,
+                    "provenance": self.provenance})
 
     def finish(self, engine, ctx: WorkerContext) -> None:
         result = self.final_evaluation(engine.module) if self.final_rows else {}
