@@ -35,11 +35,12 @@ def build(folder: Path, cfg):
     from bench_stage2 import synthetic_rows
 
     from empire.hands.representation import representation
-    from empire.hands.synthetic_mano import write_synthetic_mano
+    from empire.standins.mano import write_synthetic_mano
     from empire.inference import PlanThenAct
     from empire.models.actor import Actor, save_actor
-    from empire.models.planner import Planner, PlannerProcessor
-    from empire.models.tokenizer import build_plan_tokenizer
+    from empire.models.planner import Planner
+    from empire.models.processor import PlannerProcessor
+    from empire.standins.tokenizer import build_plan_tokenizer
     from empire.data.synthetic import text_corpus
 
     torch.manual_seed(0)

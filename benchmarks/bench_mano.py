@@ -83,7 +83,7 @@ def main() -> None:
     torch.manual_seed(0)
     mano_dir = args.mano_dir
     if mano_dir is None:
-        from empire.hands.synthetic_mano import write_synthetic_mano
+        from empire.standins.mano import write_synthetic_mano
 
         mano_dir = Path(tempfile.mkdtemp()) / "mano"
         write_synthetic_mano(mano_dir)

@@ -22,8 +22,8 @@ from build_dataset import build  # noqa: E402
 
 from empire.config import SyntheticConfig, load_config  # noqa: E402
 from empire.data.synthetic import generate  # noqa: E402
-from empire.depth import save_tiny_depth_encoder  # noqa: E402
-from empire.hands.synthetic_mano import write_synthetic_mano  # noqa: E402
+from empire.standins.depth import save_tiny_depth_encoder  # noqa: E402
+from empire.standins.mano import write_synthetic_mano  # noqa: E402
 
 
 def main() -> None:

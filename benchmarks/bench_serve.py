@@ -65,12 +65,13 @@ def small_models(folder: Path) -> tuple[dict, list[bytes]]:
 
     from empire.config import config_to_dict, load_config
     from empire.data.synthetic import text_corpus
-    from empire.depth import save_tiny_depth_encoder
+    from empire.standins.depth import save_tiny_depth_encoder
     from empire.hands.representation import representation
-    from empire.hands.synthetic_mano import write_synthetic_mano
+    from empire.standins.mano import write_synthetic_mano
     from empire.models.actor import Actor, save_actor
-    from empire.models.planner import Planner, PlannerProcessor
-    from empire.models.tokenizer import build_plan_tokenizer
+    from empire.models.planner import Planner
+    from empire.models.processor import PlannerProcessor
+    from empire.standins.tokenizer import build_plan_tokenizer
 
     cfg = load_config("tiny", SMALL)
     torch.manual_seed(0)

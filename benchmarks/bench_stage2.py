@@ -33,8 +33,9 @@ from timing import best  # noqa: E402 - benchmarks/timing.py
 from empire.data.synthetic import text_corpus  # noqa: E402
 from empire.hands.representation import representation  # noqa: E402
 from empire.models.actor import Actor, actor_parameters  # noqa: E402
-from empire.models.planner import Planner, PlannerProcessor, parameter_counts  # noqa: E402
-from empire.models.tokenizer import build_plan_tokenizer  # noqa: E402
+from empire.models.planner import Planner, parameter_counts
+from empire.models.processor import PlannerProcessor  # noqa: E402
+from empire.standins.tokenizer import build_plan_tokenizer  # noqa: E402
 from empire.train.engine import WorkerContext  # noqa: E402
 from empire.train.stage2 import Stage2Task  # noqa: E402
 

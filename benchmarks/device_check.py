@@ -34,8 +34,9 @@ import torch  # noqa: E402
 from empire.config import load_config  # noqa: E402
 from empire.data.synthetic import text_corpus  # noqa: E402
 from empire.models.actor import HORIZON, Actor, actor_parameters  # noqa: E402
-from empire.models.planner import Planner, PlannerProcessor, parameter_counts  # noqa: E402
-from empire.models.tokenizer import build_plan_tokenizer  # noqa: E402
+from empire.models.planner import Planner, parameter_counts
+from empire.models.processor import PlannerProcessor  # noqa: E402
+from empire.standins.tokenizer import build_plan_tokenizer  # noqa: E402
 
 
 def timed(device: torch.device, fn):
@@ -157,7 +158,7 @@ def plan_then_act(cfg, planner, processor, actor, device, rows) -> None:
 
     from empire.hands.representation import representation
     from empire.hands.state import load_two_hands
-    from empire.hands.synthetic_mano import write_synthetic_mano
+    from empire.standins.mano import write_synthetic_mano
     from empire.inference import Acting, PlanDecoder, Planning, PlanThenAct
     from empire.models.actor import Normaliser
 

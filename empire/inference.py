@@ -28,16 +28,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import torch
 
-from empire.data.plan_cache import planner_fingerprint
+from empire.config import HandsConfig
+from empire.config.loader import build_dataclass
+from empire.data.plan_cache import STAGE_SCHEMA, records_to_table
+from empire.data.schema import predict_or_quarantine
+from empire.device import device_and_dtype
 from empire.eval.motion import medoid
 from empire.hands.representation import representation
 from empire.hands.state import state_to_joints
-from empire.config import HandsConfig
-from empire.config.loader import build_dataclass
+from empire.images import as_rgb
 from empire.models.actor import load_actor, pad_spans
-from empire.device import device_and_dtype
+from empire.models.bundle import planner_fingerprint
 from empire.models.planner import Planner, PlanOutput
 
 
@@ -103,13 +107,9 @@ def add_depth_features(rows: list[dict], encoder) -> list[dict]:
     if encoder is None:
         raise ValueError(f"observation {rows[missing[0]].get('window_id', missing[0])} has no depth features and "
                          f"no depth encoder was loaded (PlanThenAct.load(..., depth_model=...))")
-    from empire.data.build import decode_jpeg
-
     rows = [dict(r) for r in rows]
     for i in missing:
-        image = rows[i]["image_jpeg"]
-        rgb = decode_jpeg(image) if isinstance(image, (bytes, bytearray)) else np.asarray(image)
-        rows[i]["depth_features"] = encoder(rgb[None])[0]
+        rows[i]["depth_features"] = encoder(as_rgb(rows[i]["image_jpeg"])[None])[0]
     return rows
 
 
@@ -277,3 +277,42 @@ def load_acting(actor_bundle: str | Path, mano_dir: str | Path, device: torch.de
     fitter = HandFitter({s: load_mano(str(mano_dir), s) for s in ("left", "right")}, hands_cfg)
     return Acting(actor, normaliser, load_two_hands(str(mano_dir), hands_cfg.num_pca_comps), torch.device(device),
                   fitter)
+
+
+class PlanStage:
+    """A Ray Data actor (or a plain callable): window rows (pyarrow) -> predicted plans.
+
+    Loads the planner bundle once; each batch is decoded greedily in one `generate` call.
+    A batch that fails is retried row by row, so one bad window (an undecodable image, depth
+    tokens of the wrong size) is quarantined with its reason and the others still get plans.
+    """
+
+    def __init__(self, bundle: str, keep_hidden: bool = False, use_gpu: bool = False, bf16: bool = True,
+                 threads: int = 0, max_new_tokens: int | None = None):
+        if threads:
+            torch.set_num_threads(threads)
+        self.decoder = PlanDecoder.load(bundle, "cuda" if use_gpu and torch.cuda.is_available() else "cpu", bf16)
+        self.planner = self.decoder.planner
+        self.keep_hidden = keep_hidden
+        self.max_new_tokens = max_new_tokens
+
+    def predict(self, rows: list[dict]) -> list[dict]:
+        """Plans for decoded window rows (`empire.data.schema.decode_row`); raises on bad input."""
+        out = self.decoder(rows, keep_hidden=self.keep_hidden, max_new_tokens=self.max_new_tokens)
+        records = []
+        for i, row in enumerate(rows):
+            hidden = None
+            if out.hidden is not None:
+                hidden = out.hidden[i].float().cpu().numpy().astype(np.float16)
+            records.append({"window_id": row["window_id"], "plan": out.text[i],
+                            "token_ids": out.token_ids[i].to(torch.int32).numpy(), "closed": bool(out.closed[i]),
+                            "hidden": hidden, "hidden_dim": int(hidden.shape[1]) if hidden is not None else 0,
+                            "error": ""})
+        return records
+
+    def __call__(self, table: pa.Table) -> pa.Table:
+        def quarantined(row: dict, reason: str) -> dict:
+            return {"window_id": row.get("window_id", ""), "plan": "", "token_ids": np.zeros(0, np.int32),
+                    "closed": False, "hidden": None, "hidden_dim": 0, "error": reason}
+
+        return records_to_table(predict_or_quarantine(table.to_pylist(), self.predict, quarantined), STAGE_SCHEMA)

@@ -13,7 +13,6 @@ have no record yet, and rebuilds the merged dataset from the table.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import shutil
@@ -26,11 +25,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import pyarrow as pa  # noqa: E402
 import pyarrow.parquet as pq  # noqa: E402
 
+from empire.cli import job_config, job_parser  # noqa: E402
 from empire.errors import user_errors  # noqa: E402
 from empire.annotate.backends import Clip, make_backend  # noqa: E402
 from empire.annotate.pipeline import annotate_clips  # noqa: E402
 from empire.annotate.table import read_annotations, write_part  # noqa: E402
-from empire.config import config_to_dict, load_config, save_config  # noqa: E402
+from empire.config import config_to_dict, save_config  # noqa: E402
 from empire.data import read_recording  # noqa: E402
 from empire.data.schema import ARROW_SCHEMA, load_windows, write_table  # noqa: E402
 from empire.tracking import mlflow_run  # noqa: E402
@@ -123,15 +123,12 @@ def _merge(dataset: Path, out: Path, annotations: dict[str, dict]) -> int:
 
 @user_errors("jobs/annotate.py")
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--config", default="tiny")
+    parser = job_parser(__doc__)
     parser.add_argument("--dataset", type=Path, required=True, help="output of jobs/build_dataset.py")
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--data-root", type=Path, help="EgoDex root for the videos (default: the dataset manifest's)")
-    parser.add_argument("overrides", nargs="*")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    cfg = config_with_assets(load_config(args.config, args.overrides), dataset_provenance(args.dataset))
+    cfg = config_with_assets(job_config(args), dataset_provenance(args.dataset))
     manifest = annotate(cfg, args.dataset, args.out, args.data_root)
     with mlflow_run(cfg, args.out, run_name="annotate"):
         import mlflow

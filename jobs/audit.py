@@ -10,13 +10,13 @@ AUDIT/index.html and AUDIT/sheet.csv (one row per case, six criteria to fill wit
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from empire.cli import add_config_arguments, job_config, job_parser  # noqa: E402
 from empire.errors import UserError, user_errors  # noqa: E402
 from empire.annotate.audit import (  # noqa: E402
     AUDIT_SEED,
@@ -27,7 +27,6 @@ from empire.annotate.audit import (  # noqa: E402
     sample_cases,
     write_sheet,
 )
-from empire.config import load_config  # noqa: E402
 from empire.data import read_recording  # noqa: E402
 from empire.data.schema import load_windows  # noqa: E402
 
@@ -35,7 +34,7 @@ META = ["window_id", "split", "task", "recording", "episode", "start_frame", "ca
 
 
 def sample(args) -> None:
-    cfg = load_config(args.config, args.overrides)
+    cfg = job_config(args)
     for flag, path in (("--annotated", args.annotated), ("--data-root", args.data_root)):
         if not path.is_dir():
             raise UserError(f"{flag} {path} does not exist"
@@ -73,17 +72,15 @@ def score(args) -> None:
 
 @user_errors("jobs/audit.py")
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = job_parser(__doc__, config=False)
     sub = parser.add_subparsers(dest="command", required=True)
-    s = sub.add_parser("sample")
-    s.add_argument("--config", default="tiny")
+    s = add_config_arguments(sub.add_parser("sample"))
     s.add_argument("--annotated", type=Path, required=True)
     s.add_argument("--data-root", type=Path, required=True)
     s.add_argument("--out", type=Path, required=True)
     s.add_argument("--per-part", type=int, default=20)
     s.add_argument("--seed", type=int, default=AUDIT_SEED)
     s.add_argument("--parts", help="comma-separated splits (default: data.train_splits)")
-    s.add_argument("overrides", nargs="*", help="key=value config overrides")
     s.set_defaults(func=sample)
     c = sub.add_parser("score")
     c.add_argument("--sheet", type=Path, required=True)

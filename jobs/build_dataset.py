@@ -13,7 +13,6 @@ OUT/statistics.json are written (docs/DATA_SCHEMA.md).
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import sys
@@ -24,7 +23,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from empire.config import config_to_dict, load_config, save_config  # noqa: E402
+from empire.cli import job_config, job_parser, start_ray  # noqa: E402
+from empire.config import config_to_dict, save_config  # noqa: E402
 from empire.data import list_recordings  # noqa: E402
 from empire.data.build import (  # noqa: E402
     DepthStage,
@@ -63,15 +63,12 @@ def _run_shard(paths: list[Path], root: Path, cfg, mano_dir: str, depth_model: s
 
 def build(cfg, data_root: Path, out: Path, mano_dir: str, depth_model: str) -> dict:
     """Build (or resume) the dataset; returns the manifest."""
-    import ray
-
     out.mkdir(parents=True, exist_ok=True)
     provenance = {"source": data_source(data_root), "mano": mano_asset(mano_dir), "depth_encoder": asset(depth_model)}
     cfg = config_with_assets(cfg, provenance)
     save_config(cfg, out / "config.yaml")
     paths = recordings(data_root)
-    if not ray.is_initialized():
-        ray.init(log_to_driver=False)
+    start_ray(progress_bars=True)
     data = cfg.data  # the read tasks, the fit pool and the depth pool run at once
     require([Demand("the read tasks", 1, data.cpus_per_actor, 0, ("", "data.cpus_per_actor", "")),
              Demand("the MANO fit pool", data.fit_workers, data.cpus_per_actor, 0,
@@ -187,20 +184,17 @@ def _write_manifest(cfg, data_root: Path, out: Path, paths: list[Path], num_shar
 
 @user_errors("jobs/build_dataset.py")
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--config", default="tiny")
+    parser = job_parser(__doc__)
     parser.add_argument("--data-root", type=Path, required=True)
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--mano-dir", help="folder with MANO_RIGHT.pkl and MANO_LEFT.pkl (default: hands.mano_dir)")
     parser.add_argument("--depth-model", help="depth encoder checkpoint (default: planner.depth_encoder)")
-    parser.add_argument("overrides", nargs="*")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    cfg = load_config(args.config, args.overrides)
+    cfg = job_config(args)
     mano_dir = args.mano_dir or cfg.hands.mano_dir
     depth_model = args.depth_model or cfg.planner.depth_encoder
     if not mano_dir:
-        parser.error("--mano-dir is required (or hands.mano_dir); python -m empire.hands.synthetic_mano makes a stand-in")
+        parser.error("--mano-dir is required (or hands.mano_dir); python -m empire.standins.mano makes a stand-in")
     if not depth_model:
         parser.error("--depth-model is required (or planner.depth_encoder)")
     from empire.depth.encoder import check_depth_model

@@ -35,7 +35,6 @@ Steps (each resumable: a rerun reuses what is already written):
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import os
@@ -44,6 +43,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
+from empire.cli import job_config, job_parser
 from empire.config import config_to_dict, load_config, row_overrides
 from empire.errors import user_errors
 from empire.data.synthetic import generate, load_annotations
@@ -77,7 +77,7 @@ def synthetic_data(cfg, out: Path) -> Path:
 
 def stand_in_mano(out: Path) -> Path:
     """The project's MANO-format stand-in (real MANO is licence-gated: pass --mano-dir)."""
-    from empire.hands.synthetic_mano import write_synthetic_mano
+    from empire.standins.mano import write_synthetic_mano
 
     folder = out / "mano"
     if not (folder / "MANO_LEFT.pkl").exists():
@@ -86,7 +86,7 @@ def stand_in_mano(out: Path) -> Path:
 
 
 def tiny_depth_encoder(cfg, out: Path) -> Path:
-    from empire.depth import save_tiny_depth_encoder
+    from empire.standins.depth import save_tiny_depth_encoder
 
     folder = out / "depth_encoder"
     if not (folder / "config.json").exists():
@@ -133,16 +133,13 @@ def serve_one_request(out: Path, mano_dir: str, depth_model: str) -> dict:
 
 @user_errors("jobs/demo.py")
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--config", default="tiny", help="preset name or YAML path")
+    parser = job_parser(__doc__)
     parser.add_argument("--out", type=Path, default=Path("runs/demo"))
     parser.add_argument("--data-root", type=Path, help="real EgoDex data instead of synthetic")
     parser.add_argument("--mano-dir", type=Path, help="the MANO model folder (default: a generated stand-in)")
     parser.add_argument("--depth-model", type=Path, help="depth encoder checkpoint (default: a tiny random one)")
-    parser.add_argument("overrides", nargs="*", help="key=value config overrides")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    cfg = load_config(args.config, args.overrides)
+    cfg = job_config(args)
     args.out.mkdir(parents=True, exist_ok=True)
     # Every stage logs into one MLflow store: the demo's SQLite file unless a server is named.
     if not (os.environ.get("MLFLOW_TRACKING_URI") or cfg.tracking.tracking_uri):

@@ -16,7 +16,6 @@ OUT/renders/*.png (docs/EVALUATION.md), all logged to MLflow.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import hashlib
 import json
@@ -32,10 +31,11 @@ import pyarrow as pa  # noqa: E402
 import pyarrow.compute as pc  # noqa: E402
 import pyarrow.parquet as pq  # noqa: E402
 
-from empire.config import ConfigError, load_config, save_config  # noqa: E402
+from empire.cli import job_config, job_parser, start_ray  # noqa: E402
+from empire.config import save_config  # noqa: E402
 from empire.cluster import Demand, require  # noqa: E402
-from empire.errors import UserError  # noqa: E402
-from empire.data.plan_cache import planner_fingerprint  # noqa: E402
+from empire.errors import UserError, user_errors  # noqa: E402
+from empire.models.bundle import planner_fingerprint  # noqa: E402
 from empire.data.schema import write_table  # noqa: E402
 from empire.eval.analysis import difficulty, seen_unseen  # noqa: E402
 from empire.eval.motion import medoid  # noqa: E402
@@ -51,6 +51,7 @@ from empire.eval.predictions import (  # noqa: E402
     window_record,
 )
 from empire.eval.stage import INPUT_COLUMNS, STAGE_SCHEMA, EvaluateStage  # noqa: E402
+from empire.images import decode_jpeg  # noqa: E402
 from empire.tracking import flatten, mlflow_run  # noqa: E402
 
 logger = logging.getLogger("empire.evaluate")
@@ -120,8 +121,6 @@ def _run_shard(shard: Path, cfg, stage: dict) -> pa.Table:
 
 def evaluate(cfg, dataset: Path, planner: Path, actor: Path, mano_dir: str, out: Path,
              depth_model: str | None = None, reference: Path | None = None) -> dict:
-    import ray
-
     dataset, planner, actor, out = dataset.resolve(), planner.resolve(), actor.resolve(), out.resolve()
     mano_dir = str(Path(mano_dir).resolve())
     shards = check_inputs(cfg, dataset, planner, actor, mano_dir)
@@ -147,9 +146,7 @@ def evaluate(cfg, dataset: Path, planner: Path, actor: Path, mano_dir: str, out:
         if marker.exists() and json.loads(marker.read_text())["windows_in"] == windows_in:
             logger.info("shard %d/%d (%s/%s) already evaluated; skipped", index + 1, len(shards), split, shard.name)
             continue
-        if not ray.is_initialized():
-            ray.init(log_to_driver=False)
-            ray.data.DataContext.get_current().enable_progress_bars = False
+        start_ray()
         if not checked:  # once, before the first shard that needs the pool
             require([Demand.of(resources, "eval.resources"), Demand("the read tasks", 1, 1.0)], "jobs/evaluate.py")
             checked = True
@@ -332,7 +329,6 @@ def renders(rows: list[dict], dataset: Path, folder: Path) -> None:
     video exists, on the video frames 2.5 s and 5 s later."""
     import cv2
 
-    from empire.data.build import decode_jpeg
     from empire.data.schema import load_windows
     from empire.eval.render import draw_hands, move_to_frame, render_window
 
@@ -396,9 +392,9 @@ def summary_line(metrics: dict) -> str:
             f"{metrics['s_per_window']:.3f} s per window")
 
 
+@user_errors("jobs/evaluate.py")
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--config", default="tiny")
+    parser = job_parser(__doc__)
     parser.add_argument("--dataset", type=Path, required=True, help="annotated dataset (jobs/annotate.py's output)")
     parser.add_argument("--planner", type=Path, help="planner bundle (default: the one the actor was trained with)")
     parser.add_argument("--actor", type=Path, help="Stage II actor bundle")
@@ -407,25 +403,19 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--mano-dir", help="MANO folder (default: hands.mano_dir)")
     parser.add_argument("--depth-model", help="depth encoder, for windows without depth features")
     parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("overrides", nargs="*")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    try:
-        cfg = load_config(args.config, args.overrides)
-        if args.predictions:
-            metrics = score_external(cfg, args.dataset, args.predictions, args.out, args.reference)
-        else:
-            mano_dir = args.mano_dir or cfg.hands.mano_dir
-            if not args.actor:
-                raise Refused("--actor is required (or --predictions for another method's)")
-            planner = args.planner or trained_planner(args.actor)
-            if not mano_dir:
-                raise Refused("--mano-dir is required (or hands.mano_dir): predicted states become joints through MANO")
-            metrics = evaluate(cfg, args.dataset, planner, args.actor, mano_dir, args.out, args.depth_model,
-                               args.reference)
-    except (UserError, ConfigError) as e:
-        print(f"jobs/evaluate.py: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
+    cfg = job_config(args)
+    if args.predictions:
+        metrics = score_external(cfg, args.dataset, args.predictions, args.out, args.reference)
+    else:
+        mano_dir = args.mano_dir or cfg.hands.mano_dir
+        if not args.actor:
+            raise Refused("--actor is required (or --predictions for another method's)")
+        planner = args.planner or trained_planner(args.actor)
+        if not mano_dir:
+            raise Refused("--mano-dir is required (or hands.mano_dir): predicted states become joints through MANO")
+        metrics = evaluate(cfg, args.dataset, planner, args.actor, mano_dir, args.out, args.depth_model,
+                           args.reference)
     print(summary_line(metrics))
     print(f"metrics: {args.out / 'metrics.json'}")
     return metrics

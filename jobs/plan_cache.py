@@ -14,7 +14,6 @@ OUT/manifest.json counts windows in = plans written + quarantined (docs/PLAN_CAC
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import sys
@@ -27,17 +26,18 @@ import pyarrow as pa  # noqa: E402
 import pyarrow.compute as pc  # noqa: E402
 import pyarrow.parquet as pq  # noqa: E402
 
-from empire.config import config_to_dict, load_config, save_config  # noqa: E402
+from empire.cli import job_config, job_parser, start_ray  # noqa: E402
+from empire.config import config_to_dict, save_config  # noqa: E402
 from empire.data.plan_cache import (  # noqa: E402
     INPUT_COLUMNS,
     PLAN_SCHEMA,
     PLAN_SCHEMA_VERSION,
     STAGE_SCHEMA,
-    PlanStage,
-    planner_fingerprint,
     records_to_table,
 )
 from empire.data.schema import write_table  # noqa: E402
+from empire.inference import PlanStage  # noqa: E402
+from empire.models.bundle import planner_fingerprint  # noqa: E402
 from empire.tracking import mlflow_run  # noqa: E402
 
 from empire.cluster import Demand, require  # noqa: E402
@@ -69,8 +69,6 @@ def _run_shard(shard: Path, cfg, bundle: str) -> pa.Table:
 
 def plan_cache(cfg, dataset: Path, bundle: Path, out: Path) -> dict:
     """Cache (or resume caching) the plans; returns the manifest."""
-    import ray
-
     out.mkdir(parents=True, exist_ok=True)
     save_config(cfg, out / "config.yaml")
     bundle = Path(bundle).resolve()  # the actors may run in another working directory
@@ -83,11 +81,9 @@ def plan_cache(cfg, dataset: Path, bundle: Path, out: Path) -> dict:
         if planner != fingerprint:
             raise UserError(f"{out} holds plans of planner {planner} ({marker}); this run's planner "
                              f"{bundle} is {fingerprint}: use a new --out")
-    if not ray.is_initialized():
-        ray.init(log_to_driver=False)
+    start_ray()
     require([Demand.of(cfg.plan_cache.resources, "plan_cache.resources"), Demand("the read tasks", 1, 1.0)],
             "jobs/plan_cache.py")
-    ray.data.DataContext.get_current().enable_progress_bars = False
     for index, shard in enumerate(shards):
         split = shard.parent.name
         marker = out / "shards" / split / f"{shard.stem}.json"
@@ -149,15 +145,12 @@ def _write_manifest(cfg, dataset: Path, bundle: Path, fingerprint: str, out: Pat
 
 @user_errors("jobs/plan_cache.py")
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--config", default="tiny")
+    parser = job_parser(__doc__)
     parser.add_argument("--dataset", type=Path, required=True, help="annotated dataset (jobs/annotate.py's output)")
     parser.add_argument("--planner", type=Path, required=True, help="Stage I planner bundle (jobs/stage1.py: OUT/planner)")
     parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("overrides", nargs="*")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    cfg = load_config(args.config, args.overrides)
+    cfg = job_config(args)
     manifest = plan_cache(cfg, args.dataset, args.planner, args.out)
     counts = manifest["counts"]
     with mlflow_run(cfg, args.out, run_name="plan_cache"):

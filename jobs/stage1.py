@@ -12,6 +12,8 @@ engine (empire.train.engine; the task: empire.train.stage1). Writes under OUT:
   planner/                  the final planner bundle (docs/CHECKPOINTS.md), loadable with nothing else
   eval.json                 stage1.final_eval_windows held-out windows (0 = all), decoded on the workers,
                             scored against the ground truth beside a chance baseline
+  targets.json              token counts of the training plan targets: how many exceed the
+                            96-token generation limit (trained on in full, as the public code does)
   config.yaml, mlflow_run.json
 MLflow (rank 0): params, loss, lr, windows/s, and every stage1.eval_every_steps the decoded plans of
 stage1.eval_windows held-out windows beside their ground truth. A rerun resumes from the newest
@@ -20,7 +22,6 @@ checkpoint (model, optimizer and data position); a finished run is not trained a
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import sys
@@ -30,13 +31,14 @@ import pyarrow.parquet as pq
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
-from empire.config import load_config, save_config  # noqa: E402
+from empire.cli import job_config, job_parser, start_ray  # noqa: E402
+from empire.config import save_config  # noqa: E402
 from empire.errors import UserError, user_errors  # noqa: E402
-from empire.models.tiny import base_checkpoint  # noqa: E402
+from empire.standins.planner import base_checkpoint  # noqa: E402
 from empire.provenance import config_with_assets, dataset_provenance  # noqa: E402
 from empire.tracking import mlflow_run  # noqa: E402
 from empire.train.engine import fit  # noqa: E402
-from empire.train.stage1 import TRAIN_COLUMNS, Stage1Task, held_out_rows, split_files  # noqa: E402
+from empire.train.stage1 import TRAIN_COLUMNS, Stage1Task, held_out_rows, split_files, target_lengths  # noqa: E402
 
 logger = logging.getLogger("empire.stage1")
 
@@ -62,6 +64,10 @@ def stage1(cfg, dataset: Path, out: Path, base: str | None = None) -> dict:
         raise UserError(f"the windows under {dataset} have no plans (not annotated): run jobs/annotate.py "
                         f"--dataset {dataset} --out ANNOTATED and train on ANNOTATED")
     base = base_checkpoint(cfg, out, base)
+    targets = target_lengths(files, base, cfg.planner.max_plan_tokens)
+    (out / "targets.json").write_text(json.dumps(targets, indent=2))
+    logger.info("%d training plans, %.1f tokens on average, %d longer than the %d-token generation limit (trained "
+                "on in full)", targets["plans"], targets["mean_tokens"], targets["over_limit"], targets["generation_limit"])
     statistics = json.loads((dataset / "statistics.json").read_text()) if (dataset / "statistics.json").exists() else {}
     task = Stage1Task(cfg, out, dataset, base, statistics, held_out_rows(dataset, cfg, cfg.stage1.eval_windows),
                       provenance)
@@ -69,13 +75,12 @@ def stage1(cfg, dataset: Path, out: Path, base: str | None = None) -> dict:
         logger.info("Stage I already finished in %s", out)
         return json.loads((out / "eval.json").read_text())
 
-    if not ray.is_initialized():
-        ray.init(log_to_driver=True)
-    ray.data.DataContext.get_current().enable_progress_bars = False  # the job log stays readable
+    start_ray(log_to_driver=True)
     run_id = fit(task, {"train": ray.data.read_parquet(files, columns=TRAIN_COLUMNS)},
                  {"base": base, "dataset": str(dataset), "train_files": len(files)})
     evaluation = json.loads((out / "eval.json").read_text()) if (out / "eval.json").exists() else {}
     with mlflow_run(cfg, out, "stage1", run_id=run_id):
+        mlflow.log_metrics({f"targets.{k}": v for k, v in targets.items()})
         if evaluation:
             for who in ("planner", "chance"):
                 mlflow.log_metrics({f"eval.{who}.{k}": v for k, v in evaluation[who].items()})
@@ -85,15 +90,12 @@ def stage1(cfg, dataset: Path, out: Path, base: str | None = None) -> dict:
 
 @user_errors("jobs/stage1.py")
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--config", default="tiny", help="preset name or YAML path")
+    parser = job_parser(__doc__)
     parser.add_argument("--dataset", type=Path, required=True, help="jobs/annotate.py output")
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--base", help="PaliGemma checkpoint to start from (default: planner.pretrained)")
-    parser.add_argument("overrides", nargs="*", help="key=value config overrides")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    cfg = load_config(args.config, args.overrides)
+    cfg = job_config(args)
     result = stage1(cfg, args.dataset, args.out, args.base)
     if result:
         p, c = result["planner"], result["chance"]

@@ -27,7 +27,6 @@ A rerun with the same --out resumes from the newest checkpoint; a finished run i
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import sys
@@ -37,11 +36,13 @@ import pyarrow.parquet as pq  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
-from empire.config import ConfigError, load_config, save_config  # noqa: E402
-from empire.errors import UserError  # noqa: E402
-from empire.data.plan_cache import planner_fingerprint  # noqa: E402
+from empire.cli import job_config, job_parser, start_ray  # noqa: E402
+from empire.config import save_config  # noqa: E402
+from empire.errors import UserError, user_errors  # noqa: E402
+from empire.models.bundle import planner_fingerprint  # noqa: E402
 from empire.hands.representation import representation  # noqa: E402
-from empire.models.tiny import base_checkpoint, text_width  # noqa: E402
+from empire.models.planner import text_width  # noqa: E402
+from empire.standins.planner import base_checkpoint  # noqa: E402
 from empire.provenance import config_with_assets, dataset_provenance, mano_asset  # noqa: E402
 from empire.tracking import mlflow_run  # noqa: E402
 from empire.train.engine import fit  # noqa: E402
@@ -171,9 +172,7 @@ def stage2(cfg, dataset: Path, planner: Path | None, out: Path, plans: Path | No
         logger.info("Stage II already finished in %s", out)
         return json.loads((out / "eval.json").read_text())
 
-    if not ray.is_initialized():
-        ray.init(log_to_driver=True)
-    ray.data.DataContext.get_current().enable_progress_bars = False
+    start_ray(log_to_driver=True)
     train_ds = ray.data.from_items(pairs, override_num_blocks=len(pairs)).map_batches(
         join_batch, fn_kwargs={"columns": WINDOW_COLUMNS, "with_hidden": cached_hidden}, batch_size=1,
         batch_format="numpy", num_cpus=0.25)
@@ -220,25 +219,19 @@ def summary_line(evaluation: dict) -> str:
     return line
 
 
+@user_errors("jobs/stage2.py")
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--config", default="tiny", help="preset name or YAML path")
+    parser = job_parser(__doc__)
     parser.add_argument("--dataset", type=Path, required=True, help="jobs/annotate.py output")
     parser.add_argument("--plans", type=Path, help="jobs/plan_cache.py output (stage2.plan_source=predicted)")
     parser.add_argument("--planner", type=Path, help="the Stage I planner bundle (all but the single-stage baseline)")
     parser.add_argument("--base", help="single-stage baseline: the VLM to start from (default: planner.pretrained)")
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--mano-dir", help="MANO folder for eval.json's MPJPE (default: hands.mano_dir)")
-    parser.add_argument("overrides", nargs="*", help="key=value config overrides")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    try:
-        cfg = load_config(args.config, args.overrides)
-        result = stage2(cfg, args.dataset, args.planner, args.out, args.plans, args.mano_dir or cfg.hands.mano_dir or None,
-                        args.base)
-    except (UserError, ConfigError) as e:
-        print(f"jobs/stage2.py: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
+    cfg = job_config(args)
+    result = stage2(cfg, args.dataset, args.planner, args.out, args.plans, args.mano_dir or cfg.hands.mano_dir or None,
+                    args.base)
     print(summary_line(result))
     print(f"actor: {args.out / 'actor'}")
     return result

@@ -81,7 +81,7 @@ def sample_copy(tmp_path, sample_root):
 @pytest.fixture(scope="session")
 def mano_dir(tmp_path_factory) -> Path:
     """The project's MANO-format stand-in (the real model is licence-gated)."""
-    from empire.hands.synthetic_mano import write_synthetic_mano
+    from empire.standins.mano import write_synthetic_mano
 
     out = tmp_path_factory.mktemp("mano")
     write_synthetic_mano(out)
@@ -90,7 +90,7 @@ def mano_dir(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def depth_model(tmp_path_factory, tiny_config) -> Path:
-    from empire.depth import save_tiny_depth_encoder
+    from empire.standins.depth import save_tiny_depth_encoder
 
     return save_tiny_depth_encoder(tmp_path_factory.mktemp("depth") / "tiny", tiny_config.planner.depth_feature_dim,
                                    tiny_config.planner.depth_grid)
@@ -148,7 +148,7 @@ def dataset_with_a_corrupt_window(tmp_path_factory, annotated_dataset):
 @pytest.fixture(scope="session")
 def tiny_base(tmp_path_factory, tiny_config) -> Path:
     """A tiny random PaliGemma base checkpoint in the real checkpoint layout."""
-    from empire.models.tiny import save_tiny_paligemma
+    from empire.standins.planner import save_tiny_paligemma
 
     return save_tiny_paligemma(tmp_path_factory.mktemp("paligemma") / "tiny", tiny_config.planner)
 
@@ -186,7 +186,7 @@ def actor_bundle(tmp_path_factory, planner_bundle, annotated_dataset):
 
     import torch
 
-    from empire.data.plan_cache import planner_fingerprint
+    from empire.models.bundle import planner_fingerprint
     from empire.models.actor import Actor, save_actor
 
     cfg = load_config("tiny")

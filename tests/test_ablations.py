@@ -11,7 +11,7 @@ import torch
 
 from conftest import REPO
 from empire.config import ConfigError, config_to_dict, load_config, row_fields, row_overrides
-from empire.data.plan_cache import planner_fingerprint
+from empire.models.bundle import planner_fingerprint
 from empire.hands.representation import representation
 from empire.models.actor import Actor, load_actor, save_actor
 from empire.train.engine import WorkerContext

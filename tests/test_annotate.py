@@ -134,7 +134,7 @@ def test_annotate_job_with_sidecar_resumes_and_merges(tmp_path, built_dataset, s
 
 @pytest.fixture(scope="module")
 def tiny_qwen(tmp_path_factory):
-    from empire.annotate.tiny import save_tiny_qwen3, save_tiny_qwen_vl
+    from empire.standins.annotation import save_tiny_qwen3, save_tiny_qwen_vl
 
     root = tmp_path_factory.mktemp("qwen")
     return save_tiny_qwen_vl(root / "vl"), save_tiny_qwen3(root / "llm")

@@ -1,5 +1,8 @@
 """Depth features: a tiny DepthAnything saved and loaded through from_pretrained, and the paper shape."""
 
+from pathlib import Path
+
+import cv2
 import numpy as np
 import pytest
 
@@ -50,7 +53,7 @@ def test_depth_anything_3_checkpoint_round_trip_on_real_frames(tmp_path, sample_
     import torch
 
     from empire.data import read_recording
-    from empire.depth import save_tiny_da3
+    from empire.standins.depth import save_tiny_da3
 
     path = save_tiny_da3(tmp_path / "da3-small")
     encoder = DepthFeatureEncoder(str(path), grid=16)
@@ -72,17 +75,44 @@ def test_depth_anything_3_checkpoint_round_trip_on_real_frames(tmp_path, sample_
     np.testing.assert_allclose(feats[-1][0][:, 0].numpy(), features, rtol=1e-4, atol=1e-4)
 
 
+def test_depth_input_is_normalised_as_the_checkpoints_own_package_does(tmp_path, sample_root):
+    """ImageNet mean/std, which Depth Anything 3's input processor applies (its source read, as
+    it imports torchvision, which is not installed), not the SigLIP pixels the public code feeds."""
+    import importlib.util
+    import re
+
+    from empire.data import read_recording
+    from empire.standins.depth import save_tiny_da3
+    from empire.depth.encoder import IMAGENET_MEAN, IMAGENET_STD
+    from empire.models.processor import SIGLIP_MEAN
+
+    spec = importlib.util.find_spec("depth_anything_3")
+    package = Path(spec.origin).parent if spec.origin else Path(list(spec.submodule_search_locations)[0])
+    source = (package / "utils" / "io" / "input_processor.py").read_text()
+    mean, std = re.search(r"Normalize\(mean=\[([^\]]+)\], std=\[([^\]]+)\]\)", source).groups()
+    np.testing.assert_allclose(IMAGENET_MEAN, [float(x) for x in mean.split(",")])
+    np.testing.assert_allclose(IMAGENET_STD, [float(x) for x in std.split(",")])
+    assert not np.allclose(IMAGENET_MEAN, SIGLIP_MEAN)
+
+    encoder = DepthFeatureEncoder(str(save_tiny_da3(tmp_path / "da3")), grid=16)
+    with read_recording(sample_root / "open_close" / "1.hdf5") as rec:
+        frame = rec.frame(0)
+    x = encoder.preprocess(frame[None])[0].permute(1, 2, 0).numpy()
+    resized = cv2.resize(frame, (224, 224), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+    np.testing.assert_allclose(x, (resized - IMAGENET_MEAN) / IMAGENET_STD, rtol=1e-5, atol=1e-5)
+
+
 def test_paper_da3_metric_large_gives_16x16_tokens_of_1024():
     import torch
 
     from empire.config import load_config
-    from empire.depth.encoder import _da3_network
+    from empire.depth.encoder import da3_network
 
     cfg = load_config("paper").planner
     assert cfg.depth_encoder == "depth-anything/DA3METRIC-LARGE" and cfg.depth_feature_dim == 1024
     # Built for real on the CPU (random weights, ~3 s): DA3's constructor calls .item() on a
     # tensor it creates, which the meta device refuses depending on what ran before in the process.
-    net = _da3_network("da3metric-large")
+    net = da3_network("da3metric-large")
     with torch.no_grad():
         feats, _ = net.backbone(torch.zeros(1, 1, 3, 224, 224), cam_token=None, export_feat_layers=[])
     assert feats[-1][0].shape == (1, 1, 16 * 16, 1024)

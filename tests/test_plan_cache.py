@@ -11,7 +11,8 @@ import pyarrow.parquet as pq
 import torch
 
 from conftest import REPO
-from empire.data.plan_cache import INPUT_COLUMNS, PlanStage, load_plans
+from empire.data.plan_cache import INPUT_COLUMNS, load_plans
+from empire.inference import PlanStage
 from empire.data.schema import load_windows
 
 

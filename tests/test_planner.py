@@ -9,7 +9,8 @@ from empire.config import load_config
 from empire.data.schema import load_windows
 from empire.data.synthetic import load_annotations, plan_catalogue
 from empire.eval.plans import chance_plans, plan_scores
-from empire.models.planner import Planner, PlannerProcessor, parameter_counts
+from empire.models.planner import Planner, parameter_counts
+from empire.models.processor import INSTRUCTION_TEMPLATES, PlannerProcessor, caption_templates
 from empire.models.prefix import plan_loss
 
 
@@ -146,7 +147,7 @@ def test_bundle_round_trip_needs_nothing_else(planner, windows, tmp_path):
 
 
 def test_paper_preset_builds_on_meta_with_3b_parameters():
-    from empire.models.tokenizer import build_plan_tokenizer
+    from empire.standins.tokenizer import build_plan_tokenizer
 
     cfg = load_config("paper").planner
     tokenizer = build_plan_tokenizer(["a b c"], 300)
@@ -187,9 +188,31 @@ def test_tiny_planner_learns_plans_much_better_than_chance(tiny_base, tiny_confi
     assert all(out.closed), out.text
 
 
-def test_processor_truncates_long_plans(planner):
+def test_plan_targets_are_uncut_and_captions_enter_in_their_template(planner, tmp_path):
     _, processor = planner
-    short = PlannerProcessor(processor.tokenizer, processor.image_size, max_plan_tokens=5)
-    ids = short.plan_ids("<cot>1. First, the left hand reaches. 2. Then it grasps.</cot>")
-    assert len(ids) == 5 and ids[-1] != processor.tokenizer.eos_token_id  # a cut plan never ended
-    assert processor.plan_ids("<cot>1. ok</cot>")[-1] == processor.tokenizer.eos_token_id
+    tok = processor.tokenizer
+    long_plan = "<cot>" + " ".join(f"{i}. the left hand reaches for the cube and grasps it." for i in range(1, 30)) \
+        + "</cot>"
+    assert len(tok.encode(long_plan, add_special_tokens=False)) > processor.max_plan_tokens == 96
+    ids = processor.plan_ids(long_plan)  # generation's limit is not the target's
+    assert len(ids) > 96 and ids[-1] == tok.eos_token_id
+    guarded = PlannerProcessor(tok, processor.image_size, 96, max_target_tokens=5)
+    ids = guarded.plan_ids(long_plan)
+    assert len(ids) == 5 and ids[-1] != tok.eos_token_id  # a cut target never ended
+
+    caption = "Left hand: None. Right hand: Pick up the cube."
+    assert processor.caption_ids(caption) == [tok.bos_token_id, *tok.encode(caption + "\n", add_special_tokens=False)]
+    templated = PlannerProcessor(tok, processor.image_size, 96, templates=caption_templates("instruction"), seed=3)
+    assert templated.caption_text(caption) == INSTRUCTION_TEMPLATES[0].format(caption)  # inference: the first
+    assert templated.caption_text(caption).startswith("Below is a task instruction.\nTask: Left hand: None.")
+    drawn = [templated.caption_text(caption, randomize=True) for _ in range(200)]
+    assert {d.replace(caption, "{}") for d in drawn} == set(INSTRUCTION_TEMPLATES)  # all five, at random
+    again = PlannerProcessor(tok, processor.image_size, 96, templates=caption_templates("instruction"), seed=3)
+    assert [again.caption_text(caption, randomize=True) for _ in range(200)] == drawn  # seeded
+    # The bundle keeps its templates and limits; loading needs nothing else.
+    templated.save_pretrained(tmp_path)
+    loaded = PlannerProcessor.from_pretrained(tmp_path)
+    assert loaded.templates == INSTRUCTION_TEMPLATES and loaded.max_target_tokens == 0
+    assert loaded.caption_ids(caption) == templated.caption_ids(caption)
+    with pytest.raises(ValueError, match="planner.caption_template"):
+        load_config("tiny", ["planner.caption_template=fancy"])

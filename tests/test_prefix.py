@@ -2,6 +2,7 @@
 
 import math
 
+import pytest
 import torch
 
 from empire.models.prefix import DepthMapper, FovEncoder, plan_loss, prefix_lm_mask
@@ -36,6 +37,17 @@ def test_installed_paligemma_scales_text_embeddings_not_image_features():
         features = features.pooler_output if hasattr(features, "pooler_output") else features
         vision = model.model.vision_tower(pixels).last_hidden_state
         torch.testing.assert_close(features, model.model.multi_modal_projector(vision))
+
+
+def test_transformers_4_is_refused_by_name():
+    import transformers
+
+    from empire.models.prefix import check_transformers
+
+    check_transformers()  # the installed one
+    assert int(transformers.__version__.split(".")[0]) == 5
+    with pytest.raises(RuntimeError, match=r"transformers 4.57.1 is installed; the planner needs transformers 5"):
+        check_transformers("4.57.1")
 
 
 def test_paper_scale_adapter_sizes():

@@ -49,7 +49,7 @@ def _body(window: dict, **extra) -> dict:
 
 
 def test_health_and_info_name_the_models(service, planner_bundle):
-    from empire.data.plan_cache import planner_fingerprint
+    from empire.models.bundle import planner_fingerprint
 
     status, body = service.health()
     assert status == 200 and body == {"status": "ok"}

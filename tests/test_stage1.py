@@ -65,6 +65,9 @@ def test_stage1_job_is_interrupted_and_resumes(tmp_path, annotated_dataset, ray_
     assert meta["planner"]["depth_encoder"] == provenance["depth_encoder"]["path"]
     evaluation = json.loads((out / "eval.json").read_text())
     assert evaluation["planner"]["windows"] > 0 and "template" in evaluation["chance"]
+    targets = json.loads((out / "targets.json").read_text())
+    assert targets["plans"] > 0 and targets["generation_limit"] == 96 and 0 <= targets["over_limit"] <= targets["plans"]
+    assert targets["max_tokens"] >= targets["mean_tokens"] > 0
 
     # One MLflow run across both submissions: losses from both sides of the interruption.
     import mlflow

@@ -16,7 +16,7 @@ import torch
 
 from conftest import REPO, stop_after_first_checkpoint
 from empire.config import load_config
-from empire.data.plan_cache import planner_fingerprint
+from empire.models.bundle import planner_fingerprint
 from empire.data.schema import write_table
 from empire.train.engine import WorkerContext
 from empire.train.stage2 import EVAL_COLUMNS, Stage2Task, flip_row, joined_rows, shard_pairs, swap_sides
@@ -64,7 +64,7 @@ def test_the_frozen_planner_gets_no_gradient_and_keeps_its_weights(tmp_path, pla
 
 
 def test_flip_mirrors_every_part_of_a_window(annotated_dataset):
-    from empire.data.build import decode_jpeg
+    from empire.images import decode_jpeg
 
     row = joined_rows(shard_pairs(annotated_dataset, None, ["part1"]), EVAL_COLUMNS, False, limit=1)[0]
     flipped = flip_row(row)

@@ -4,6 +4,7 @@ import dataclasses
 
 import h5py
 import numpy as np
+import pytest
 from conftest import SAMPLE_RECORDINGS
 
 from empire.data import list_recordings, read_recording, windows_from_recording
@@ -52,6 +53,24 @@ def test_without_video_requirement_every_long_recording_counts(sample_root, tiny
     assert total == 7  # 1 (266) + 1 (160) + 1 (171) + 4 (666)
     starts = [w.start_frame for w in windows_from_recording(sample_root / "insert_remove/1.hdf5", data).windows]
     assert starts == [0, 150, 300, 450]
+
+
+def test_the_public_codes_5_frame_grid_overlaps_windows(sample_root, tiny_config):
+    counts = {}
+    for video in (True, False):
+        data = dataclasses.replace(tiny_config.data, require_video=video, window_stride_frames=5)
+        results = {r: windows_from_recording(sample_root / r, data) for r in SAMPLE_RECORDINGS}
+        counts[video] = sum(len(r.windows) for r in results.values())
+        for relative, (frames, _) in SAMPLE_RECORDINGS.items():
+            starts = [w.start_frame for w in results[relative].windows]
+            assert starts == list(range(0, frames - 150, 5))[:len(starts)]
+            if not video or relative in ("basic_pick_and_place/1.hdf5", "open_close/1.hdf5"):
+                assert len(starts) == ((frames - 151) // 5 + 1 if frames >= 151 else 0), relative
+        ids = [w.window_id for r in results.values() for w in r.windows]
+        assert len(set(ids)) == len(ids)
+    assert counts == {True: 7, False: 135}  # docs/WINDOWS.md's table; stride 150 gives 2 and 7
+    with pytest.raises(ValueError, match="data.window_stride_frames=-5"):
+        dataclasses.replace(tiny_config.data, window_stride_frames=-5)
 
 
 def test_window_contents_on_real_data(sample_root, tiny_config):

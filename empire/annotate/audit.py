@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from empire.images import encode_jpeg
+
 AUDIT_SEED = 20260725
 CAPTION_CRITERIA = ("caption_grounding", "caption_hand_attribution")
 PLAN_CRITERIA = ("plan_grounding", "plan_coverage", "plan_temporal_coordination", "plan_conditioning_utility")
@@ -64,8 +66,6 @@ def case_frames(start_frame: int, window_frames: int = 150, count: int = 4) -> l
 
 
 def case_html(case_id: str, window: dict, frames: list[np.ndarray]) -> str:
-    from empire.data.build import encode_jpeg
-
     images = "".join(
         f'<img alt="frame {i}" src="data:image/jpeg;base64,{base64.b64encode(encode_jpeg(f, 85)).decode()}">'
         for i, f in enumerate(frames))

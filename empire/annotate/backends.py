@@ -35,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from empire.images import encode_jpeg
+
 
 @dataclass
 class Clip:
@@ -207,8 +209,6 @@ class OpenAIBackend:
     @staticmethod
     def _with_frames(clip: Clip, text: str) -> list[dict]:
         import base64
-
-        from empire.data.build import encode_jpeg
 
         images = [{"type": "image_url", "image_url": {
             "url": "data:image/jpeg;base64," + base64.b64encode(encode_jpeg(f, 85)).decode()}} for f in clip.frames]

@@ -38,6 +38,9 @@ class DataConfig:
     # last future frame, sampled at target_fps into `future_frames` future poses.
     window_frames: int = 150
     future_frames: int = 60
+    # Frames between two window starts in an episode: 0 = window_frames (the paper's
+    # non-overlapping windows); 5 = the public code's 5-frame grid (docs/WINDOWS.md).
+    window_stride_frames: int = 0
     # A hand is valid in a frame when its wrist confidence reaches this and its 21 joints are
     # finite. Files without a /confidences group are judged on finiteness alone.
     min_hand_confidence: float = 0.5
@@ -70,6 +73,9 @@ class DataConfig:
                 f"data.window_frames={self.window_frames} at {self.source_fps} fps does not give "
                 f"data.future_frames={self.future_frames} at {self.target_fps} fps"
             )
+        if self.window_stride_frames < 0:
+            raise ValueError(f"data.window_stride_frames={self.window_stride_frames}: 0 (non-overlapping) or a "
+                             f"positive number of source frames")
 
     @property
     def source_step(self) -> float:
@@ -106,7 +112,11 @@ class PlannerConfig:
     depth_feature_dim: int = 1024
     depth_grid: int = 16
     depth_layer: int = -1  # backbone layer whose patch tokens are the depth features
-    max_plan_tokens: int = 96
+    max_plan_tokens: int = 96  # generation stops here; training targets are not cut (public code)
+    max_target_tokens: int = 0  # > 0: cut training plan targets there (a memory guard; 0 = uncut)
+    # The caption's wrapping: `plain` (<bos> caption "\n") or `instruction` (the public code's
+    # five instruction templates, one drawn per training example, the first at inference).
+    caption_template: str = "plain"
     # The architecture a planner is built with when `pretrained` is empty (random init: tiny
     # tests, the meta-device parameter count). The defaults are paligemma2-3b-mix-224's: a
     # Gemma-2-2B decoder and a SigLIP-So400m/14 encoder; a loaded checkpoint brings its own.
@@ -133,6 +143,8 @@ class PlannerConfig:
                 or list(self.prefix) != [p for p in parts if p in self.prefix]:
             raise ValueError(f"planner.prefix {list(self.prefix)} must hold 'caption' and keep eq. 1's order "
                              f"{list(parts)} (each at most once)")
+        if self.caption_template not in ("plain", "instruction"):
+            raise ValueError(f"planner.caption_template '{self.caption_template}' is not one of ['plain', 'instruction']")
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ import numpy as np
 
 from empire.config import DataConfig, HandsConfig
 from empire.data.windows import windows_from_recording
+from empire.images import decode_jpeg, encode_jpeg
 
 logger = logging.getLogger(__name__)
 
@@ -30,24 +31,6 @@ ROW_KEYS = ("window_id", "source", "reason", "payload")
 def _row(window_id: str, source: str, reason: str = "", payload: dict | None = None) -> dict:
     return {"window_id": window_id, "source": source, "reason": reason,
             "payload": pickle.dumps(payload, protocol=5) if payload is not None else b""}
-
-
-def encode_jpeg(image: np.ndarray, quality: int) -> bytes:
-    import cv2
-
-    ok, data = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
-    if not ok:
-        raise ValueError("JPEG encoding failed")
-    return data.tobytes()
-
-
-def decode_jpeg(data: bytes) -> np.ndarray:
-    import cv2
-
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if image is None:
-        raise ValueError(f"undecodable JPEG image ({len(data)} bytes)")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
 def window_rows(path: str, root: str, cfg: DataConfig) -> list[dict]:

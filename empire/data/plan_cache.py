@@ -3,7 +3,7 @@
 "Before Actor training, the Stage-I Planner generates a predicted plan for each training window
 which is cached offline as the planning condition": Stage II conditions on these predictions,
 never on the annotated plans, so that training sees what deployment sees. `jobs/plan_cache.py`
-runs `PlanStage` over the dataset as a Ray Data actor pool; the format is in
+runs `empire.inference.PlanStage` over the dataset as a Ray Data actor pool; the format is in
 docs/PLAN_CACHE.md. One schema here for the writer and `load_plans`.
 
 Each cached plan holds its text, its token ids (Stage II re-encodes prefix + plan with the
@@ -14,7 +14,6 @@ disk: 2304 x 2 bytes a plan token at paper scale, up to 440 KB a window).
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 from typing import Iterator
 
@@ -40,67 +39,6 @@ PLAN_SCHEMA = pa.schema(
 # PlanStage's output: the cached columns plus `error` ("" = ok), which the job turns into the
 # quarantine; quarantined rows are not written to the cache.
 STAGE_SCHEMA = PLAN_SCHEMA.append(pa.field("error", pa.string()))
-
-
-def planner_fingerprint(bundle: Path | str) -> str:
-    """Identifies a planner bundle: its metadata and the size and head of each weight file.
-
-    A cache is only ever extended with plans of the same planner (the job refuses to mix).
-    """
-    bundle = Path(bundle)
-    digest = hashlib.sha256((bundle / "planner.json").read_bytes())
-    for path in sorted(bundle.rglob("*.safetensors")):
-        with open(path, "rb") as f:
-            digest.update(f"{path.relative_to(bundle)}:{path.stat().st_size}".encode())
-            digest.update(f.read(1 << 20))
-    return digest.hexdigest()[:16]
-
-
-class PlanStage:
-    """A Ray Data actor (or a plain callable): window rows (pyarrow) -> predicted plans.
-
-    Loads the planner bundle once; each batch is decoded greedily in one `generate` call.
-    A batch that fails is retried row by row, so one bad window (an undecodable image, depth
-    tokens of the wrong size) is quarantined with its reason and the others still get plans.
-    """
-
-    def __init__(self, bundle: str, keep_hidden: bool = False, use_gpu: bool = False, bf16: bool = True,
-                 threads: int = 0, max_new_tokens: int | None = None):
-        import torch
-
-        from empire.inference import PlanDecoder
-
-        if threads:
-            torch.set_num_threads(threads)
-        self.decoder = PlanDecoder.load(bundle, "cuda" if use_gpu and torch.cuda.is_available() else "cpu", bf16)
-        self.planner = self.decoder.planner
-        self.keep_hidden = keep_hidden
-        self.max_new_tokens = max_new_tokens
-
-    def predict(self, rows: list[dict]) -> list[dict]:
-        """Plans for decoded window rows (`empire.data.schema.decode_row`); raises on bad input."""
-        import torch
-
-        out = self.decoder(rows, keep_hidden=self.keep_hidden, max_new_tokens=self.max_new_tokens)
-        records = []
-        for i, row in enumerate(rows):
-            hidden = None
-            if out.hidden is not None:
-                hidden = out.hidden[i].float().cpu().numpy().astype(np.float16)
-            records.append({"window_id": row["window_id"], "plan": out.text[i],
-                            "token_ids": out.token_ids[i].to(torch.int32).numpy(), "closed": bool(out.closed[i]),
-                            "hidden": hidden, "hidden_dim": int(hidden.shape[1]) if hidden is not None else 0,
-                            "error": ""})
-        return records
-
-    def __call__(self, table: pa.Table) -> pa.Table:
-        from empire.data.schema import predict_or_quarantine
-
-        def quarantined(row: dict, reason: str) -> dict:
-            return {"window_id": row.get("window_id", ""), "plan": "", "token_ids": np.zeros(0, np.int32),
-                    "closed": False, "hidden": None, "hidden_dim": 0, "error": reason}
-
-        return records_to_table(predict_or_quarantine(table.to_pylist(), self.predict, quarantined), STAGE_SCHEMA)
 
 
 def records_to_table(records: list[dict], schema: pa.Schema = PLAN_SCHEMA) -> pa.Table:

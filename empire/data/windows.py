@@ -185,9 +185,10 @@ def _uncovered(episodes: list[tuple[int, int]], num_frames: int) -> list[tuple[i
 
 
 def window_starts(episode: tuple[int, int], cfg: DataConfig) -> list[int]:
-    """Start frames of the non-overlapping windows of one episode [e0, e1)."""
+    """Start frames of the windows of one episode [e0, e1): every `window_stride_frames`
+    (non-overlapping when 0), each with its `window_frames + 1` frames inside the episode."""
     e0, e1 = episode
-    return list(range(e0, e1 - cfg.window_frames, cfg.window_frames))
+    return list(range(e0, e1 - cfg.window_frames, cfg.window_stride_frames or cfg.window_frames))
 
 
 # -- windows --------------------------------------------------------------------------------

@@ -59,7 +59,7 @@ def check_depth_model(path_or_id: str, flag: str = "--depth-model") -> None:
             "%s %s is not a local folder nor in the Hugging Face cache: loading it needs the network", flag, path_or_id)
 
 
-def _da3_network(model_name: str):
+def da3_network(model_name: str):
     from depth_anything_3.cfg import create_object, load_config
     from depth_anything_3.registry import MODEL_REGISTRY
 
@@ -101,7 +101,7 @@ class DepthFeatureEncoder:
     def _load_da3(folder: Path, model_name: str):
         from safetensors.torch import load_model
 
-        wrapper = _Da3Checkpoint(_da3_network(model_name))  # the hub layout: the network under `model.`
+        wrapper = Da3Checkpoint(da3_network(model_name))  # the hub layout: the network under `model.`
         missing, unexpected = load_model(wrapper, str(folder / "model.safetensors"), strict=False)
         if missing or unexpected:
             raise ValueError(f"{folder}: weights do not match {model_name} (missing {sorted(missing)[:3]}, "
@@ -131,37 +131,9 @@ class DepthFeatureEncoder:
         return tokens.float().cpu().numpy()
 
 
-class _Da3Checkpoint(torch.nn.Module):
+class Da3Checkpoint(torch.nn.Module):
     """What `depth_anything_3.api.DepthAnything3` saves: its network as the `model` attribute."""
 
     def __init__(self, network):
         super().__init__()
         self.model = network
-
-
-def save_tiny_da3(out: Path | str, model_name: str = "da3-small", seed: int = 0) -> Path:
-    """A random-initialised Depth Anything 3 network in the hub layout (tests)."""
-    from safetensors.torch import save_model
-
-    torch.manual_seed(seed)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    save_model(_Da3Checkpoint(_da3_network(model_name)), str(out / "model.safetensors"))  # shared heads dedup'd
-    (out / "config.json").write_text(json.dumps({"model_name": model_name}))
-    return out
-
-
-def save_tiny_depth_encoder(out: Path | str, feature_dim: int, grid: int, seed: int = 0) -> Path:
-    """A random-initialised, tiny DepthAnything saved in the HF format (tests and the demo)."""
-    from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
-
-    torch.manual_seed(seed)
-    backbone = Dinov2Config(hidden_size=feature_dim, num_hidden_layers=2, num_attention_heads=2,
-                            intermediate_size=2 * feature_dim, patch_size=14, image_size=grid * 14,
-                            out_features=["stage1", "stage2"], reshape_hidden_states=False)
-    config = DepthAnythingConfig(backbone_config=backbone, reassemble_hidden_size=feature_dim, fusion_hidden_size=16,
-                                 neck_hidden_sizes=[8, 16], reassemble_factors=[2, 1], head_hidden_size=8,
-                                 depth_estimation_type="metric", max_depth=20)
-    out = Path(out)
-    DepthAnythingForDepthEstimation(config).save_pretrained(out)
-    return out

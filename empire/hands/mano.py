@@ -3,7 +3,7 @@
 The official pickles (Python 2, latin-1) hold chumpy `Ch` objects and a scipy sparse
 `J_regressor`. Unpickling maps every chumpy class to a stand-in that keeps the pickled state;
 the array is the state's `x`. No chumpy import is needed. Files of plain numpy arrays (what
-`empire.hands.synthetic_mano` writes, and what converted releases ship) load the same way.
+`empire.standins.mano` writes, and what converted releases ship) load the same way.
 
 The official left model's `shapedirs[:, 0, :]` has the wrong sign (smplx issue #48); `load_mano`
 flips it so that the left model is the mirror image of the right for every beta.
@@ -117,7 +117,7 @@ def find_mano_file(mano_dir: os.PathLike | str, side: str) -> Path:
         if candidate.exists():
             return candidate
     raise ManoFileError(f"no {SIDE_FILES[side]} in {mano_dir} or {mano_dir / 'mano'}; pass the MANO model "
-                        f"folder as --mano-dir (or generate a stand-in: python -m empire.hands.synthetic_mano)")
+                        f"folder as --mano-dir (or generate a stand-in: python -m empire.standins.mano)")
 
 
 def load_mano(mano_dir: os.PathLike | str, side: str) -> ManoModel:

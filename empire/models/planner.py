@@ -27,109 +27,16 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch import nn
 
 from empire.config.schema import PlannerConfig
-from empire.models.prefix import DepthMapper, FovEncoder, plan_loss, prefix_lm_mask
+from empire.models.prefix import DepthMapper, FovEncoder, check_transformers, plan_loss, prefix_lm_mask
+from empire.models.processor import PLAN_CLOSE, SIGLIP_MEAN, SIGLIP_STD, PlannerProcessor, caption_templates, pad_ids
 
 logger = logging.getLogger(__name__)
 
-PLAN_OPEN, PLAN_CLOSE = "<cot>", "</cot>"  # the plan delimiters; the span ends at PLAN_CLOSE
 BUNDLE_FORMAT, BUNDLE_VERSION = "empire-planner", 1
-SIGLIP_MEAN = SIGLIP_STD = (0.5, 0.5, 0.5)  # PaliGemma's image normalisation
-
-
-# --------------------------------------------------------------------------- processor
-class PlannerProcessor:
-    """Window rows -> planner tensors: SigLIP pixels, depth features, FoV, caption and plan ids.
-
-    The caption enters as `<bos> caption "\\n"` (PaliGemma's prefix convention); a plan target
-    is its tokens then `<eos>`, at most `max_plan_tokens` plan tokens.
-    """
-
-    def __init__(self, tokenizer, image_size: int, max_plan_tokens: int,
-                 image_mean=SIGLIP_MEAN, image_std=SIGLIP_STD):
-        self.tokenizer = tokenizer
-        self.image_size = int(image_size)
-        self.max_plan_tokens = int(max_plan_tokens)
-        self.image_mean = np.asarray(image_mean, dtype=np.float32)
-        self.image_std = np.asarray(image_std, dtype=np.float32)
-        self._closers: torch.Tensor | None = None  # built on first use from the vocabulary
-
-    # ---- pieces
-    def pixel_values(self, images: list) -> torch.Tensor:
-        """RGB uint8 arrays or JPEG bytes -> (B, 3, S, S), resized (bicubic) and normalised."""
-        import cv2
-
-        from empire.data.build import decode_jpeg
-
-        out = []
-        for image in images:
-            rgb = decode_jpeg(image) if isinstance(image, (bytes, bytearray)) else np.asarray(image)
-            rgb = cv2.resize(rgb, (self.image_size, self.image_size), interpolation=cv2.INTER_CUBIC)
-            out.append((rgb.astype(np.float32) / 255.0 - self.image_mean) / self.image_std)
-        return torch.from_numpy(np.stack(out)).permute(0, 3, 1, 2).contiguous()
-
-    def caption_ids(self, caption: str) -> list[int]:
-        return [self.tokenizer.bos_token_id, *self.tokenizer.encode(caption + "\n", add_special_tokens=False)]
-
-    def plan_ids(self, plan: str) -> list[int]:
-        ids = self.tokenizer.encode(plan, add_special_tokens=False)
-        if len(ids) > self.max_plan_tokens:  # a truncated plan has no <eos>: it never ended
-            return ids[: self.max_plan_tokens]
-        return [*ids, self.tokenizer.eos_token_id]
-
-    def decode(self, ids) -> str:
-        return self.tokenizer.decode(list(ids), skip_special_tokens=True)
-
-    def may_close(self, ids: torch.Tensor) -> torch.Tensor:
-        """True for token ids whose text holds PLAN_CLOSE's last character (cheap pre-check)."""
-        if self._closers is None:
-            vocab = self.tokenizer.convert_ids_to_tokens(list(range(len(self.tokenizer))))
-            self._closers = torch.tensor([PLAN_CLOSE[-1] in (t or "") for t in vocab])
-        return self._closers.to(ids.device)[ids.clamp(max=len(self._closers) - 1)]
-
-    # ---- batches
-    def __call__(self, rows: list[dict], with_plans: bool = True) -> dict[str, torch.Tensor]:
-        """Rows with image_jpeg, depth_features (tokens, dim), fov, caption (and plan)."""
-        pad = self.tokenizer.pad_token_id
-        batch = {
-            "pixel_values": self.pixel_values([r["image_jpeg"] for r in rows]),
-            "depth_features": torch.from_numpy(np.stack([np.asarray(r["depth_features"], np.float32) for r in rows])),
-            "fov": torch.from_numpy(np.stack([np.asarray(r["fov"], np.float32) for r in rows])),
-        }
-        batch["caption_ids"], batch["caption_lengths"] = _pad([self.caption_ids(r["caption"]) for r in rows], pad)
-        if with_plans:
-            batch["plan_ids"], batch["plan_lengths"] = _pad([self.plan_ids(r["plan"]) for r in rows], pad)
-        return batch
-
-    # ---- persistence
-    def save_pretrained(self, out: Path | str) -> None:
-        out = Path(out)
-        self.tokenizer.save_pretrained(out / "tokenizer")
-        (out / "processor.json").write_text(json.dumps({
-            "image_size": self.image_size, "max_plan_tokens": self.max_plan_tokens,
-            "image_mean": self.image_mean.tolist(), "image_std": self.image_std.tolist(),
-            "caption_template": "<bos>{caption}\\n", "plan_delimiters": [PLAN_OPEN, PLAN_CLOSE]}, indent=2))
-
-    @classmethod
-    def from_pretrained(cls, path: Path | str) -> PlannerProcessor:
-        from transformers import AutoTokenizer
-
-        path = Path(path)
-        meta = json.loads((path / "processor.json").read_text())
-        return cls(AutoTokenizer.from_pretrained(path / "tokenizer"), meta["image_size"], meta["max_plan_tokens"],
-                   meta["image_mean"], meta["image_std"])
-
-
-def _pad(sequences: list[list[int]], pad: int) -> tuple[torch.Tensor, torch.Tensor]:
-    lengths = torch.tensor([len(s) for s in sequences])
-    out = torch.full((len(sequences), int(lengths.max())), pad, dtype=torch.long)
-    for i, s in enumerate(sequences):
-        out[i, : len(s)] = torch.tensor(s, dtype=torch.long)
-    return out, lengths
 
 
 # --------------------------------------------------------------------------- model
@@ -137,7 +44,7 @@ def vlm_config(cfg: PlannerConfig, tokenizer):
     """PaliGemma config from the planner config's architecture fields (random initialisation)."""
     from transformers import PaliGemmaConfig
 
-    from empire.models.tokenizer import IMAGE_TOKEN
+    from empire.standins.tokenizer import IMAGE_TOKEN
 
     if cfg.image_size % cfg.patch_size or (cfg.image_size // cfg.patch_size) ** 2 != cfg.num_image_tokens:
         raise ValueError(f"planner.image_size {cfg.image_size} / patch_size {cfg.patch_size} does not give "
@@ -179,6 +86,7 @@ class Planner(nn.Module):
 
     def __init__(self, vlm, cfg: PlannerConfig):
         super().__init__()
+        check_transformers()
         self.vlm = vlm
         self.cfg = cfg
         width = vlm.config.text_config.hidden_size
@@ -219,7 +127,8 @@ class Planner(nn.Module):
         if preprocessor.exists():
             meta = json.loads(preprocessor.read_text())
             mean, std = meta.get("image_mean", mean), meta.get("image_std", std)
-        return cls(vlm, cfg), PlannerProcessor(tokenizer, cfg.image_size, cfg.max_plan_tokens, mean, std)
+        return cls(vlm, cfg), PlannerProcessor(tokenizer, cfg.image_size, cfg.max_plan_tokens, mean, std,
+                                               caption_templates(cfg.caption_template), cfg.max_target_tokens)
 
     def enable_activation_checkpointing(self) -> None:
         """Recompute the decoder's activations in the backward pass (GPU training)."""
@@ -397,7 +306,7 @@ class Planner(nn.Module):
         """H_plan by re-encoding prefix + plan (with gradients when the planner trains)."""
         if not any(len(t) for t in plan_ids):
             return [self.vlm.lm_head.weight.new_zeros(0, self.decoder.config.hidden_size) for _ in plan_ids]
-        padded, lengths = _pad([t.tolist() for t in plan_ids], self.pad_id)
+        padded, lengths = pad_ids([t.tolist() for t in plan_ids], self.pad_id)
         return self.plan_pass(batch, padded, lengths, with_loss=False)[1]
 
     @torch.no_grad()
@@ -466,3 +375,11 @@ def parameter_counts(planner: Planner) -> dict[str, int]:
             "language_model": count(model.language_model), "depth_mapper": count(planner.depth_mapper),
             "fov_encoder": count(planner.fov_encoder), "vlm": count(planner.vlm),
             "trainable": sum(p.numel() for p in trainable_parameters(planner)), "total": count(planner)}
+
+
+def text_width(base: str, cfg: PlannerConfig) -> int:
+    """The decoder width of a base checkpoint folder (its config.json), else the config's."""
+    config = Path(base) / "config.json"
+    if config.exists():
+        return int(json.loads(config.read_text())["text_config"]["hidden_size"])
+    return cfg.text_hidden_size

@@ -8,7 +8,8 @@
   transformers scaled PaliGemma's image features, because its Gemma decoder multiplied every
   input embedding by sqrt(2304). In transformers 5 the sqrt(2304) lives in the text embedding
   layer and image features enter unscaled, so the equivalent here is no scaling: depth tokens
-  are treated exactly as the RGB tokens (checked against the installed PaliGemma in the tests).
+  are treated exactly as the RGB tokens (checked against the installed PaliGemma in the tests;
+  `pyproject.toml` pins transformers 5, and `check_transformers` refuses 4.x at model build).
 - `FovEncoder`: (horizontal, vertical) field of view in radians -> one token.
 - `prefix_lm_mask`: the prefix attends bidirectionally, plan tokens causally (prefix-LM).
 - `plan_loss`: next-token cross-entropy over plan positions only.
@@ -19,6 +20,18 @@ from __future__ import annotations
 import torch
 from torch import nn
 from torch.nn import functional as F
+
+
+def check_transformers(version: str | None = None) -> None:
+    """The depth tokens' scale is right for transformers 5 only (module docstring); 4.x would
+    multiply them by sqrt(d) inside the decoder. Refuse it by name rather than train wrongly."""
+    if version is None:
+        import transformers
+
+        version = transformers.__version__
+    if int(version.split(".")[0]) < 5:
+        raise RuntimeError(f"transformers {version} is installed; the planner needs transformers 5 (its depth tokens "
+                           f"enter unscaled, as PaliGemma's image features do there): pip install 'transformers>=5,<6'")
 
 
 class DepthMapper(nn.Module):

@@ -29,6 +29,20 @@ def held_out_rows(dataset: Path, cfg, limit: int | None = None) -> list[dict]:
     return rows[:limit] if limit else rows
 
 
+def target_lengths(files: list[str], base: str, limit: int) -> dict:
+    """Token counts of the training plan targets: how many exceed generation's `limit` (96)
+    and would be cut if targets were cut there (they are not: docs/PLANNER.md)."""
+    import numpy as np
+    import pyarrow.parquet as pq
+    from transformers import AutoTokenizer
+
+    tokenizer = AutoTokenizer.from_pretrained(base)
+    plans = [p for f in files for p in pq.read_table(f, columns=["plan"]).column("plan").to_pylist() if p]
+    n = np.array([len(ids) for ids in tokenizer(plans, add_special_tokens=False)["input_ids"]]) if plans else np.zeros(0)
+    return {"plans": len(plans), "generation_limit": limit, "over_limit": int((n > limit).sum()),
+            "mean_tokens": float(n.mean()) if n.size else 0.0, "max_tokens": int(n.max()) if n.size else 0}
+
+
 def is_synthetic(dataset: Path) -> bool:
     """Whether the windows come from the synthetic generator (its plans form a known catalogue)."""
     manifest = dataset / "manifest.json"
@@ -86,6 +100,7 @@ class Stage1Task(Task):
         from empire.train.engine import parameter_groups
 
         planner, self.processor = Planner.from_base(self.base, self.cfg.planner, dtype=ctx.dtype)
+        self.processor.rng.seed(self.cfg.train.seed + ctx.rank)  # each worker its own template draws
         if ctx.on_gpu and self.cfg.train.activation_checkpointing:
             planner.enable_activation_checkpointing()
         stage = self.stage
@@ -95,7 +110,7 @@ class Stage1Task(Task):
         return planner, groups
 
     def batch(self, rows: list[dict], ctx: WorkerContext, train: bool = True) -> dict:
-        return {k: v.to(ctx.device) for k, v in self.processor(rows).items()}
+        return {k: v.to(ctx.device) for k, v in self.processor(rows, randomize=train).items()}
 
     def loss(self, engine, batch: dict):
         return engine(**batch), {}

@@ -36,6 +36,7 @@ from torch import nn
 from empire.config import config_to_dict
 from empire.hands.representation import mirror_states, representation
 from empire.hands.state import load_two_hands
+from empire.images import as_rgb
 from empire.models.actor import Actor, Normaliser, pad_spans, save_actor
 from empire.train.engine import Task, WorkerContext, parameter_groups
 
@@ -133,11 +134,8 @@ def flip_row(row: dict) -> dict:
     """The horizontally mirrored window: image, depth-token grid, left/right words in caption
     and plans, and the states mirrored with the hands swapped (empire.hands.representation).
     The public code swaps the words of the instruction only; the plan names hands too."""
-    from empire.data.build import decode_jpeg
-
     out = dict(row)
-    image = decode_jpeg(row["image_jpeg"]) if isinstance(row["image_jpeg"], (bytes, bytearray)) else row["image_jpeg"]
-    out["image_jpeg"] = np.ascontiguousarray(np.asarray(image)[:, ::-1])
+    out["image_jpeg"] = np.ascontiguousarray(as_rgb(row["image_jpeg"])[:, ::-1])
     depth = np.asarray(row["depth_features"])
     grid = int(round(np.sqrt(depth.shape[0])))
     if grid * grid != depth.shape[0]:
@@ -275,10 +273,11 @@ class Stage2Task(Task):
                 out.append(torch.tensor(self.processor.tokenizer.encode(text, add_special_tokens=False)))
         return out
 
-    def planner_inputs(self, rows: list[dict]) -> tuple[dict, list | None]:
+    def planner_inputs(self, rows: list[dict], randomize: bool = False) -> tuple[dict, list | None]:
         """The planner's batch (with the annotated plans when L_plan is trained) and the plan ids
-        whose span conditions the actor (None for the caption-only prefix)."""
-        batch = self.processor(rows, with_plans=bool(self.stage.plan_loss_weight))
+        whose span conditions the actor (None for the caption-only prefix). `randomize`: random
+        caption templates (a planner trained here); a frozen planner sees inference's first."""
+        batch = self.processor(rows, with_plans=bool(self.stage.plan_loss_weight), randomize=randomize)
         batch = {k: v.to(self.device) for k, v in batch.items()}
         ids = None if self.stage.condition == "prefix" else [t.to(self.device) for t in self.plan_ids(rows)]
         return batch, ids
@@ -321,7 +320,7 @@ class Stage2Task(Task):
             batch["plan_hidden"], batch["plan_mask"] = self.condition(rows)
         batch = {k: v.to(self.device) for k, v in batch.items()}
         if train and self.trainable:  # H is computed inside the model, with gradients
-            batch["planner_batch"], batch["plan_ids"] = self.planner_inputs(rows)
+            batch["planner_batch"], batch["plan_ids"] = self.planner_inputs(rows, randomize=True)
         return batch
 
     def loss(self, engine, batch: dict):
@@ -362,7 +361,7 @@ class Stage2Task(Task):
     def export(self, module, out: Path) -> None:
         """The actor bundle; with a trainable planner also the planner it was trained with
         (OUT/planner), whose fingerprint the actor then names."""
-        from empire.data.plan_cache import planner_fingerprint
+        from empire.models.bundle import planner_fingerprint
 
         planner_bundle, fingerprint = self.planner_bundle, self.fingerprint
         if module.planner is not None:

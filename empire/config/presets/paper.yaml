@@ -5,6 +5,7 @@ data:
   target_fps: 12
   window_frames: 150        # 5 s at 30 fps
   future_frames: 60         # 5 s at 12 fps
+  window_stride_frames: 0   # 0: non-overlapping (the paper's text); 5: the public code's grid
   min_hand_confidence: 0.5
   episode_gap_frames: 15
   max_camera_step_m: 0.25
@@ -25,7 +26,9 @@ planner:
   depth_encoder: depth-anything/DA3METRIC-LARGE     # Depth Anything 3, metric, large
   depth_feature_dim: 1024
   depth_grid: 16
-  max_plan_tokens: 96
+  max_plan_tokens: 96        # generation's limit only: training targets are uncut
+  max_target_tokens: 0
+  caption_template: plain    # or instruction: the public code's 5 templates (random in training)
   # paligemma2-3b-mix-224 (Gemma-2-2B + SigLIP-So400m/14), used when built without a checkpoint.
   vocab_size: 257216
   text_hidden_size: 2304
@@ -68,6 +71,8 @@ stage1:                     # Learn to Plan: 1 epoch, constant lr 1e-5, 64 = 2 x
   eval_windows: 4
   final_eval_windows: 256
   cache_shard: false
+  adapter_lr: 1.0e-4         # the depth mapper and FoV encoder (public code); the VLM at lr
+  no_decay_1d: true          # no weight decay on biases and 1-D weights (public code)
   resources: {workers: 8, cpus: 1.0, gpus: 1}   # 8x A40
 stage2:                     # Learn to Act: 4 epochs, lr 1e-4, 64 = 4 x 2 x 8, planner frozen
   epochs: 4

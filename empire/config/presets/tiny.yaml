@@ -22,7 +22,7 @@ planner:
   depth_encoder: ""
   depth_feature_dim: 32
   depth_grid: 4
-  # A small Gemma-2 / SigLIP pair, random-initialised (empire.models.tiny), BPE tokenizer.
+  # A small Gemma-2 / SigLIP pair, random-initialised (empire.standins.planner), BPE tokenizer.
   vocab_size: 1024
   text_hidden_size: 128
   text_intermediate_size: 256

@@ -4,7 +4,7 @@ It is saved in the layout of a real PaliGemma checkpoint (`config.json`, `model.
 tokenizer files, `preprocessor_config.json`), so Stage I starts from it through the same
 `Planner.from_base(path_or_id)` that loads `google/paligemma2-3b-mix-224`. Its architecture
 comes from the planner config (the `tiny` preset); its tokenizer is a byte-level BPE trained on
-the synthetic data's captions and plans (`empire.models.tokenizer`).
+the synthetic data's captions and plans (`empire.standins.tokenizer`).
 """
 
 from __future__ import annotations
@@ -13,15 +13,15 @@ import json
 from pathlib import Path
 
 from empire.config.schema import PlannerConfig
-from empire.models.planner import SIGLIP_MEAN, SIGLIP_STD, vlm_config
+from empire.data.synthetic import text_corpus
+from empire.models.planner import vlm_config
+from empire.models.processor import SIGLIP_MEAN, SIGLIP_STD
+from empire.standins.tokenizer import build_plan_tokenizer
 
 
 def save_tiny_paligemma(out: Path | str, cfg: PlannerConfig, seed: int = 0) -> Path:
     import torch
     from transformers import PaliGemmaForConditionalGeneration
-
-    from empire.data.synthetic import text_corpus
-    from empire.models.tokenizer import build_plan_tokenizer
 
     out = Path(out)
     if (out / "config.json").exists():
@@ -46,11 +46,3 @@ def base_checkpoint(cfg, out: Path, base: str | None = None) -> str:
     if base or cfg.planner.pretrained:
         return str(base or cfg.planner.pretrained)
     return str(save_tiny_paligemma(Path(out) / "base", cfg.planner, seed=cfg.train.seed))
-
-
-def text_width(base: str, cfg: PlannerConfig) -> int:
-    """The decoder width of a base checkpoint folder (its config.json), else the config's."""
-    config = Path(base) / "config.json"
-    if config.exists():
-        return int(json.loads(config.read_text())["text_config"]["hidden_size"])
-    return cfg.text_hidden_size
