@@ -11,6 +11,8 @@ from __future__ import annotations
 import functools
 import sys
 
+from empire.config import ConfigError
+
 
 class UserError(ValueError):
     """The inputs do not fit together; the message names them and the fix."""
@@ -20,8 +22,6 @@ def user_errors(job: str):
     def wrap(main):
         @functools.wraps(main)
         def run(*args, **kwargs):
-            from empire.config import ConfigError
-
             try:
                 return main(*args, **kwargs)
             except (UserError, ConfigError) as e:

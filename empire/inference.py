@@ -35,10 +35,13 @@ from empire.config import HandsConfig
 from empire.config.loader import build_dataclass
 from empire.data.plan_cache import STAGE_SCHEMA, records_to_table
 from empire.data.schema import predict_or_quarantine
+from empire.depth import DepthFeatureEncoder
 from empire.device import device_and_dtype
 from empire.eval.motion import medoid
+from empire.hands.fit import HandFitter, states_from_joints
+from empire.hands.mano import load_mano
 from empire.hands.representation import representation
-from empire.hands.state import state_to_joints
+from empire.hands.state import load_two_hands, state_to_joints
 from empire.images import as_rgb
 from empire.models.actor import load_actor, pad_spans
 from empire.models.bundle import planner_fingerprint
@@ -163,7 +166,6 @@ class Acting:
         if joints:
             if self.fitter is None:
                 raise ValueError("observations give the current hands as joints, but no MANO fitter was loaded")
-            from empire.hands.fit import states_from_joints
 
             fitted, _ = states_from_joints(self.fitter, np.stack([rows[i]["state_joints"] for i in joints]),
                                            valid[joints])
@@ -258,8 +260,6 @@ def load_planning(planner_bundle: str | Path, actor_bundle: str | Path, depth_mo
     decoder = PlanDecoder.load(planner_bundle, device, bf16)
     encoder = None
     if depth_model:
-        from empire.depth import DepthFeatureEncoder
-
         cfg = decoder.planner.cfg
         encoder = DepthFeatureEncoder(str(depth_model), cfg.depth_grid, cfg.depth_layer, decoder.device)
     return Planning(decoder, encoder, meta.get("condition_kind", "plan")), {"fingerprint": fingerprint, **meta}
@@ -267,9 +267,6 @@ def load_planning(planner_bundle: str | Path, actor_bundle: str | Path, depth_mo
 
 def load_acting(actor_bundle: str | Path, mano_dir: str | Path, device: torch.device | str = "cpu") -> Acting:
     """The actor half: the actor bundle, the two-hand MANO and a fitter for joint-given states."""
-    from empire.hands.fit import HandFitter
-    from empire.hands.mano import load_mano
-    from empire.hands.state import load_two_hands
 
     actor, normaliser = load_actor(actor_bundle, device)
     meta = json.loads((Path(actor_bundle) / "actor.json").read_text())

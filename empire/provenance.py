@@ -14,6 +14,8 @@ import json
 import os
 from pathlib import Path
 
+from empire.hands.mano import SIDE_FILES, find_mano_file
+
 HEAD_BYTES = 1 << 20
 
 
@@ -52,7 +54,6 @@ def asset(path_or_id: os.PathLike | str, pattern: str = "*") -> dict:
 
 def mano_asset(mano_dir: os.PathLike | str) -> dict:
     """The MANO model as used: only the two hand files count (a folder may hold other things)."""
-    from empire.hands.mano import SIDE_FILES, find_mano_file
 
     files = {side: find_mano_file(mano_dir, side) for side in SIDE_FILES}
     digest = hashlib.sha256("".join(fingerprint(files[s]) for s in sorted(files)).encode()).hexdigest()[:16]

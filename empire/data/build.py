@@ -20,7 +20,12 @@ from pathlib import Path
 import numpy as np
 
 from empire.config import DataConfig, HandsConfig
+from empire.data.egodex import fov_from_intrinsics, read_recording
 from empire.data.windows import windows_from_recording
+from empire.depth import DepthFeatureEncoder
+from empire.hands.fit import HandFitter, window_fit_inputs
+from empire.hands.mano import load_mano
+from empire.hands.state import hand_state, sample_states, state_to_joints
 from empire.images import decode_jpeg, encode_jpeg
 
 logger = logging.getLogger(__name__)
@@ -36,8 +41,6 @@ def _row(window_id: str, source: str, reason: str = "", payload: dict | None = N
 def window_rows(path: str, root: str, cfg: DataConfig) -> list[dict]:
     """Stage 1: one recording -> a row per window (observation image encoded) or per skip."""
     import cv2
-
-    from empire.data.egodex import fov_from_intrinsics, read_recording
 
     result = windows_from_recording(path, cfg, root=root)
     rows = [_row(s.window_id or "", s.source, s.reason) for s in result.skipped]
@@ -96,9 +99,6 @@ class FitStage:
     def __init__(self, mano_dir: str, hands_cfg: HandsConfig, threads: int = 0):
         import torch
 
-        from empire.hands.fit import HandFitter
-        from empire.hands.mano import load_mano
-
         if threads:
             torch.set_num_threads(threads)
         self.cfg = hands_cfg
@@ -106,9 +106,6 @@ class FitStage:
 
     def __call__(self, batch: dict) -> dict:
         import torch
-
-        from empire.hands.fit import window_fit_inputs
-        from empire.hands.state import hand_state, sample_states, state_to_joints
 
         batch = _as_lists(batch)
         keep, windows = _split_batch(batch)
@@ -140,8 +137,6 @@ class DepthStage:
 
     def __init__(self, encoder_path: str, grid: int, layer: int = -1, threads: int = 0):
         import torch
-
-        from empire.depth import DepthFeatureEncoder
 
         if threads:
             torch.set_num_threads(threads)

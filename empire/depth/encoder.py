@@ -23,6 +23,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from empire.errors import UserError
+
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 PATCH_SIZE = 14  # both backends: DINOv2 /14
@@ -40,7 +42,6 @@ def _local(path_or_id: str) -> Path:
 def check_depth_model(path_or_id: str, flag: str = "--depth-model") -> None:
     """Before any work: a local path that does not exist is the user's mistake; a hub id that is
     not in the local Hugging Face cache gets a warning (loading it needs the network)."""
-    from empire.errors import UserError
 
     path = Path(path_or_id).expanduser()
     if path.exists():

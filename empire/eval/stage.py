@@ -11,9 +11,10 @@ from __future__ import annotations
 import numpy as np
 import pyarrow as pa
 
+from empire.data.schema import predict_or_quarantine
 from empire.eval.motion import METRICS
 from empire.eval.predictions import ARRAYS, SCHEMA, STAGES, records_to_table, window_record
-from empire.inference import window_seed
+from empire.inference import PlanThenAct, window_seed
 
 STAGE_SCHEMA = SCHEMA.append(pa.field("error", pa.string()))
 INPUT_COLUMNS = ["window_id", "split", "task", "image_jpeg", "fov", "depth_features", "depth_shape", "caption",
@@ -25,8 +26,6 @@ class EvaluateStage:
                  steps: int | None = None, cfg_scale: float | None = None, seed: int = 0, use_gpu: bool = False,
                  bf16: bool = True, threads: int = 0):
         import torch
-
-        from empire.inference import PlanThenAct
 
         if threads:
             torch.set_num_threads(threads)
@@ -43,8 +42,6 @@ class EvaluateStage:
                 for i, row in enumerate(rows)]
 
     def __call__(self, table: pa.Table) -> pa.Table:
-        from empire.data.schema import predict_or_quarantine
-
         records = predict_or_quarantine(table.to_pylist(), self.predict, quarantined)
         table = records_to_table(records)
         return table.append_column("error", pa.array([r["error"] for r in records], pa.string()))

@@ -25,6 +25,7 @@ from empire.config import HandsConfig
 from empire.geometry import axis_angle_to_matrix_np, matrix_to_axis_angle_np
 from empire.hands.kinematics import NATIVE_ORDER, OPENPOSE_ORDER, ManoJoints, rodrigues, rotate
 from empire.hands.mano import FINGERTIP_VERTICES, MANO_TO_OPENPOSE, ManoModel
+from empire.hands.state import hand_state
 
 SIDES = ("left", "right")
 PALM_JOINTS = (0, 1, 5, 9, 13, 17)  # wrist and the five base joints: rigid, for initialisation
@@ -225,7 +226,6 @@ def states_from_joints(fitter: HandFitter, joints: np.ndarray, valid: np.ndarray
     Without an ARKit wrist transform the wrist frame is the camera frame moved to the wrist
     joint, so the fit's constant rotation is the hand's global orientation in the camera frame;
     the wrist translation is the given wrist joint. An absent hand gets a zero state."""
-    from empire.hands.state import hand_state
 
     joints = np.asarray(joints, np.float64)
     valid = np.asarray(valid, bool)

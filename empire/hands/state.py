@@ -16,6 +16,7 @@ import torch
 
 from empire.geometry import axis_angle_to_matrix_np, matrix_to_axis_angle_np, slerp_rotations
 from empire.hands.kinematics import ManoJoints
+from empire.hands.mano import load_mano
 
 STATE_DIM = 51
 
@@ -45,6 +46,5 @@ def state_to_joints(hands: ManoJoints, state: torch.Tensor) -> torch.Tensor:
 
 def load_two_hands(mano_dir: str, num_pca_comps: int = 15) -> ManoJoints:
     """The two-hand joints-only MANO (hand 0 = left) from a MANO folder (docs/HANDS.md)."""
-    from empire.hands.mano import load_mano
 
     return ManoJoints([load_mano(mano_dir, side) for side in ("left", "right")], num_pca_comps)

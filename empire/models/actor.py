@@ -27,9 +27,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from empire.config import ActorConfig
+from empire.config import ActorConfig, config_to_dict
+from empire.config.loader import build_dataclass
 from empire.hands.representation import Representation, representation
 from empire.models import flow_matching
+from empire.models.bundle import read_bundle_meta
 
 HORIZON = 60  # future frames at 12 fps: 5 s
 COMPONENT_NAMES = ("left_wrist", "left_fingers", "right_wrist", "right_fingers")
@@ -326,8 +328,6 @@ def save_actor(actor: Actor, out: Path | str, statistics: dict, config: dict | N
     planner fingerprint it was trained against) (docs/CHECKPOINTS.md)."""
     from safetensors.torch import save_file
 
-    from empire.config import config_to_dict
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     save_file({k: v.detach().contiguous().cpu() for k, v in actor.state_dict().items()}, str(out / "actor.safetensors"))
@@ -342,9 +342,6 @@ def save_actor(actor: Actor, out: Path | str, statistics: dict, config: dict | N
 def load_actor(path: Path | str, device: str | torch.device = "cpu") -> tuple[Actor, Normaliser]:
     """An actor bundle -> (actor in eval mode, its normaliser). Needs nothing else."""
     from safetensors.torch import load_file
-
-    from empire.config.loader import build_dataclass
-    from empire.models.bundle import read_bundle_meta
 
     path = Path(path)
     meta = read_bundle_meta(path, "actor", BUNDLE_FORMAT, BUNDLE_VERSION)

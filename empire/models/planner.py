@@ -30,9 +30,20 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from empire.config import config_to_dict
+from empire.config.loader import build_dataclass
 from empire.config.schema import PlannerConfig
+from empire.models.bundle import read_bundle_meta
 from empire.models.prefix import DepthMapper, FovEncoder, check_transformers, plan_loss, prefix_lm_mask
-from empire.models.processor import PLAN_CLOSE, SIGLIP_MEAN, SIGLIP_STD, PlannerProcessor, caption_templates, pad_ids
+from empire.models.processor import (
+    IMAGE_TOKEN,
+    PLAN_CLOSE,
+    SIGLIP_MEAN,
+    SIGLIP_STD,
+    PlannerProcessor,
+    caption_templates,
+    pad_ids,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -44,7 +55,6 @@ def vlm_config(cfg: PlannerConfig, tokenizer):
     """PaliGemma config from the planner config's architecture fields (random initialisation)."""
     from transformers import PaliGemmaConfig
 
-    from empire.standins.tokenizer import IMAGE_TOKEN
 
     if cfg.image_size % cfg.patch_size or (cfg.image_size // cfg.patch_size) ** 2 != cfg.num_image_tokens:
         raise ValueError(f"planner.image_size {cfg.image_size} / patch_size {cfg.patch_size} does not give "
@@ -319,8 +329,6 @@ class Planner(nn.Module):
                         config: dict | None = None, extra: dict | None = None) -> Path:
         from safetensors.torch import save_file
 
-        from empire.config import config_to_dict
-
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         self.vlm.save_pretrained(out / "vlm")
@@ -340,10 +348,6 @@ class Planner(nn.Module):
         """A saved planner bundle -> (planner, processor, statistics). Needs nothing else."""
         from safetensors.torch import load_file
         from transformers import PaliGemmaForConditionalGeneration
-
-        from empire.config.loader import build_dataclass
-
-        from empire.models.bundle import read_bundle_meta
 
         path = Path(path)
         meta = read_bundle_meta(path, "planner", BUNDLE_FORMAT, BUNDLE_VERSION,

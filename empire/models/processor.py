@@ -27,6 +27,7 @@ from empire.images import as_rgb
 
 PLAN_OPEN, PLAN_CLOSE = "<cot>", "</cot>"  # the plan delimiters; the span ends at PLAN_CLOSE
 SIGLIP_MEAN = SIGLIP_STD = (0.5, 0.5, 0.5)  # PaliGemma's image normalisation
+IMAGE_TOKEN = "<image>"  # PaliGemma's image placeholder token (the planner never emits it)
 
 PLAIN_TEMPLATES = ("{}\n",)
 INSTRUCTION_TEMPLATES = (  # the public code's COT_PROMPT_TEMPLATES, verbatim

@@ -13,8 +13,9 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
+from empire.models.processor import IMAGE_TOKEN  # PaliGemmaConfig needs an image token id
+
 SPECIAL_TOKENS = {"pad_token": "<pad>", "eos_token": "<eos>", "bos_token": "<bos>", "unk_token": "<unk>"}
-IMAGE_TOKEN = "<image>"  # PaliGemmaConfig needs an image token id; the planner never emits it
 
 
 def build_plan_tokenizer(corpus: Iterable[str], vocab_size: int, max_token_chars: int = 12):

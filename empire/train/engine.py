@@ -28,6 +28,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from empire.cluster import Demand, require
+from empire.config import config_to_dict
+from empire.data.schema import decode_row
+from empire.device import device_and_dtype
+from empire.errors import UserError
+from empire.tracking import mlflow_run, tracking_uri
+from empire.train.deepspeed import deepspeed_config
+
 logger = logging.getLogger("empire.train")
 STATE_FILE = "trainer_state.json"
 DS_TAG = "deepspeed"
@@ -104,8 +112,6 @@ class Task:
         user's mistake (it is never trained again): the fields that differ and the fix."""
         if not self.finished():
             return False
-        from empire.config import config_to_dict
-        from empire.errors import UserError
 
         saved = json.loads(self.bundle_meta().read_text()).get("config", {})
         now = config_to_dict(self.cfg)
@@ -140,8 +146,6 @@ def parameter_groups(named: list[tuple[str, Any]], lr: float, weight_decay: floa
 
 # --------------------------------------------------------------------------- the worker loop
 def arrow_rows(batch) -> list[dict]:
-    from empire.data.schema import decode_row
-
     return [decode_row(r) for r in batch.to_pylist()]
 
 
@@ -157,8 +161,6 @@ def worker_context(train, use_gpu: bool) -> WorkerContext:
     import ray.train
     import torch
 
-    from empire.device import device_and_dtype
-
     ctx = ray.train.get_context()
     rank, world = ctx.get_world_rank(), ctx.get_world_size()
     for key, value in {"RANK": rank, "LOCAL_RANK": ctx.get_local_rank(), "WORLD_SIZE": world}.items():
@@ -173,8 +175,6 @@ def train_loop_per_worker(loop: dict) -> None:
     import mlflow
     import ray.train
     import torch
-
-    from empire.train.deepspeed import deepspeed_config
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     task: Task = loop["task"]
@@ -339,8 +339,6 @@ def mlflow_run_id(task: Task, params: dict) -> str:
     """One MLflow run for the whole training, across resumptions (OUT/mlflow_run.json)."""
     import mlflow
 
-    from empire.tracking import mlflow_run, tracking_uri
-
     run_file = task.out / "mlflow_run.json"
     if run_file.exists():
         return json.loads(run_file.read_text())["run_id"]
@@ -357,8 +355,6 @@ def fit(task: Task, datasets: dict, params: dict) -> str:
     from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
     from ray.train.torch import TorchTrainer
 
-    from empire.tracking import tracking_uri
-
     run_id = mlflow_run_id(task, params)
     storage = task.out / "ray"
     resume = latest_checkpoint(storage / task.name)
@@ -370,7 +366,6 @@ def fit(task: Task, datasets: dict, params: dict) -> str:
     if not ray.is_initialized():
         ray.init(log_to_driver=True)
     # Before any work: workers that can never be placed would wait forever.
-    from empire.cluster import Demand, require
 
     require([Demand.of(resources, f"{task.name}.resources"),
               Demand(f"{task.name}'s data stream", 1, task.data_cpus)], f"jobs/{task.name}.py")

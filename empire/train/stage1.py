@@ -12,7 +12,11 @@ import json
 from pathlib import Path
 
 from empire.config import config_to_dict
-from empire.train.engine import Task, WorkerContext
+from empire.data.schema import load_windows
+from empire.data.synthetic import plan_catalogue
+from empire.eval.plans import chance_plans, plan_scores
+from empire.models.planner import Planner
+from empire.train.engine import Task, WorkerContext, parameter_groups
 
 TRAIN_COLUMNS = ["window_id", "split", "image_jpeg", "fov", "depth_features", "depth_shape", "caption", "plan"]
 
@@ -22,8 +26,6 @@ def split_files(dataset: Path, splits) -> list[str]:
 
 
 def held_out_rows(dataset: Path, cfg, limit: int | None = None) -> list[dict]:
-    from empire.data.schema import load_windows
-
     rows = [r for s in cfg.data.test_splits if (dataset / "windows" / s).exists()
             for r in load_windows(dataset, split=s, columns=TRAIN_COLUMNS)]
     return rows[:limit] if limit else rows
@@ -58,14 +60,10 @@ def is_synthetic(dataset: Path) -> bool:
 def score_plans(predicted: list[str], rows: list[dict], dataset: Path, cfg) -> dict:
     """Decoded held-out plans against the ground truth, beside the chance baseline (each window
     gets a random training plan); template and slot accuracy where the data are synthetic."""
-    from empire.data.schema import load_windows
-    from empire.eval.plans import chance_plans, plan_scores
 
     truth = [r["plan"] for r in rows]
     catalogue = None
     if is_synthetic(dataset):
-        from empire.data.synthetic import plan_catalogue
-
         catalogue = plan_catalogue()
     train_plans = [r["plan"] for s in cfg.data.train_splits if (dataset / "windows" / s).exists()
                    for r in load_windows(dataset, split=s, columns=["plan"])]
@@ -96,9 +94,6 @@ class Stage1Task(Task):
         return (self.bundle_path() / "planner.json").exists() and (self.out / "eval.json").exists()
 
     def build(self, ctx: WorkerContext):
-        from empire.models.planner import Planner
-        from empire.train.engine import parameter_groups
-
         planner, self.processor = Planner.from_base(self.base, self.cfg.planner, dtype=ctx.dtype)
         self.processor.rng.seed(self.cfg.train.seed + ctx.rank)  # each worker its own template draws
         if ctx.on_gpu and self.cfg.train.activation_checkpointing:
@@ -127,8 +122,6 @@ class Stage1Task(Task):
         if not self.eval_rows:
             return {}
         import mlflow
-
-        from empire.eval.plans import plan_scores
 
         predicted = self.decode(engine, self.eval_rows)
         if ctx.rank != 0:

@@ -34,10 +34,15 @@ import pyarrow.parquet as pq
 from torch import nn
 
 from empire.config import config_to_dict
+from empire.data.schema import decode_row
+from empire.eval.motion import aggregate, constant_pose_baseline, window_scores
 from empire.hands.representation import mirror_states, representation
 from empire.hands.state import load_two_hands
 from empire.images import as_rgb
+from empire.inference import trajectories
 from empire.models.actor import Actor, Normaliser, pad_spans, save_actor
+from empire.models.bundle import planner_fingerprint
+from empire.models.planner import Planner
 from empire.train.engine import Task, WorkerContext, parameter_groups
 
 WINDOW_COLUMNS = ["window_id", "split", "task", "image_jpeg", "fov", "depth_features", "depth_shape", "caption",
@@ -87,7 +92,6 @@ def join_batch(batch: dict, columns: list[str], with_hidden: bool) -> pa.Table:
 
 def joined_rows(pairs: list[dict], columns: list[str], with_hidden: bool, limit: int | None = None) -> list[dict]:
     """Decoded joined rows of some shard pairs, in order (the driver's held-out windows)."""
-    from empire.data.schema import decode_row
 
     rows: list[dict] = []
     for pair in pairs:
@@ -225,7 +229,6 @@ class Stage2Task(Task):
 
     def load_planner(self, ctx: WorkerContext):
         """The VLM: the Stage-I bundle, or (single stage) the base checkpoint with new adapters."""
-        from empire.models.planner import Planner
 
         if self.base:
             planner, processor = Planner.from_base(self.base, self.cfg.planner, dtype=ctx.dtype)
@@ -361,7 +364,6 @@ class Stage2Task(Task):
     def export(self, module, out: Path) -> None:
         """The actor bundle; with a trainable planner also the planner it was trained with
         (OUT/planner), whose fingerprint the actor then names."""
-        from empire.models.bundle import planner_fingerprint
 
         planner_bundle, fingerprint = self.planner_bundle, self.fingerprint
         if module.planner is not None:
@@ -410,8 +412,6 @@ class Stage2Task(Task):
         the constant pose; and the same actor sampled with the null condition."""
         import torch
 
-        from empire.eval.motion import aggregate, constant_pose_baseline, window_scores
-
         hands = load_two_hands(self.mano_dir, self.cfg.hands.num_pca_comps)
         k, sampling = self.cfg.eval.num_samples, self.cfg.eval  # the evaluation protocol's K, steps, guidance
         scores = {"plan": [], "null_condition": [], "constant_pose": []}
@@ -439,7 +439,6 @@ class Stage2Task(Task):
 
     def joints(self, hands, z, rows: list[dict]) -> np.ndarray:
         """Normalised samples (B, K, 60, 2d) -> 21 joints per hand (B, K, 60, 2, 21, 3), metres."""
-        from empire.inference import trajectories
 
         s0 = np.stack([r["states"][0] for r in rows])
         v0 = np.stack([r["valid"][0] for r in rows])
