@@ -133,3 +133,12 @@ def test_fingerprints_follow_the_content_not_the_name(tmp_path, mano_dir):
     shutil.copytree(mano_dir, copy)
     (copy / "README.txt").write_text("licence")
     assert mano_asset(copy)["fingerprint"] == mano_asset(mano_dir)["fingerprint"]
+
+
+def test_audit_names_a_missing_input(tmp_path):
+    missing = tmp_path / "nothing"
+    done = _job("audit.py", "sample", "--annotated", str(missing), "--data-root", str(tmp_path), "--out",
+                str(tmp_path / "audit"), "data.train_splits=[part1]")
+    _refused(done, "audit.py", f"--annotated {missing} does not exist", "jobs/annotate.py")
+    done = _job("audit.py", "score", "--sheet", str(missing / "sheet.csv"))
+    _refused(done, "audit.py", "does not exist", "jobs/audit.py sample")
