@@ -42,8 +42,7 @@ def main() -> None:
     ray.init(log_to_driver=False)
     results = {}
     for workers in (1, 2):
-        run_cfg = load_config("tiny", [*args.overrides, f"data.fit_workers={workers}",
-                                       f"data.recordings_per_shard={args.recordings}"])
+        run_cfg = load_config("tiny", [*args.overrides, f"data.fit_workers={workers}"])
         start = time.perf_counter()
         manifest = build(run_cfg, work / "egodex", work / f"out{workers}", str(work / "mano"), str(depth))
         seconds = time.perf_counter() - start

@@ -4,11 +4,13 @@
         --mano-dir /models/mano --depth-model /models/depth-anything-v2-metric-large [key=value ...]
     .venv/bin/ray job submit --working-dir . -- "$PWD/.venv/bin/python" jobs/build_dataset.py ...
 
-Pipeline per shard of recordings: read and window (tasks) -> MANO fit (actor pool, batched)
--> depth features (actor pool) -> Parquet under OUT/windows/<split>/shard-XXXXX.parquet.
-A finished shard leaves OUT/shards/shard-XXXXX.json (its counts and quarantine); a rerun skips
-those shards, so a killed build resumes where it stopped. At the end OUT/manifest.json and
-OUT/statistics.json are written (docs/DATA_SCHEMA.md).
+One streaming Ray Data execution over every recording not yet built: read and window (tasks)
+-> MANO fit (actor pool, batched, the model loaded once per actor) -> depth features (actor
+pool) -> parts written by the workers: OUT/windows/<split>/part-<id>.parquet, then
+OUT/parts/<id>.json, which marks the part's rows done. The driver sees one small row per part,
+never a window. A rerun skips what the summaries mark done, so a killed build resumes where it
+stopped, each window once. At the end OUT/manifest.json and OUT/statistics.json are written
+from the summaries (docs/DATA_SCHEMA.md).
 """
 
 from __future__ import annotations
@@ -21,21 +23,23 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
 
 from empire.cli import job_config, job_parser, start_ray  # noqa: E402
 from empire.config import config_to_dict, save_config  # noqa: E402
 from empire.data import list_recordings  # noqa: E402
 from empire.data.build import (  # noqa: E402
+    LAYOUT_VERSION,
     DepthStage,
     FitStage,
-    finish_rows,
+    PartWriter,
+    completion,
+    error_stats,
     normalisation_statistics,
-    shard_ranges,
+    read_parts,
     source_files,
     window_rows,
 )
-from empire.data.schema import SCHEMA_VERSION, encode_rows, load_windows, write_table  # noqa: E402
+from empire.data.schema import SCHEMA_VERSION  # noqa: E402
 
 from empire.cluster import Demand, require  # noqa: E402
 from empire.errors import UserError, user_errors  # noqa: E402
@@ -45,25 +49,34 @@ from empire.provenance import asset, config_with_assets, data_source, mano_asset
 logger = logging.getLogger("empire.build_dataset")
 
 
-def _run_shard(paths: list[Path], root: Path, cfg, mano_dir: str, depth_model: str) -> list[dict]:
+def _stream(todo: list[tuple[Path, frozenset]], root: Path, cfg, out: Path, mano_dir: str, depth_model: str):
+    """The whole build as one streaming Ray Data execution: actor pools that live for the run
+    (each loads its model once), parts written by the workers; yields one small row per part."""
     import ray
 
     data = cfg.data
-    ds = ray.data.from_items([{"path": str(p)} for p in paths], override_num_blocks=len(paths))
-    ds = ds.flat_map(lambda item: window_rows(item["path"], str(root), data), num_cpus=data.cpus_per_actor)
+    items = [{"path": str(p), "done": sorted(done)} for p, done in todo]
+    ds = ray.data.from_items(items, override_num_blocks=len(items))
+    ds = ds.flat_map(lambda item: window_rows(item["path"], str(root), data, frozenset(item["done"])),
+                     num_cpus=data.cpus_per_actor)
     ds = ds.map_batches(FitStage, fn_constructor_kwargs={"mano_dir": mano_dir, "hands_cfg": cfg.hands, "threads": 1},
-                        batch_size=data.fit_batch_windows, concurrency=data.fit_workers,
+                        batch_size=data.fit_batch_windows, compute=ray.data.ActorPoolStrategy(size=data.fit_workers),
                         num_cpus=data.cpus_per_actor, batch_format="numpy")
     ds = ds.map_batches(DepthStage, fn_constructor_kwargs={"encoder_path": depth_model, "grid": cfg.planner.depth_grid,
                                                            "layer": cfg.planner.depth_layer, "threads": 1},
-                        batch_size=16, concurrency=data.depth_workers, num_cpus=data.cpus_per_actor,
-                        batch_format="numpy")
-    return ds.take_all()
+                        batch_size=data.depth_batch_windows, compute=ray.data.ActorPoolStrategy(size=data.depth_workers),
+                        num_cpus=data.cpus_per_actor, batch_format="numpy")
+    ds = ds.map_batches(PartWriter, fn_constructor_kwargs={"out": str(out)}, batch_size=data.part_windows,
+                        compute=ray.data.ActorPoolStrategy(size=1), num_cpus=0, batch_format="numpy")
+    yield from ds.iter_rows()
 
 
 def build(cfg, data_root: Path, out: Path, mano_dir: str, depth_model: str) -> dict:
     """Build (or resume) the dataset; returns the manifest."""
     out.mkdir(parents=True, exist_ok=True)
+    if (out / "shards").is_dir():
+        raise UserError(f"{out} was built by an older version (shards/, one Ray Data execution per shard); "
+                        f"build into a new --out")
     provenance = {"source": data_source(data_root), "mano": mano_asset(mano_dir), "depth_encoder": asset(depth_model)}
     cfg = config_with_assets(cfg, provenance)
     save_config(cfg, out / "config.yaml")
@@ -75,37 +88,17 @@ def build(cfg, data_root: Path, out: Path, mano_dir: str, depth_model: str) -> d
                     ("data.fit_workers", "data.cpus_per_actor", "")),
              Demand("the depth pool", data.depth_workers, data.cpus_per_actor, 0,
                     ("data.depth_workers", "data.cpus_per_actor", ""))], "jobs/build_dataset.py")
-    shards_dir = out / "shards"
-    shards_dir.mkdir(exist_ok=True)
-    ranges = shard_ranges(len(paths), cfg.data.recordings_per_shard)
-    for index, (a, b) in enumerate(ranges):
-        marker = shards_dir / f"shard-{index:05d}.json"
-        shard_paths = paths[a:b]
-        names = [str(p.relative_to(data_root)) for p in shard_paths]
-        if marker.exists() and json.loads(marker.read_text())["recordings"] == names:
-            logger.info("shard %d/%d already written; skipped", index + 1, len(ranges))
-            continue
-        started = time.time()
-        rows = _run_shard(shard_paths, data_root, cfg, mano_dir, depth_model)
-        windows, quarantine, errors = finish_rows(rows)
-        by_split: dict[str, list[dict]] = {}
-        for w in windows:
-            by_split.setdefault(w["split"], []).append(w)
-        for split, split_rows in by_split.items():
-            write_table(encode_rows(split_rows), out / "windows" / split / f"shard-{index:05d}.parquet")
-        summary = {
-            "recordings": names,
-            "recordings_used": sorted({w["recording"] for w in windows}),
-            "windows": {s: len(r) for s, r in by_split.items()},
-            "quarantined": quarantine,
-            "fit_error_mm": {side: _error_stats(e) for side, e in errors.items()},
-            "fit_errors_sample": {side: np.concatenate(e).tolist()[:20000] if e else [] for side, e in errors.items()},
-            "seconds": time.time() - started,
-        }
-        marker.write_text(json.dumps(summary))
-        logger.info("shard %d/%d: %d recordings -> %d windows, %d quarantined (%.0f s)", index + 1, len(ranges),
-                    len(names), len(windows), len(quarantine), summary["seconds"])
-    return _write_manifest(cfg, data_root, out, paths, len(ranges), provenance)
+    complete, written = completion(read_parts(out))
+    todo = [(p, frozenset(written.get(str(p.relative_to(data_root)), ()))) for p in paths
+            if str(p.relative_to(data_root)) not in complete]
+    logger.info("%d recordings: %d already built; skipped, %d to build", len(paths), len(paths) - len(todo), len(todo))
+    started, windows, parts = time.time(), 0, 0
+    if todo:
+        for part in _stream(todo, data_root, cfg, out, mano_dir, depth_model):
+            parts, windows = parts + 1, windows + int(part["windows"])
+            logger.info("part %s written: %d windows, %d quarantined (%d windows in %d parts so far, %.0f s)",
+                        part["part"], part["windows"], part["quarantined"], windows, parts, time.time() - started)
+    return _write_manifest(cfg, data_root, out, paths, provenance)
 
 
 def recordings(data_root: Path) -> list[Path]:
@@ -125,34 +118,28 @@ def quarantine_line(counts: dict) -> str:
             f"{counts['spans_left_out']} frame spans in no episode")
 
 
-def _error_stats(errors: list[np.ndarray]) -> dict:
-    e = np.concatenate(errors) * 1000 if errors else np.zeros(0)
-    if not e.size:
-        return {"mean": None, "p95": None, "joints": 0}
-    return {"mean": float(e.mean()), "p95": float(np.percentile(e, 95)), "joints": int(e.size)}
-
-
-def _write_manifest(cfg, data_root: Path, out: Path, paths: list[Path], num_shards: int, provenance: dict) -> dict:
-    shards = [json.loads((out / "shards" / f"shard-{i:05d}.json").read_text()) for i in range(num_shards)]
+def _write_manifest(cfg, data_root: Path, out: Path, paths: list[Path], provenance: dict) -> dict:
+    """manifest.json and statistics.json from the parts on disk (this run's and earlier ones')."""
+    parts = read_parts(out)
     windows_by_split: dict[str, int] = {}
-    for s in shards:
-        for split, n in s["windows"].items():
-            windows_by_split[split] = windows_by_split.get(split, 0) + n
-    quarantined = [q for s in shards for q in s["quarantined"]]
-    errors = {side: [np.asarray(s["fit_errors_sample"][side]) for s in shards if s["fit_errors_sample"][side]]
-              for side in ("left", "right")}
+    for p in parts:
+        for split, ids in p["windows"].items():
+            windows_by_split[split] = windows_by_split.get(split, 0) + len(ids)
+    quarantined = sorted((q for p in parts for q in p["quarantined"]), key=lambda q: (q["source"], q["window_id"] or ""))
     windows_written = sum(windows_by_split.values())
     window_quarantine = [q for q in quarantined if q["window_id"]]
-    used = {r for s in shards for r in s["recordings_used"]}
+    used = {r for p in parts for r in p["recordings_used"]}
     # A whole-recording entry names a recording that gave no window (unreadable, no video, too
     # short); the others of a used recording are frame spans in no episode (nothing lost).
     whole = [q for q in quarantined if not q["window_id"]]
     manifest = {
         "schema_version": SCHEMA_VERSION,
+        "layout_version": LAYOUT_VERSION,
         "config": config_to_dict(cfg),
         "data_root": str(data_root.resolve()),  # absolute: read from other working directories
         "provenance": provenance,
         "source_files": source_files(paths, data_root),
+        "parts": len(parts),
         "counts": {
             "recordings_seen": len(paths),
             "recordings_used": len(used),
@@ -164,20 +151,16 @@ def _write_manifest(cfg, data_root: Path, out: Path, paths: list[Path], num_shar
             "recordings_quarantined": len({q["source"] for q in whole} - used),
             "spans_left_out": sum(1 for q in whole if q["source"] in used),
         },
-        "fit_error_mm": {side: _error_stats(e) for side, e in errors.items()},
+        "fit_error_mm": {side: error_stats([p["fit_error_mm"][side] for p in parts]) for side in ("left", "right")},
         "quarantined": quarantined,
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
 
     train = [s for s in cfg.data.train_splits if s in windows_by_split] or sorted(windows_by_split)
-    states, valid = [], []
-    for split in train:
-        for w in load_windows(out, split=split, columns=["states", "valid", "depth_shape"]):
-            states.append(w["states"])
-            valid.append(w["valid"])
-    if states:
-        statistics = {"splits": train, "windows": len(states),
-                      **normalisation_statistics(np.stack(states), np.stack(valid))}
+    moments = [p["moments"][s] for p in parts for s in train if s in p["moments"]]
+    if moments:
+        statistics = {"splits": train, "windows": sum(windows_by_split[s] for s in train),
+                      **normalisation_statistics(moments)}
         (out / "statistics.json").write_text(json.dumps(statistics, indent=2))
     return manifest
 

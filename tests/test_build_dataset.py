@@ -39,7 +39,7 @@ def data_root(tmp_path_factory, sample_root, tiny_config):
 def _build(data_root, out, mano_dir, depth_model, *extra, runner=None):
     cmd = runner or [sys.executable, str(JOB)]
     cmd = [*cmd, "--config", "tiny", "--data-root", str(data_root), "--out", str(out), "--mano-dir", str(mano_dir),
-           "--depth-model", str(depth_model), "data.recordings_per_shard=4", *extra]
+           "--depth-model", str(depth_model), *extra]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
     assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-4000:]
     return done
@@ -100,17 +100,77 @@ def test_build_counts_schema_statistics_and_resume(tmp_path, data_root, mano_dir
     assert np.array(statistics["action"]["mean"]).shape == (2, 51)
     assert (np.array(statistics["action"]["std"]) > 0).all()
 
-    # A rerun skips finished shards and rewrites nothing.
+    # The statistics are exact: the streamed sums give what one pass over every window gives.
+    train = [w for w in windows if w["split"] == "part1"]
+    for part, frames in (("state", slice(0, 1)), ("action", slice(1, None))):
+        x = np.stack([w["states"][frames] for w in train]).reshape(-1, 2, 51)
+        m = np.stack([w["valid"][frames] for w in train]).reshape(-1, 2)
+        for h in range(2):
+            np.testing.assert_allclose(statistics[part]["mean"][h], x[m[:, h], h].mean(0), rtol=1e-6, atol=1e-9)
+            np.testing.assert_allclose(statistics[part]["std"][h], np.maximum(x[m[:, h], h].std(0), 1e-6),
+                                       rtol=1e-5, atol=1e-9)
+    assert manifest["layout_version"] == 2 and manifest["parts"] == len(list((out / "parts").glob("*.json"))) > 1
+
+    # A rerun skips the recordings whose rows are all written and rewrites nothing.
     files = sorted((out / "windows").rglob("*.parquet"))
     before = {f: f.stat().st_mtime_ns for f in files}
     done = _build(root, out, mano_dir, depth_model)
-    assert done.stderr.count("already written; skipped") == 3
+    assert "9 recordings: 9 already built; skipped, 0 to build" in done.stderr
     assert {f: f.stat().st_mtime_ns for f in files} == before
-    # Losing one shard's marker (a run killed mid-shard) rebuilds that shard only.
-    (out / "shards" / "shard-00001.json").unlink()
+    # A part whose summary is lost (a run killed between the Parquet write and the summary) is
+    # deleted and its rows built again, once.
+    lost = sorted((out / "parts").glob("*.json"))[0]
+    lost_files = [out / f for f in json.loads(lost.read_text())["files"].values()]
+    lost.unlink()
     done = _build(root, out, mano_dir, depth_model)
-    assert done.stderr.count("already written; skipped") == 2
+    assert "an interrupted write" in done.stderr and " to build" in done.stderr
+    assert not any(f.exists() for f in lost_files) or all(f.stat().st_mtime_ns not in before.values() for f in lost_files)
+    ids = [w["window_id"] for w in load_windows(out, columns=["window_id"])]
+    assert len(ids) == len(set(ids)) == counts["windows_written"]
     assert json.loads((out / "manifest.json").read_text())["counts"] == counts
+
+
+def test_a_killed_build_resumes_with_every_window_once(tmp_path, data_root, mano_dir, depth_model):
+    import os
+    import signal
+    import time
+
+    root, annotations = data_root
+    out = tmp_path / "killed"
+    small = ["data.part_windows=2", "data.fit_batch_windows=2", "data.depth_batch_windows=2"]  # parts one by one
+    cmd = [sys.executable, str(JOB), "--config", "tiny", "--data-root", str(root), "--out", str(out), "--mano-dir",
+           str(mano_dir), "--depth-model", str(depth_model), *small]
+    started = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                               start_new_session=True)
+    deadline = time.monotonic() + 600
+    while not list((out / "parts").glob("*.json")) and started.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+    os.killpg(started.pid, signal.SIGKILL)  # the job and the local Ray it started
+    started.wait()
+    assert not (out / "manifest.json").exists()  # killed mid-run
+    written = len(list((out / "parts").glob("*.json")))
+    assert written >= 1
+    done = _build(root, out, mano_dir, depth_model, *small)
+    assert " to build" in done.stderr
+    manifest = json.loads((out / "manifest.json").read_text())
+    ids = [w["window_id"] for w in load_windows(out, columns=["window_id"])]
+    assert len(ids) == len(set(ids)) == manifest["counts"]["windows_written"]
+    assert {i for i in ids if i.startswith("part1/")} == set(annotations)
+    assert manifest["counts"]["windows_by_split"] == {"part1": len(annotations), "sample": 2}
+    keys = [(q["source"], q["window_id"], q["reason"]) for q in manifest["quarantined"]]
+    assert len(keys) == len(set(keys))  # no quarantine entry twice either
+
+
+def test_fit_error_statistics_merge_exactly():
+    from empire.data.build import ERROR_BIN_MM, error_stats, error_summary
+
+    rng = np.random.default_rng(0)
+    errors = [rng.gamma(2.0, 0.0008, size=n) for n in (5000, 300, 12000)]  # metres
+    merged = error_stats([error_summary([e]) for e in errors])
+    whole = np.concatenate(errors) * 1000
+    assert merged["joints"] == whole.size and merged == error_stats([error_summary(errors)])
+    assert abs(merged["mean"] - whole.mean()) < 1e-9
+    assert abs(merged["p95"] - np.percentile(whole, 95)) <= ERROR_BIN_MM
 
 
 def test_ray_job_submit(tmp_path, data_root, mano_dir, depth_model, ray_head):

@@ -56,13 +56,15 @@ class DataConfig:
     # The stored observation image: resized to this width (aspect kept, intrinsics scaled), JPEG.
     observation_width: int = 640
     jpeg_quality: int = 90
-    # Dataset build (jobs/build_dataset.py): recordings per resumable shard, actor pool sizes,
-    # CPUs per actor (fractional, so read tasks keep a CPU on small machines), fit batch size.
-    recordings_per_shard: int = 64
+    # Dataset build (jobs/build_dataset.py, one streaming execution): windows per part the
+    # workers write (a Parquet file per split and a summary), actor pool sizes, CPUs per actor
+    # (fractional, so read tasks keep a CPU on small machines), fit batch size.
+    part_windows: int = 256
     fit_workers: int = 2
     depth_workers: int = 1
     cpus_per_actor: float = 1.0
     fit_batch_windows: int = 32
+    depth_batch_windows: int = 16
     train_splits: tuple[str, ...] = ("part1", "part2", "part3", "part4", "part5")
     test_splits: tuple[str, ...] = ("test",)
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)

@@ -1,22 +1,27 @@
 """The stages of the dataset build, as plain functions and callable classes (no Ray here).
 
-`jobs/build_dataset.py` composes them with Ray Data:
+`jobs/build_dataset.py` composes them into one streaming Ray Data execution:
 
     recording path --window_rows--> window rows --FitStage--> + MANO states --DepthStage--> + depth
-    features --finish_rows--> Parquet rows (empire.data.schema) and quarantine entries
+    features --PartWriter--> OUT/windows/<split>/part-<id>.parquet + OUT/parts/<id>.json
 
 Rows flowing between stages share one flat layout, so a batch is a dict of equal-length arrays:
-`window_id`, `source`, `reason` (empty unless quarantined) and `payload` (the pickled window
-dict; empty for a quarantined row). A quarantined row passes through every later stage as is,
-so counts in = windows out + quarantined.
+`window_id`, `source`, `reason` (empty unless quarantined), `payload` (the pickled window dict;
+empty for a quarantined row) and `total` (how many rows the row's recording gave: completion).
+A quarantined row passes through every later stage as is, so counts in = windows out +
+quarantined. The writers record completion themselves (docs/DATA_SCHEMA.md, "Parts"): a part's
+Parquet files, then its summary, each written to a temporary name and renamed.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import pickle
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from empire.config import DataConfig, HandsConfig
@@ -30,7 +35,7 @@ from empire.images import decode_jpeg, encode_jpeg
 
 logger = logging.getLogger(__name__)
 
-ROW_KEYS = ("window_id", "source", "reason", "payload")
+ROW_KEYS = ("window_id", "source", "reason", "payload", "total")
 
 
 def _row(window_id: str, source: str, reason: str = "", payload: dict | None = None) -> dict:
@@ -38,27 +43,42 @@ def _row(window_id: str, source: str, reason: str = "", payload: dict | None = N
             "payload": pickle.dumps(payload, protocol=5) if payload is not None else b""}
 
 
-def window_rows(path: str, root: str, cfg: DataConfig) -> list[dict]:
-    """Stage 1: one recording -> a row per window (observation image encoded) or per skip."""
-    import cv2
+def row_key(window_id: str, source: str, reason: str) -> str:
+    """What identifies a row across runs: its window id, or for a recording-level entry its
+    source and reason (so a resumed recording neither loses nor repeats one)."""
+    return window_id or f"{source}|{reason}"
 
+
+def window_rows(path: str, root: str, cfg: DataConfig, done: frozenset[str] | set[str] = frozenset()) -> list[dict]:
+    """Stage 1: one recording -> a row per window (observation image encoded) or per skip;
+    rows whose key is in `done` (written by an earlier, interrupted run) are left out."""
     result = windows_from_recording(path, cfg, root=root)
-    rows = [_row(s.window_id or "", s.source, s.reason) for s in result.skipped]
-    if not result.windows:
-        return rows
+    total = len(result.skipped) + len(result.windows)
+    rows = [_row(s.window_id or "", s.source, s.reason) for s in result.skipped
+            if row_key(s.window_id or "", s.source, s.reason) not in done]
+    todo = [w for w in result.windows if w.window_id not in done]
+    if todo:
+        rows += _observation_rows(path, result.source, todo, cfg)
+    for row in rows:
+        row["total"] = total
+    return rows
+
+
+def _observation_rows(path: str, source: str, windows: list, cfg: DataConfig) -> list[dict]:
+    rows = []
     with read_recording(path) as rec:
-        for w in result.windows:
+        for w in windows:
             try:
                 image = rec.frame(w.start_frame)
             except Exception as e:  # noqa: BLE001 - a bad frame quarantines its window only
-                rows.append(_row(w.window_id, result.source, f"observation frame {w.start_frame} unreadable: {e}"))
+                rows.append(_row(w.window_id, source, f"observation frame {w.start_frame} unreadable: {e}"))
                 continue
             scale = cfg.observation_width / image.shape[1]
             size = (cfg.observation_width, int(round(image.shape[0] * scale)))
             image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
             k = w.intrinsics.astype(np.float64).copy()
             k[:2] *= np.array([[size[0] / w.image_size[0]], [size[1] / w.image_size[1]]])
-            rows.append(_row(w.window_id, result.source, payload={
+            rows.append(_row(w.window_id, source, payload={
                 "window_id": w.window_id, "split": w.split, "task": w.task, "recording": w.recording,
                 "episode": w.episode, "start_frame": w.start_frame, "description": w.description,
                 "image_jpeg": encode_jpeg(image, cfg.jpeg_quality), "image_width": size[0], "image_height": size[1],
@@ -170,30 +190,133 @@ def finish_rows(rows: list[dict]) -> tuple[list[dict], list[dict], dict[str, lis
     return windows, quarantine, errors
 
 
-def normalisation_statistics(states: np.ndarray, valid: np.ndarray) -> dict:
-    """Gaussian statistics per state dimension (2 x 51) over valid frames.
+# --------------------------------------------------------------------------- statistics
+# Exact at any scale: sums and counts add up across parts; the p95 comes from a histogram of
+# 0.05 mm bins (its error is below half a bin), not from a sample.
+ERROR_BIN_MM, ERROR_BINS = 0.05, 4000  # 0-200 mm; larger errors fall in the last bin
 
-    `states` (N, 61, 2, 51), `valid` (N, 61, 2): the current state (frame 0) and the actions
-    (frames 1..60) get separate statistics, as a model normalises them separately.
-    """
-    def stats(x: np.ndarray, m: np.ndarray) -> dict:
-        x = x.reshape(-1, 2, 51)
-        m = m.reshape(-1, 2)
-        mean = np.zeros((2, 51))
-        std = np.ones((2, 51))
-        count = m.sum(0)
+
+def error_summary(errors: list[np.ndarray]) -> dict:
+    """Per-joint fit errors (m) of one part -> {count, sum_mm, histogram} (mergeable)."""
+    e = np.concatenate(errors) * 1000 if errors else np.zeros(0)
+    bins = np.minimum((e / ERROR_BIN_MM).astype(np.int64), ERROR_BINS - 1)
+    return {"count": int(e.size), "sum_mm": float(e.sum()), "histogram": np.bincount(bins, minlength=ERROR_BINS).tolist()}
+
+
+def error_stats(summaries: list[dict]) -> dict:
+    """Merged error summaries -> the manifest's {mean, p95, joints}."""
+    count = sum(s["count"] for s in summaries)
+    if not count:
+        return {"mean": None, "p95": None, "joints": 0}
+    histogram = np.sum([s["histogram"] for s in summaries], axis=0)
+    bin_95 = int(np.searchsorted(np.cumsum(histogram), 0.95 * count))
+    return {"mean": sum(s["sum_mm"] for s in summaries) / count, "p95": (bin_95 + 0.5) * ERROR_BIN_MM, "joints": count}
+
+
+def state_moments(states: np.ndarray, valid: np.ndarray) -> dict:
+    """`states` (N, 61, 2, 51), `valid` (N, 61, 2) -> mergeable sums over valid frames, for the
+    current state (frame 0) and the actions (frames 1..60) apart, as a model normalises them."""
+    def sums(x: np.ndarray, m: np.ndarray) -> dict:
+        x, m = x.reshape(-1, 2, 51).astype(np.float64), m.reshape(-1, 2).astype(np.float64)
+        return {"count": m.sum(0).tolist(), "sum": np.einsum("nh,nhd->hd", m, x).tolist(),
+                "sum_sq": np.einsum("nh,nhd->hd", m, x * x).tolist()}
+
+    return {"state": sums(states[:, 0], valid[:, 0]), "action": sums(states[:, 1:], valid[:, 1:])}
+
+
+def normalisation_statistics(moments: list[dict]) -> dict:
+    """Merged `state_moments` -> Gaussian statistics per state dimension (2 x 51), std floored at 1e-6."""
+    def stats(part: str) -> dict:
+        count = np.sum([m[part]["count"] for m in moments], axis=0)
+        total = np.sum([m[part]["sum"] for m in moments], axis=0)
+        total_sq = np.sum([m[part]["sum_sq"] for m in moments], axis=0)
+        mean, std = np.zeros((2, 51)), np.ones((2, 51))
         for h in range(2):
             if count[h]:
-                mean[h] = x[m[:, h], h].mean(0)
-                std[h] = np.maximum(x[m[:, h], h].std(0), 1e-6)
+                mean[h] = total[h] / count[h]
+                std[h] = np.maximum(np.sqrt(np.maximum(total_sq[h] / count[h] - mean[h] ** 2, 0.0)), 1e-6)
         return {"mean": mean.tolist(), "std": std.tolist(), "count": count.tolist()}
 
-    return {"state": stats(states[:, 0], valid[:, 0]), "action": stats(states[:, 1:], valid[:, 1:]),
+    return {"state": stats("state"), "action": stats("action"),
             "layout": "per hand (0 = left, 1 = right) x 51 (docs/DATA_SCHEMA.md)"}
 
 
-def shard_ranges(num_recordings: int, per_shard: int) -> list[tuple[int, int]]:
-    return [(i, min(i + per_shard, num_recordings)) for i in range(0, num_recordings, per_shard)]
+# --------------------------------------------------------------------------- parts
+PARTS_DIR = "parts"
+LAYOUT_VERSION = 2  # the dataset folder's: 1 had shards/ (one execution per shard), 2 has parts/
+
+
+class PartWriter:
+    """Stage 4 (Ray Data tasks): a batch of final rows -> one part, written by the worker.
+
+    `OUT/windows/<split>/part-<id>.parquet` per split present, then `OUT/parts/<id>.json`: the
+    rows' keys per recording (with the recording's row total), the quarantine entries, the fit
+    error summary and the state moments per split. The summary is written last and is what
+    marks the part done: a crash before it leaves Parquet files that the next run deletes.
+    `<id>` is a digest of the part's row keys, so a part's name follows from its content.
+    Returns one small row per part (the driver's progress, never the windows).
+    """
+
+    def __init__(self, out: str):
+        self.out = Path(out)
+
+    def __call__(self, batch: dict) -> dict:
+        from empire.data.schema import encode_rows, write_table
+
+        rows = [{k: batch[k][i] for k in ROW_KEYS} for i in range(len(batch["window_id"]))]
+        keys = sorted(row_key(r["window_id"], r["source"], r["reason"]) for r in rows)
+        part = hashlib.sha256("\n".join(keys).encode()).hexdigest()[:16]
+        windows, quarantine, errors = finish_rows(rows)
+        by_split: dict[str, list[dict]] = {}
+        for w in windows:
+            by_split.setdefault(w["split"], []).append(w)
+        files = {}
+        for split, split_rows in sorted(by_split.items()):
+            files[split] = f"windows/{split}/part-{part}.parquet"
+            write_table(encode_rows(split_rows), self.out / files[split])
+        recordings: dict[str, dict] = {}
+        for r in rows:
+            entry = recordings.setdefault(str(r["source"]), {"total": int(r["total"]), "keys": []})
+            entry["keys"].append(row_key(r["window_id"], r["source"], r["reason"]))
+        summary = {
+            "part": part, "files": files, "windows": {s: [w["window_id"] for w in v] for s, v in by_split.items()},
+            "recordings": recordings, "recordings_used": sorted({w["recording"] for w in windows}),
+            "quarantined": quarantine, "fit_error_mm": {side: error_summary(e) for side, e in errors.items()},
+            "moments": {s: state_moments(np.stack([w["states"] for w in v]), np.stack([w["valid"] for w in v]))
+                        for s, v in by_split.items()},
+        }
+        target = self.out / PARTS_DIR / f"{part}.json"
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(summary))
+        tmp.replace(target)
+        return {"part": np.array([part]), "windows": np.array([len(windows)]), "quarantined": np.array([len(quarantine)]),
+                "recordings": np.array([len(recordings)])}
+
+
+def read_parts(out: Path) -> list[dict]:
+    """The finished parts of a dataset folder; Parquet files no summary names (a run killed
+    between the two writes) and temporary files are deleted, so their rows are built again."""
+    out = Path(out)
+    parts = [json.loads(p.read_text()) for p in sorted((out / PARTS_DIR).glob("*.json"))]
+    named = {f for p in parts for f in p["files"].values()}
+    for f in list((out / "windows").glob("*/*.parquet")) + list(out.glob("windows/*/*.tmp")) + \
+            list((out / PARTS_DIR).glob("*.tmp")):
+        if f.suffix == ".tmp" or str(f.relative_to(out)) not in named:
+            logger.warning("deleting %s: an interrupted write (its rows are built again)", f)
+            f.unlink()
+    return parts
+
+
+def completion(parts: list[dict]) -> tuple[set[str], dict[str, set[str]]]:
+    """(recordings whose rows are all written, the row keys written per recording)."""
+    written: dict[str, set[str]] = {}
+    totals: dict[str, int] = {}
+    for p in parts:
+        for source, entry in p["recordings"].items():
+            written.setdefault(source, set()).update(entry["keys"])
+            totals[source] = entry["total"]
+    return {s for s, keys in written.items() if len(keys) >= totals[s]}, written
 
 
 def source_files(paths: list[Path], root: Path) -> list[dict]:

@@ -2,7 +2,7 @@
 inherit: paper
 data:
   observation_width: 256
-  recordings_per_shard: 2
+  part_windows: 8            # several parts even on the demo: resume is exercised
   fit_workers: 1
   depth_workers: 1
   cpus_per_actor: 0.5
@@ -56,6 +56,7 @@ stage1:
   eval_windows: 4
   final_eval_windows: 0
   cache_shard: true
+  adapter_lr: 1.0e-2        # the public code's ratio: the depth mapper and FoV encoder at 10 x lr
   resources: {workers: 2, cpus: 0.5, gpus: 0}   # 2 workers on 2 cores still leave Ray Data its read tasks
 stage2:
   epochs: 1000
