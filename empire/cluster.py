@@ -37,6 +37,30 @@ class Demand:
 
 
 
+# What each job asks Ray for at once, from its config: the one place the jobs (and the
+# cluster-config test, tests/test_cluster.py) read it from. The training stages' data stream
+# tasks: Stage I reads Parquet (1 CPU), Stage II joins windows and plans (0.25 CPU).
+DATA_STREAM_CPUS = {"stage1": 1.0, "stage2": 0.25}
+
+
+def job_demands(job: str, cfg) -> list[Demand]:
+    """`job` is a script name under jobs/ without `.py` (build_dataset, stage1, stage2, plan_cache, evaluate)."""
+    if job == "build_dataset":
+        d = cfg.data
+        return [Demand("the read tasks", 1, d.cpus_per_actor, 0, ("", "data.cpus_per_actor", "")),
+                Demand("the MANO fit pool", d.fit_workers, d.cpus_per_actor, 0,
+                       ("data.fit_workers", "data.cpus_per_actor", "")),
+                Demand("the depth pool", d.depth_workers, d.cpus_per_actor, d.depth_gpus,
+                       ("data.depth_workers", "data.cpus_per_actor", "data.depth_gpus"))]
+    if job in DATA_STREAM_CPUS:
+        return [Demand.of(getattr(cfg, job).resources, f"{job}.resources"),
+                Demand(f"{job}'s data stream", 1, DATA_STREAM_CPUS[job])]
+    if job in ("plan_cache", "evaluate"):
+        section = "plan_cache" if job == "plan_cache" else "eval"
+        return [Demand.of(getattr(cfg, section).resources, f"{section}.resources"), Demand("the read tasks", 1, 1.0)]
+    raise ValueError(f"no resource demands known for job {job!r}")
+
+
 def _nodes() -> list[dict[str, float]]:
     import ray
 
@@ -45,7 +69,19 @@ def _nodes() -> list[dict[str, float]]:
 
 def require(demands: list[Demand], job: str) -> None:
     """Refuse (InsufficientResources) when `demands`, all at once, cannot fit the alive nodes."""
-    nodes = _nodes()
+    problems = misfits(demands, _nodes())
+    if not problems:
+        return
+    message = "; ".join(problems)
+    if os.environ.get("EMPIRE_WAIT_FOR_RESOURCES") == "1":
+        logger.warning("%s: %s; waiting for the cluster to grow (EMPIRE_WAIT_FOR_RESOURCES=1)", job, message)
+        return
+    raise InsufficientResources(message + " (or set EMPIRE_WAIT_FOR_RESOURCES=1 where the cluster autoscales)")
+
+
+def misfits(demands: list[Demand], nodes: list[dict[str, float]]) -> list[str]:
+    """Why `demands`, all at once, cannot be placed on `nodes` (Ray resource dicts), with the
+    overrides that would fit; empty when they fit. Also checks a cluster config before it exists."""
     total_cpu = sum(n.get("CPU", 0.0) for n in nodes)
     total_gpu = sum(n.get("GPU", 0.0) for n in nodes)
     cpus = sum(d.count * d.cpus for d in demands)
@@ -83,10 +119,4 @@ def require(demands: list[Demand], job: str) -> None:
         hint = f"; for example {' '.join(fits)}" if fits else ""
         problems.append(f"it asks {asks} = {cpus:g} CPU, {gpus:g} GPU at once; the cluster has {total_cpu:g} CPU, "
                         f"{total_gpu:g} GPU{hint}")
-    if not problems:
-        return
-    message = "; ".join(problems)
-    if os.environ.get("EMPIRE_WAIT_FOR_RESOURCES") == "1":
-        logger.warning("%s: %s; waiting for the cluster to grow (EMPIRE_WAIT_FOR_RESOURCES=1)", job, message)
-        return
-    raise InsufficientResources(message + " (or set EMPIRE_WAIT_FOR_RESOURCES=1 where the cluster autoscales)")
+    return problems

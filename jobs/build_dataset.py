@@ -41,7 +41,7 @@ from empire.data.build import (  # noqa: E402
 )
 from empire.data.schema import SCHEMA_VERSION  # noqa: E402
 
-from empire.cluster import Demand, require  # noqa: E402
+from empire.cluster import job_demands, require  # noqa: E402
 from empire.errors import UserError, user_errors  # noqa: E402
 from empire.tracking import flatten, mlflow_run  # noqa: E402
 from empire.provenance import asset, config_with_assets, data_source, mano_asset  # noqa: E402
@@ -63,9 +63,10 @@ def _stream(todo: list[tuple[Path, frozenset]], root: Path, cfg, out: Path, mano
                         batch_size=data.fit_batch_windows, compute=ray.data.ActorPoolStrategy(size=data.fit_workers),
                         num_cpus=data.cpus_per_actor, batch_format="numpy")
     ds = ds.map_batches(DepthStage, fn_constructor_kwargs={"encoder_path": depth_model, "grid": cfg.planner.depth_grid,
-                                                           "layer": cfg.planner.depth_layer, "threads": 1},
+                                                           "layer": cfg.planner.depth_layer, "threads": 1,
+                                                           "use_gpu": data.depth_gpus > 0},
                         batch_size=data.depth_batch_windows, compute=ray.data.ActorPoolStrategy(size=data.depth_workers),
-                        num_cpus=data.cpus_per_actor, batch_format="numpy")
+                        num_cpus=data.cpus_per_actor, num_gpus=data.depth_gpus, batch_format="numpy")
     ds = ds.map_batches(PartWriter, fn_constructor_kwargs={"out": str(out)}, batch_size=data.part_windows,
                         compute=ray.data.ActorPoolStrategy(size=1), num_cpus=0, batch_format="numpy")
     yield from ds.iter_rows()
@@ -81,13 +82,8 @@ def build(cfg, data_root: Path, out: Path, mano_dir: str, depth_model: str) -> d
     cfg = config_with_assets(cfg, provenance)
     save_config(cfg, out / "config.yaml")
     paths = recordings(data_root)
-    start_ray(progress_bars=True)
-    data = cfg.data  # the read tasks, the fit pool and the depth pool run at once
-    require([Demand("the read tasks", 1, data.cpus_per_actor, 0, ("", "data.cpus_per_actor", "")),
-             Demand("the MANO fit pool", data.fit_workers, data.cpus_per_actor, 0,
-                    ("data.fit_workers", "data.cpus_per_actor", "")),
-             Demand("the depth pool", data.depth_workers, data.cpus_per_actor, 0,
-                    ("data.depth_workers", "data.cpus_per_actor", ""))], "jobs/build_dataset.py")
+    start_ray(progress_bars=True)  # the read tasks, the fit pool and the depth pool run at once
+    require(job_demands("build_dataset", cfg), "jobs/build_dataset.py")
     complete, written = completion(read_parts(out))
     todo = [(p, frozenset(written.get(str(p.relative_to(data_root)), ()))) for p in paths
             if str(p.relative_to(data_root)) not in complete]

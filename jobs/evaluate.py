@@ -33,7 +33,7 @@ import pyarrow.parquet as pq  # noqa: E402
 
 from empire.cli import job_config, job_parser, start_ray  # noqa: E402
 from empire.config import save_config  # noqa: E402
-from empire.cluster import Demand, require  # noqa: E402
+from empire.cluster import job_demands, require  # noqa: E402
 from empire.errors import UserError, user_errors  # noqa: E402
 from empire.models.bundle import planner_fingerprint  # noqa: E402
 from empire.data.schema import write_table  # noqa: E402
@@ -148,7 +148,7 @@ def evaluate(cfg, dataset: Path, planner: Path, actor: Path, mano_dir: str, out:
             continue
         start_ray()
         if not checked:  # once, before the first shard that needs the pool
-            require([Demand.of(resources, "eval.resources"), Demand("the read tasks", 1, 1.0)], "jobs/evaluate.py")
+            require(job_demands("evaluate", cfg), "jobs/evaluate.py")
             checked = True
         started = time.time()
         table = _run_shard(shard, cfg, stage)

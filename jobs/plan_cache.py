@@ -40,7 +40,7 @@ from empire.inference import PlanStage  # noqa: E402
 from empire.models.bundle import planner_fingerprint  # noqa: E402
 from empire.tracking import mlflow_run  # noqa: E402
 
-from empire.cluster import Demand, require  # noqa: E402
+from empire.cluster import job_demands, require  # noqa: E402
 from empire.errors import UserError, user_errors  # noqa: E402
 
 logger = logging.getLogger("empire.plan_cache")
@@ -82,8 +82,7 @@ def plan_cache(cfg, dataset: Path, bundle: Path, out: Path) -> dict:
             raise UserError(f"{out} holds plans of planner {planner} ({marker}); this run's planner "
                              f"{bundle} is {fingerprint}: use a new --out")
     start_ray()
-    require([Demand.of(cfg.plan_cache.resources, "plan_cache.resources"), Demand("the read tasks", 1, 1.0)],
-            "jobs/plan_cache.py")
+    require(job_demands("plan_cache", cfg), "jobs/plan_cache.py")
     for index, shard in enumerate(shards):
         split = shard.parent.name
         marker = out / "shards" / split / f"{shard.stem}.json"

@@ -37,6 +37,7 @@ import pyarrow.parquet as pq  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
 from empire.cli import job_config, job_parser, start_ray  # noqa: E402
+from empire.cluster import DATA_STREAM_CPUS  # noqa: E402
 from empire.config import save_config  # noqa: E402
 from empire.errors import UserError, user_errors  # noqa: E402
 from empire.models.bundle import planner_fingerprint  # noqa: E402
@@ -175,7 +176,7 @@ def stage2(cfg, dataset: Path, planner: Path | None, out: Path, plans: Path | No
     start_ray(log_to_driver=True)
     train_ds = ray.data.from_items(pairs, override_num_blocks=len(pairs)).map_batches(
         join_batch, fn_kwargs={"columns": WINDOW_COLUMNS, "with_hidden": cached_hidden}, batch_size=1,
-        batch_format="numpy", num_cpus=0.25)
+        batch_format="numpy", num_cpus=DATA_STREAM_CPUS["stage2"])
     params = {"dataset": str(dataset), "plans": str(plans), "planner": str(planner or base),
               "planner_fingerprint": fingerprint, "planner_training": stage.planner,
               "condition": "prefix" if not with_plans else "cached H_plan" if cached_hidden else "re-encoded",

@@ -100,7 +100,7 @@ def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     before = mp4.stat().st_mtime_ns
     done = _run_demo(out, *overrides)
     assert "synthetic data already in" in done.stderr
-    assert "already written; skipped" in done.stderr
+    assert "3 recordings: 3 already built; skipped, 0 to build" in done.stderr
     assert mp4.stat().st_mtime_ns == before
     assert "Stage I already finished" in done.stderr
     assert "already cached; skipped" in done.stderr

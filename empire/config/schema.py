@@ -65,6 +65,7 @@ class DataConfig:
     cpus_per_actor: float = 1.0
     fit_batch_windows: int = 32
     depth_batch_windows: int = 16
+    depth_gpus: float = 0.0  # GPUs per depth actor (a GPU cluster: 1; the encoder then runs on it)
     train_splits: tuple[str, ...] = ("part1", "part2", "part3", "part4", "part5")
     test_splits: tuple[str, ...] = ("test",)
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)

@@ -155,12 +155,13 @@ class FitStage:
 class DepthStage:
     """Stage 3: depth features of each window's observation image."""
 
-    def __init__(self, encoder_path: str, grid: int, layer: int = -1, threads: int = 0):
+    def __init__(self, encoder_path: str, grid: int, layer: int = -1, threads: int = 0, use_gpu: bool = False):
         import torch
 
         if threads:
             torch.set_num_threads(threads)
-        self.encoder = DepthFeatureEncoder(encoder_path, grid=grid, layer=layer)
+        device = "cuda" if use_gpu and torch.cuda.is_available() else "cpu"
+        self.encoder = DepthFeatureEncoder(encoder_path, grid=grid, layer=layer, device=device)
 
     def __call__(self, batch: dict) -> dict:
         batch = _as_lists(batch)

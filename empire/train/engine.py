@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from empire.cluster import Demand, require
+from empire.cluster import job_demands, require
 from empire.config import config_to_dict
 from empire.data.schema import decode_row
 from empire.device import device_and_dtype
@@ -58,7 +58,6 @@ class Task:
     """What a stage supplies to the engine. Methods run on every worker unless they say not."""
 
     name = "task"  # also the Ray Train run name: OUT/ray/<name>/
-    data_cpus = 1.0  # what the task's Ray Data stream needs beside the workers (a read task's CPU)
 
     def __init__(self, cfg, out: Path):
         self.cfg, self.out = cfg, Path(out)
@@ -367,8 +366,7 @@ def fit(task: Task, datasets: dict, params: dict) -> str:
         ray.init(log_to_driver=True)
     # Before any work: workers that can never be placed would wait forever.
 
-    require([Demand.of(resources, f"{task.name}.resources"),
-              Demand(f"{task.name}'s data stream", 1, task.data_cpus)], f"jobs/{task.name}.py")
+    require(job_demands(task.name, task.cfg), f"jobs/{task.name}.py")
     trainer = TorchTrainer(
         train_loop_per_worker, train_loop_config=loop, datasets=datasets,
         scaling_config=ScalingConfig(num_workers=resources.workers, use_gpu=resources.use_gpu,

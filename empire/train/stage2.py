@@ -200,7 +200,6 @@ class Stage2Model(nn.Module):
 
 class Stage2Task(Task):
     name = "stage2"
-    data_cpus = 0.25  # the join tasks (jobs/stage2.py)
 
     def __init__(self, cfg, out: Path, planner_bundle: str, fingerprint: str | None, statistics: dict,
                  cached_hidden: bool, held_out: list[dict], mano_dir: str | None, plan_dim: int, base: str = "",
