@@ -4,7 +4,7 @@
 
 On the same synthetic recordings (tiny preset unless overridden), in one run, it measures:
 1. the fit + depth compute alone: FitStage and DepthStage called in this process, no Ray, on
-   every window (the work any build must do);
+   every window (the work any build must do), and apart the reading and windowing;
 2. one streaming execution (`jobs/build_dataset.py`'s `build`) over all recordings;
 3. the per-shard loop the build used to be: `--shards` executions one after another, each over
    its share of the recordings with its own actor pools (and model loads), emulated by building
@@ -50,10 +50,13 @@ def subset_root(root: Path, paths: list[Path], target: Path) -> Path:
     return target
 
 
-def compute_alone(cfg, root: Path, mano: Path, depth: Path) -> tuple[float, int]:
+def compute_alone(cfg, root: Path, mano: Path, depth: Path) -> tuple[float, float, int]:
+    """(seconds to read and window every recording, seconds of fit + depth, windows)."""
     import numpy as np
 
+    started = time.perf_counter()
     rows = [r for p in list_recordings(root) for r in window_rows(str(p), str(root), cfg.data)]
+    read = time.perf_counter() - started
     fit = FitStage(str(mano), cfg.hands, threads=1)
     enc = DepthStage(str(depth), cfg.planner.depth_grid, cfg.planner.depth_layer, threads=1)
     started = time.perf_counter()
@@ -61,7 +64,7 @@ def compute_alone(cfg, root: Path, mano: Path, depth: Path) -> tuple[float, int]
         batch = {k: np.array([r[k] for r in rows[start:start + cfg.data.fit_batch_windows]], dtype=object)
                  for k in ROW_KEYS}
         enc(fit(batch))
-    return time.perf_counter() - started, sum(1 for r in rows if not r["reason"])
+    return read, time.perf_counter() - started, sum(1 for r in rows if not r["reason"])
 
 
 def peak_rss(root: Path, out: Path, mano: Path, depth: Path, overrides: list[str]) -> float:
@@ -93,8 +96,9 @@ def main() -> None:
     print(f"[{len(paths)} synthetic recordings, tiny preset, fit_iterations={cfg.hands.fit_iterations}, "
           f"2 CPU cores; every build starts its own local Ray]")
 
-    alone, windows = compute_alone(cfg, root, work / "mano", depth)
-    print(f"fit + depth compute alone (no Ray, one process): {alone:.1f} s for {windows} windows")
+    read, alone, windows = compute_alone(cfg, root, work / "mano", depth)
+    print(f"fit + depth compute alone (no Ray, one process): {alone:.1f} s for {windows} windows; reading and "
+          f"windowing the recordings alone: {read:.1f} s")
 
     ray.init(log_to_driver=False)
     started = time.perf_counter()
@@ -125,9 +129,11 @@ def main() -> None:
            "all": peak_rss(root, work / "rss_all", work / "mano", depth, args.overrides)}
     print(f"driver peak RSS: {len(paths) // 4} recordings {rss['quarter']:.0f} MiB, {len(paths)} recordings "
           f"{rss['all']:.0f} MiB")
-    results = {"streaming_over_compute": streaming / alone, "per_shard_over_streaming": per_shard / streaming,
+    results = {"streaming_over_compute": streaming / alone, "streaming_over_read_and_compute": streaming / (read + alone),
+               "per_shard_over_streaming": per_shard / streaming,
                "fit_2_over_1": throughput[2] / throughput[1], "rss_all_over_quarter": rss["all"] / rss["quarter"]}
-    print(f"streaming / compute alone: {results['streaming_over_compute']:.2f}x (target <= 1.2)")
+    print(f"streaming / compute alone: {results['streaming_over_compute']:.2f}x (target <= 1.2); "
+          f"/ (read + compute, one after the other): {results['streaming_over_read_and_compute']:.2f}x")
     print(f"per-shard loop / streaming: {results['per_shard_over_streaming']:.2f}x")
     print(f"2 vs 1 fit actors: {results['fit_2_over_1']:.2f}x throughput")
     print(f"driver peak memory, all / a quarter of the recordings: {results['rss_all_over_quarter']:.2f}x "
