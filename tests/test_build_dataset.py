@@ -103,12 +103,12 @@ def test_build_counts_schema_statistics_and_resume(tmp_path, data_root, mano_dir
     # The statistics are exact: the streamed sums give what one pass over every window gives.
     train = [w for w in windows if w["split"] == "part1"]
     for part, frames in (("state", slice(0, 1)), ("action", slice(1, None))):
-        x = np.stack([w["states"][frames] for w in train]).reshape(-1, 2, 51)
+        x = np.stack([w["states"][frames] for w in train]).reshape(-1, 2, 51).astype(np.float64)
         m = np.stack([w["valid"][frames] for w in train]).reshape(-1, 2)
         for h in range(2):
-            np.testing.assert_allclose(statistics[part]["mean"][h], x[m[:, h], h].mean(0), rtol=1e-6, atol=1e-9)
+            np.testing.assert_allclose(statistics[part]["mean"][h], x[m[:, h], h].mean(0), rtol=1e-9, atol=1e-12)
             np.testing.assert_allclose(statistics[part]["std"][h], np.maximum(x[m[:, h], h].std(0), 1e-6),
-                                       rtol=1e-5, atol=1e-9)
+                                       rtol=1e-6, atol=1e-9)
     assert manifest["layout_version"] == 2 and manifest["parts"] == len(list((out / "parts").glob("*.json"))) > 1
 
     # A rerun skips the recordings whose rows are all written and rewrites nothing.
