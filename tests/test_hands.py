@@ -223,6 +223,25 @@ def test_fit_recovers_mano_generated_sequences(mano_dir):
     assert result.hand_pose.shape == (n, 2, t, 45) and result.joints.shape == (n, 2, t, 21, 3)
 
 
+def test_a_sequences_fit_does_not_depend_on_its_batch(mano_dir, sample_root):
+    """The build fits the windows in batches whose composition follows the cluster (one node or
+    two, which windows arrive together): each window's fit must come out the same, to the bit."""
+    cfg = load_config("paper")
+    fitter = HandFitter({s: load_mano(mano_dir, s) for s in ("left", "right")}, cfg.hands)
+    targets, masks = [], []
+    for path in [p for p, (frames, _) in SAMPLE_RECORDINGS.items() if frames >= 151][:3]:
+        with read_recording(sample_root / path) as rec:
+            transforms, confidence = rec.hand_transforms()[:151], rec.hand_confidence()[:151]
+        targets.append(np.moveaxis(wrist_frame_targets(transforms[..., :3, 3], transforms[:, :, 0]), 1, 0))
+        masks.append(np.moveaxis(confidence >= cfg.hands.min_joint_confidence, 1, 0))
+    targets, masks = np.stack(targets), np.stack(masks)
+    together = fitter.fit(targets, masks, iterations=100)  # the divergence showed within 100
+    for part in (slice(0, 1), slice(1, 3), slice(2, 3)):
+        alone = fitter.fit(targets[part], masks[part], iterations=100)
+        for name in ("wrist_to_mano", "pca", "hand_pose", "joints", "error", "final_loss"):
+            np.testing.assert_array_equal(getattr(alone, name), getattr(together, name)[part], err_msg=name)
+
+
 def test_fit_on_real_recordings_and_hand_state(mano_dir, sample_root):
     cfg = load_config("paper")
     fitter = HandFitter({s: load_mano(mano_dir, s) for s in ("left", "right")}, cfg.hands)

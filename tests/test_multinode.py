@@ -83,8 +83,8 @@ def test_the_build_and_stage1_run_on_both_nodes(tmp_path, two_nodes, synthetic_r
     for window_id, w in here.items():
         np.testing.assert_array_equal(w["valid"], single[window_id]["valid"])
         # The MANO fit runs per batch of windows, and which windows share a batch differs with
-        # the placement: a few finger angles move by up to ~5e-4 rad (measured: 6 of 6222 values).
-        np.testing.assert_allclose(w["states"], single[window_id]["states"], atol=1e-3)
+        # the placement; a window's fit does not depend on it (tests/test_hands.py).
+        np.testing.assert_array_equal(w["states"], single[window_id]["states"])
         np.testing.assert_array_equal(w["depth_features"], single[window_id]["depth_features"])
     counts = json.loads((out / "manifest.json").read_text())["counts"]
     assert counts == json.loads((built_dataset / "manifest.json").read_text())["counts"]

@@ -85,6 +85,46 @@ def _swing(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return axis_angle_to_matrix_np(rotvec)
 
 
+# The fit of a sequence must not depend on which sequences share its batch (a dataset built on
+# one node or two, in batches of any size, holds the same states). Adam amplifies last-bit
+# differences of a gradient into ~1e-4 rad, and autograd's own sums over broadcast or repeated
+# axes round differently with the batch's width, so the two sums over a batch-last axis in the
+# objective are written out, in a fixed order (tests/test_hands.py checks the invariance).
+class _PerFrame(torch.autograd.Function):
+    """(H, 3, 3, N) one rotation per sequence -> (H, 3, 3, N * T) one per frame; the backward
+    adds each sequence's T frame gradients with `sum(-1)` on a (.., N, T) view, which rounds
+    alike for every N (`repeat_interleave`'s and `expand`'s backward do not when N is 1)."""
+
+    @staticmethod
+    def forward(ctx, rotation, frames: int):
+        ctx.frames = frames
+        return rotation[..., None].expand(*rotation.shape, frames).reshape(*rotation.shape[:-1], -1)
+
+    @staticmethod
+    def backward(ctx, grad):
+        return grad.contiguous().view(*grad.shape[:-1], -1, ctx.frames).sum(-1), None
+
+
+class _TurnTargets(torch.autograd.Function):
+    """R^T x_j for one rotation per frame, R (H, 3, 3, B), and the joints x (H, J, 3, B) of that
+    frame; the backward adds the joints' gradients of R one joint after another (autograd's sum
+    over the broadcast joint axis rounds differently with B)."""
+
+    @staticmethod
+    def forward(ctx, rotation, x):
+        ctx.save_for_backward(x)
+        return rotate(rotation.transpose(-3, -2)[:, None], x)
+
+    @staticmethod
+    def backward(ctx, grad):
+        (x,) = ctx.saved_tensors
+        # d(R^T x)/dR: x g^T for each joint, summed over the joints.
+        total = x[:, 0, :, None, :] * grad[:, 0, None, :, :]
+        for j in range(1, x.shape[1]):
+            total.addcmul_(x[:, j, :, None, :], grad[:, j, None, :, :])
+        return total, None
+
+
 class HandFitter:
     """Fits MANO (left and right models) to 21-joint skeletons in their wrist frames."""
 
@@ -157,8 +197,8 @@ class HandFitter:
         """
         h, k, n, t = pca.shape
         joints = self.hands.joints_batch_last(self.hands.full_hand_pose_batch_last(pca.reshape(h, k, n * t)))
-        rotation = rodrigues(rotvec).repeat_interleave(t, dim=-1)  # (2, 3, 3, N * T)
-        target = rotate(rotation.transpose(-3, -2)[:, None], x) + self.hands.rest_joints[:, :1, :, None]
+        rotation = _PerFrame.apply(rodrigues(rotvec), t)  # (2, 3, 3, N * T)
+        target = _TurnTargets.apply(rotation, x) + self.hands.rest_joints[:, :1, :, None]
         joint = (((joints - target) ** 2) * m).sum(dim=(1, 2)).view(h, n, t).sum(-1) / valid
         smooth = ((pca[..., 1:] - pca[..., :-1]) ** 2).sum(1).mean(-1) if t > 1 else torch.zeros_like(joint)
         return self.cfg.weight_joint * joint + self.cfg.weight_smooth * smooth
@@ -190,8 +230,10 @@ class HandFitter:
         pca = torch.tensor(pca0.transpose(1, 3, 0, 2), dtype=torch.float32, device=self.device,
                            requires_grad=True)  # (2, k, N, T)
         native = list(NATIVE_ORDER)
-        x_bl = x.permute(1, 3, 4, 0, 2)[:, native].reshape(2, 21, 3, n * t)
-        m_bl = m.permute(1, 3, 0, 2)[:, native].reshape(2, 21, 1, n * t)
+        # Contiguous: with N = 1 the reshape is a strided view, the kernels would follow its
+        # layout, and their sums round differently (see `_PerFrame`).
+        x_bl = x.permute(1, 3, 4, 0, 2)[:, native].reshape(2, 21, 3, n * t).contiguous()
+        m_bl = m.permute(1, 3, 0, 2)[:, native].reshape(2, 21, 1, n * t).contiguous()
         valid = m.sum(dim=(2, 3)).T.clamp(min=1.0)  # (2, N)
         optimiser = torch.optim.Adam([rotvec, pca], lr=cfg.fit_lr)
 

@@ -67,6 +67,13 @@ def _mtv(a: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return _contract(a, v[..., :, None, :], -3)
 
 
+def _dot(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """(.., 3, B) . (.., 3, B) -> (.., 1, B), added in a fixed order: `.sum(-2)` rounds
+    differently when B is 1 (a contiguous reduction), and the fit must not depend on B."""
+    (u0, u1, u2), (v0, v1, v2) = u.unbind(-2), v.unbind(-2)
+    return (u0 * v0).addcmul_(u1, v1).addcmul_(u2, v2).unsqueeze(-2)
+
+
 def _outer(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """(.., 3, B) u, (.., 3, B) v -> (.., 3, 3, B) u v^T: the gradient of A from that of A v."""
     return u[..., :, None, :] * v[..., None, :, :]
@@ -79,7 +86,8 @@ _EPS = 1e-8
 
 def _rodrigues_forward(r: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
     """(.., 3, B) axis-angles -> (.., 3, 3, B) rotations, and what `_rodrigues_backward` needs."""
-    angle = (r + _EPS).square().sum(-2, keepdim=True).sqrt()
+    shifted = r + _EPS
+    angle = _dot(shifted, shifted).sqrt()
     k = r / angle
     c, s = torch.cos(angle), torch.sin(angle)
     rotation = _outer(k, k * (1 - c))
@@ -99,12 +107,12 @@ def _rodrigues_backward(grad: torch.Tensor, saved: tuple[torch.Tensor, ...]) -> 
     w = torch.stack([g[7] - g[5], g[2] - g[6], g[3] - g[1]], -2)  # <G, [k]x> = k . w
     grad_c = (g[0] + g[4] + g[8]).unsqueeze(-2)  # trace(G)
     gk, gtk = _mv(grad, k), _mtv(grad, k)  # G k, G^T k
-    grad_s = (k * w).sum(-2, keepdim=True)
-    grad_v = (k * gk).sum(-2, keepdim=True)  # k^T G k, v = 1 - cos a
+    grad_s = _dot(k, w)
+    grad_v = _dot(k, gk)  # k^T G k, v = 1 - cos a
     grad_k = s * w + (1 - c) * (gk + gtk)
     grad_angle = -s * grad_c + c * grad_s + s * grad_v
     # k = r / a with a = |r + eps|: dk/dr = I / a - k (r + eps)^T / a^2 and da/dr = (r + eps) / a.
-    radial = (grad_angle - (k * grad_k).sum(-2, keepdim=True) / angle) / angle
+    radial = (grad_angle - _dot(k, grad_k) / angle) / angle
     return grad_k / angle + (r + _EPS) * radial
 
 
