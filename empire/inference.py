@@ -285,7 +285,8 @@ class PlanStage:
     """
 
     def __init__(self, bundle: str, keep_hidden: bool = False, use_gpu: bool = False, bf16: bool = True,
-                 threads: int = 0, max_new_tokens: int | None = None):
+                 threads: int = 0, max_new_tokens: int | None = None, carry: tuple[str, ...] = ()):
+        self.carry = tuple(carry)  # input columns passed through to the output (the job's bookkeeping)
         if threads:
             torch.set_num_threads(threads)
         self.decoder = PlanDecoder.load(bundle, "cuda" if use_gpu and torch.cuda.is_available() else "cpu", bf16)
@@ -312,4 +313,8 @@ class PlanStage:
             return {"window_id": row.get("window_id", ""), "plan": "", "token_ids": np.zeros(0, np.int32),
                     "closed": False, "hidden": None, "hidden_dim": 0, "error": reason}
 
-        return records_to_table(predict_or_quarantine(table.to_pylist(), self.predict, quarantined), STAGE_SCHEMA)
+        out = records_to_table(predict_or_quarantine(table.drop_columns(list(self.carry)).to_pylist(), self.predict,
+                                                     quarantined), STAGE_SCHEMA)
+        for name in self.carry:  # the records keep the input's row order
+            out = out.append_column(name, table.column(name))
+        return out

@@ -31,14 +31,15 @@ from empire.data.build import (  # noqa: E402
     LAYOUT_VERSION,
     DepthStage,
     FitStage,
+    WINDOW_FILES,
     PartWriter,
     completion,
     error_stats,
     normalisation_statistics,
-    read_parts,
     source_files,
     window_rows,
 )
+from empire.data.parts import read_parts  # noqa: E402
 from empire.data.schema import SCHEMA_VERSION  # noqa: E402
 
 from empire.cluster import job_demands, require  # noqa: E402
@@ -84,7 +85,7 @@ def build(cfg, data_root: Path, out: Path, mano_dir: str, depth_model: str) -> d
     paths = recordings(data_root)
     start_ray(progress_bars=True)  # the read tasks, the fit pool and the depth pool run at once
     require(job_demands("build_dataset", cfg), "jobs/build_dataset.py")
-    complete, written = completion(read_parts(out))
+    complete, written = completion(read_parts(out, WINDOW_FILES))
     todo = [(p, frozenset(written.get(str(p.relative_to(data_root)), ()))) for p in paths
             if str(p.relative_to(data_root)) not in complete]
     logger.info("%d recordings: %d already built; skipped, %d to build", len(paths), len(paths) - len(todo), len(todo))
@@ -116,7 +117,7 @@ def quarantine_line(counts: dict) -> str:
 
 def _write_manifest(cfg, data_root: Path, out: Path, paths: list[Path], provenance: dict) -> dict:
     """manifest.json and statistics.json from the parts on disk (this run's and earlier ones')."""
-    parts = read_parts(out)
+    parts = read_parts(out, WINDOW_FILES)
     windows_by_split: dict[str, int] = {}
     for p in parts:
         for split, ids in p["windows"].items():

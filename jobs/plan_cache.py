@@ -4,12 +4,15 @@
     .venv/bin/ray job submit --working-dir . -- "$PWD/.venv/bin/python" jobs/plan_cache.py ...
 
 Stage II conditions on the planner's own predictions, not on the annotated plans (paper,
-Stage II). Per input shard (DATASET/windows/<split>/*.parquet, splits plan_cache.splits or
-data.train_splits): read -> a pool of plan_cache.resources.workers planner actors (batched greedy
-decoding, plan_cache.resources.gpus GPUs and .cpus CPUs each) -> OUT/plans/<split>/<shard>.parquet and a
-marker OUT/shards/<split>/<shard>.json (counts, quarantine). A rerun skips finished shards,
-so a killed job resumes; a different planner bundle in the same OUT is refused. At the end
-OUT/manifest.json counts windows in = plans written + quarantined (docs/PLAN_CACHE.md).
+Stage II). One streaming Ray Data execution over every window shard of the splits
+(plan_cache.splits or data.train_splits) not yet cached: read the planner's columns (tasks) ->
+a pool of plan_cache.resources.workers planner actors (each loads the bundle once; batched
+greedy decoding; plan_cache.resources.gpus GPUs and .cpus CPUs each) -> parts written by the
+workers, plan_cache.part_windows windows each: OUT/plans/<split>/<shard>/part-<id>.parquet, then
+OUT/parts/<id>.json, which marks its windows done (planned or quarantined). A rerun leaves out
+every window a summary holds, so a killed job resumes where it stopped, each window once; a
+different planner bundle in the same OUT is refused. At the end OUT/manifest.json reconciles
+windows in = plans written + quarantined, by id (docs/PLAN_CACHE.md).
 """
 
 from __future__ import annotations
@@ -22,25 +25,22 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import pyarrow as pa  # noqa: E402
-import pyarrow.compute as pc  # noqa: E402
-import pyarrow.parquet as pq  # noqa: E402
 
 from empire.cli import job_config, job_parser, start_ray  # noqa: E402
 from empire.config import config_to_dict, save_config  # noqa: E402
+from empire.data.parts import read_parts, shard_stream, shards_to_do  # noqa: E402
 from empire.data.plan_cache import (  # noqa: E402
     INPUT_COLUMNS,
-    PLAN_SCHEMA,
+    LAYOUT_VERSION,
+    PLAN_FILES,
     PLAN_SCHEMA_VERSION,
-    STAGE_SCHEMA,
-    records_to_table,
+    PlanWriter,
 )
-from empire.data.schema import write_table  # noqa: E402
 from empire.inference import PlanStage  # noqa: E402
 from empire.models.bundle import planner_fingerprint  # noqa: E402
 from empire.tracking import mlflow_run  # noqa: E402
 
-from empire.cluster import job_demands, require  # noqa: E402
+from empire.cluster import READ_CPUS, job_demands, require  # noqa: E402
 from empire.errors import UserError, user_errors  # noqa: E402
 
 logger = logging.getLogger("empire.plan_cache")
@@ -49,26 +49,34 @@ logger = logging.getLogger("empire.plan_cache")
 def input_shards(dataset: Path, splits) -> list[Path]:
     shards = [f for s in splits for f in sorted((dataset / "windows" / s).glob("*.parquet"))]
     if not shards:
-        raise FileNotFoundError(f"no window shards of splits {list(splits)} under {dataset}/windows/")
+        raise UserError(f"--dataset {dataset} has no window shards of splits {list(splits)} "
+                        f"(expected {dataset}/windows/<split>/*.parquet): pass jobs/annotate.py's --out")
     return shards
 
 
-def _run_shard(shard: Path, cfg, bundle: str) -> pa.Table:
+def _stream(shards: list[Path], skip: set[str], cfg, bundle: str, fingerprint: str, out: Path):
+    """The whole cache as one streaming Ray Data execution; yields one small row per part."""
     import ray
 
     opts, resources = cfg.plan_cache, cfg.plan_cache.resources
     threads = 0 if resources.use_gpu else max(1, int(resources.cpus))  # on CPU: the actor's CPUs
     stage = {"bundle": bundle, "keep_hidden": opts.keep_hidden, "use_gpu": resources.use_gpu, "bf16": opts.bf16,
-             "threads": threads}
-    ds = ray.data.read_parquet(str(shard), columns=INPUT_COLUMNS)
-    ds = ds.map_batches(PlanStage, fn_constructor_kwargs=stage, batch_size=opts.batch_size, concurrency=resources.workers,
-                        num_cpus=resources.cpus, num_gpus=resources.gpus, batch_format="pyarrow")
-    tables = [ray.get(ref) for ref in ds.to_arrow_refs()]
-    return pa.concat_tables([t.cast(STAGE_SCHEMA) for t in tables]) if tables else records_to_table([], STAGE_SCHEMA)
+             "threads": threads, "carry": ("path",)}
+    ds = shard_stream(shards, INPUT_COLUMNS, skip, READ_CPUS)
+    ds = ds.map_batches(PlanStage, fn_constructor_kwargs=stage, batch_size=opts.batch_size,
+                        compute=ray.data.ActorPoolStrategy(size=resources.workers), num_cpus=resources.cpus,
+                        num_gpus=resources.gpus, batch_format="pyarrow")
+    ds = ds.map_batches(PlanWriter, fn_constructor_kwargs={"out": str(out), "planner": fingerprint},
+                        batch_size=opts.part_windows, compute=ray.data.ActorPoolStrategy(size=1), num_cpus=0,
+                        batch_format="pyarrow")
+    yield from ds.iter_rows()
 
 
 def plan_cache(cfg, dataset: Path, bundle: Path, out: Path) -> dict:
     """Cache (or resume caching) the plans; returns the manifest."""
+    if (out / "shards").is_dir():
+        raise UserError(f"{out} was written by an older version (shards/, one Ray Data execution per shard); "
+                        f"cache into a new --out")
     out.mkdir(parents=True, exist_ok=True)
     save_config(cfg, out / "config.yaml")
     bundle = Path(bundle).resolve()  # the actors may run in another working directory
@@ -76,66 +84,57 @@ def plan_cache(cfg, dataset: Path, bundle: Path, out: Path) -> dict:
     splits = cfg.plan_cache.splits or cfg.data.train_splits
     splits = [s for s in splits if (dataset / "windows" / s).is_dir()]
     shards = input_shards(dataset, splits)
-    for marker in sorted((out / "shards").glob("*/*.json")):  # before any work: never mix two planners
-        planner = json.loads(marker.read_text())["planner"]
-        if planner != fingerprint:
-            raise UserError(f"{out} holds plans of planner {planner} ({marker}); this run's planner "
-                             f"{bundle} is {fingerprint}: use a new --out")
-    start_ray()
-    require(job_demands("plan_cache", cfg), "jobs/plan_cache.py")
-    for index, shard in enumerate(shards):
-        split = shard.parent.name
-        marker = out / "shards" / split / f"{shard.stem}.json"
-        windows_in = pq.read_metadata(shard).num_rows
-        if marker.exists() and json.loads(marker.read_text())["windows_in"] == windows_in:
-            logger.info("shard %d/%d (%s/%s) already cached; skipped", index + 1, len(shards), split, shard.name)
-            continue
-        started = time.time()
-        table = _run_shard(shard, cfg, str(bundle))
-        errors = table.column("error").to_pylist()
-        ids = table.column("window_id").to_pylist()
-        quarantined = [{"window_id": w, "reason": e} for w, e in zip(ids, errors) if e]
-        ok = table.filter(pc.equal(table.column("error"), "")).drop_columns(["error"])
-        write_table(ok.cast(PLAN_SCHEMA), out / "plans" / split / shard.name)
-        closed = ok.column("closed").to_pylist()
-        summary = {"planner": fingerprint, "shard": f"{split}/{shard.name}", "windows_in": windows_in,
-                   "plans_written": ok.num_rows, "closed": sum(closed),
-                   "plan_tokens": sum(len(t) for t in ok.column("token_ids").to_pylist()),
-                   "quarantined": quarantined, "seconds": time.time() - started}
-        if windows_in != ok.num_rows + len(quarantined):
-            raise RuntimeError(f"shard {shard}: {windows_in} windows in, {ok.num_rows} plans + "
-                               f"{len(quarantined)} quarantined out")
-        marker.parent.mkdir(parents=True, exist_ok=True)
-        marker.write_text(json.dumps(summary, indent=2))
-        logger.info("shard %d/%d (%s/%s): %d windows -> %d plans, %d quarantined (%.1f s, %.2f windows/s)",
-                    index + 1, len(shards), split, shard.name, windows_in, ok.num_rows, len(quarantined),
-                    summary["seconds"], windows_in / max(summary["seconds"], 1e-9))
-    return _write_manifest(cfg, dataset, bundle, fingerprint, out, shards)
+    parts = read_parts(out, PLAN_FILES)
+    for p in parts:  # before any work: never mix two planners
+        if p["planner"] != fingerprint:
+            raise UserError(f"{out} holds plans of planner {p['planner']} (parts/{p['part']}.json); this run's "
+                            f"planner {bundle} is {fingerprint}: use a new --out")
+    todo, skip, windows_in = shards_to_do(shards, parts)
+    logger.info("%d window shards: %d already cached; skipped, %d to cache (%d of their windows cached)",
+                len(shards), len(shards) - len(todo), len(todo), len(skip))
+    if todo:
+        start_ray(progress_bars=True)
+        require(job_demands("plan_cache", cfg), "jobs/plan_cache.py")
+        started, plans, quarantined = time.time(), 0, 0
+        for part in _stream(todo, skip, cfg, str(bundle), fingerprint, out):
+            plans, quarantined = plans + int(part["plans"]), quarantined + int(part["quarantined"])
+            elapsed = time.time() - started
+            logger.info("part %s written: %d plans, %d quarantined (%d plans so far, %.0f s, %.2f windows/s)",
+                        part["part"], part["plans"], part["quarantined"], plans, elapsed,
+                        (plans + quarantined) / max(elapsed, 1e-9))
+    return _write_manifest(cfg, dataset, bundle, fingerprint, out, windows_in)
 
 
-def _write_manifest(cfg, dataset: Path, bundle: Path, fingerprint: str, out: Path, shards: list[Path]) -> dict:
-    summaries = [json.loads((out / "shards" / s.parent.name / f"{s.stem}.json").read_text()) for s in shards]
-    written = sum(s["plans_written"] for s in summaries)
-    quarantined = [q for s in summaries for q in s["quarantined"]]
+def _write_manifest(cfg, dataset: Path, bundle: Path, fingerprint: str, out: Path, windows_in: dict[str, int]) -> dict:
+    """manifest.json from the parts on disk, reconciled by window id."""
+    parts = read_parts(out, PLAN_FILES)
+    written = [(source, w) for p in parts for source, ids in p["windows"].items() for w in ids]
+    quarantined = [q for p in parts for q in p["quarantined"]]
+    ids = [w for _, w in written] + [q["window_id"] for q in quarantined]
+    if len(ids) != len(set(ids)) or len(ids) != sum(windows_in.values()):
+        raise RuntimeError(f"{out}: {sum(windows_in.values())} windows in, {len(written)} plans + "
+                           f"{len(quarantined)} quarantined out ({len(ids) - len(set(ids))} ids twice)")
     by_split: dict[str, int] = {}
-    for s in summaries:
-        split = s["shard"].split("/")[0]
-        by_split[split] = by_split.get(split, 0) + s["plans_written"]
+    for source, _ in written:
+        split = source.split("/")[0]
+        by_split[split] = by_split.get(split, 0) + 1
     manifest = {
         "plan_schema_version": PLAN_SCHEMA_VERSION,
+        "layout_version": LAYOUT_VERSION,
         "dataset": str(dataset.resolve()),  # absolute: read from other working directories (Ray workers)
         "planner": str(bundle),
         "planner_fingerprint": fingerprint,
         "hidden": cfg.plan_cache.keep_hidden,
         "counts": {
-            "windows_in": sum(s["windows_in"] for s in summaries),
-            "plans_written": written,
+            "windows_in": sum(windows_in.values()),
+            "plans_written": len(written),
             "windows_quarantined": len(quarantined),
             "plans_by_split": dict(sorted(by_split.items())),
-            "closed": sum(s["closed"] for s in summaries),
-            "mean_plan_tokens": sum(s["plan_tokens"] for s in summaries) / max(written, 1),
+            "closed": sum(p["closed"] for p in parts),
+            "mean_plan_tokens": sum(p["plan_tokens"] for p in parts) / max(len(written), 1),
+            "parts": len(parts),
         },
-        "quarantined": quarantined,
+        "quarantined": sorted(quarantined, key=lambda q: q["window_id"]),
         "config": config_to_dict(cfg),
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2))

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import REPO, SAMPLE_RECORDINGS
+from conftest import REPO, SAMPLE_RECORDINGS, kill_after_first_part
 from empire.config import SyntheticConfig, load_config
 from empire.data.schema import COLUMNS, load_windows
 from empire.data.synthetic import generate, load_annotations
@@ -131,25 +131,12 @@ def test_build_counts_schema_statistics_and_resume(tmp_path, data_root, mano_dir
 
 
 def test_a_killed_build_resumes_with_every_window_once(tmp_path, data_root, mano_dir, depth_model):
-    import os
-    import signal
-    import time
-
     root, annotations = data_root
     out = tmp_path / "killed"
     small = ["data.part_windows=2", "data.fit_batch_windows=2", "data.depth_batch_windows=2"]  # parts one by one
     cmd = [sys.executable, str(JOB), "--config", "tiny", "--data-root", str(root), "--out", str(out), "--mano-dir",
            str(mano_dir), "--depth-model", str(depth_model), *small]
-    started = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                               start_new_session=True)
-    deadline = time.monotonic() + 600
-    while not list((out / "parts").glob("*.json")) and started.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.2)
-    os.killpg(started.pid, signal.SIGKILL)  # the job and the local Ray it started
-    started.wait()
-    assert not (out / "manifest.json").exists()  # killed mid-run
-    written = len(list((out / "parts").glob("*.json")))
-    assert written >= 1
+    kill_after_first_part(cmd, out, "manifest.json")
     done = _build(root, out, mano_dir, depth_model, *small)
     assert " to build" in done.stderr
     manifest = json.loads((out / "manifest.json").read_text())

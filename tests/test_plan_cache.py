@@ -10,7 +10,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
-from conftest import REPO
+from conftest import REPO, kill_after_first_part, windows_in_parts
 from empire.data.plan_cache import INPUT_COLUMNS, load_plans
 from empire.inference import PlanStage
 from empire.data.schema import load_windows
@@ -84,3 +84,30 @@ def test_plan_stage_quarantines_only_the_bad_rows(planner_bundle, annotated_data
     errors = out.column("error").to_pylist()
     assert errors[1] and all(not e for i, e in enumerate(errors) if i != 1)
     assert out.column("window_id").to_pylist() == table.column("window_id").to_pylist()
+
+
+def test_a_killed_plan_cache_resumes_with_every_window_once(tmp_path, annotated_dataset, planner_bundle, plan_cache):
+    import re
+    import sys
+
+    out = tmp_path / "killed"
+    small = ["plan_cache.part_windows=2", "plan_cache.batch_size=1"]  # parts one by one, shard after shard
+    cmd = [sys.executable, str(REPO / "jobs" / "plan_cache.py"), "--config", "tiny", "--dataset", str(annotated_dataset),
+           "--planner", str(planner_bundle), "--out", str(out), *small]
+    before = kill_after_first_part(cmd, out, "manifest.json")
+    done_before = windows_in_parts(before)
+
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
+    assert done.returncode == 0, done.stderr[-3000:]
+    # The rerun plans exactly the windows that no finished part holds, and keeps those parts.
+    planned = sum(int(n) for n in re.findall(r"written: (\d+) plans", done.stderr))
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert planned + done_before == manifest["counts"]["windows_in"] and planned > 0
+    assert {p: p.stat().st_mtime_ns for p in before} == before
+    ids = [p["window_id"] for p in load_plans(out, hidden=False)]
+    assert len(ids) == len(set(ids)) == manifest["counts"]["plans_written"]
+    # Every window once, with the plan an uninterrupted run cached for it.
+    whole = {p["window_id"]: p["plan"] for p in load_plans(plan_cache, hidden=False)}
+    assert {p["window_id"]: p["plan"] for p in load_plans(out, hidden=False)} == whole
+    assert manifest["counts"] == {**json.loads((plan_cache / "manifest.json").read_text())["counts"],
+                                  "parts": manifest["counts"]["parts"]}

@@ -14,7 +14,7 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from conftest import REPO, stop_after_first_checkpoint
+from conftest import REPO, kill_a_worker_and_finish, stop_after_first_checkpoint
 from empire.config import load_config
 from empire.models.bundle import planner_fingerprint
 from empire.data.schema import write_table
@@ -111,7 +111,7 @@ def test_refusals_name_the_input_and_the_fix(tmp_path, annotated_dataset, plan_c
     # Too few windows with a plan: drop one window's plan from a copy of the cache.
     partial = tmp_path / "partial"
     shutil.copytree(plan_cache, partial)
-    shard = sorted((partial / "plans" / "part1").glob("*.parquet"))[0]
+    shard = sorted((partial / "plans" / "part1").glob("*/*.parquet"))[0]
     table = pq.read_table(shard)
     dropped = table.column("window_id")[0].as_py()
     write_table(table.slice(1), shard)
@@ -138,6 +138,20 @@ def _submit(ray_cli, address, out, dataset, plans, planner, mano_dir, *extra, wa
             "stage2.checkpoint_every_steps=10", "stage2.eval_every_steps=10", "stage2.log_every_steps=5",
             "data.test_splits=[part1]", *extra]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
+
+
+def test_a_killed_training_worker_is_replaced_and_the_run_ends_at_its_step_count(
+        tmp_path, annotated_dataset, plan_cache, planner_bundle, mano_dir, ray_head):
+    """One of the two workers is killed mid-run; with train.max_failures=1 Ray Train restarts the
+    worker group from the latest checkpoint and the run ends at stage2.max_steps."""
+    ray_cli, address = ray_head
+    out = tmp_path / "stage2"
+    started = _submit(ray_cli, address, out, annotated_dataset, plan_cache, planner_bundle, mano_dir,
+                      "train.max_failures=1", wait=False)
+    killed_after = kill_a_worker_and_finish(ray_cli, address, started, out / "ray" / "stage2" /
+                                            "checkpoint_manager_snapshot.json", max_steps=40)
+    assert 10 <= killed_after < 40
+    assert (out / "actor" / "actor.json").exists()
 
 
 def test_stage2_job_is_interrupted_and_resumes(tmp_path, annotated_dataset, plan_cache, planner_bundle, mano_dir,

@@ -9,15 +9,11 @@ Rows flowing between stages share one flat layout, so a batch is a dict of equal
 `window_id`, `source`, `reason` (empty unless quarantined), `payload` (the pickled window dict;
 empty for a quarantined row) and `total` (how many rows the row's recording gave: completion).
 A quarantined row passes through every later stage as is, so counts in = windows out +
-quarantined. The writers record completion themselves (docs/DATA_SCHEMA.md, "Parts"): a part's
-Parquet files, then its summary, each written to a temporary name and renamed.
+quarantined. The writers record completion themselves (`empire.data.parts`).
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
-import logging
 import pickle
 from pathlib import Path
 
@@ -26,6 +22,7 @@ import numpy as np
 
 from empire.config import DataConfig, HandsConfig
 from empire.data.egodex import fov_from_intrinsics, read_recording
+from empire.data.parts import part_id, write_summary
 from empire.data.windows import windows_from_recording
 from empire.depth import DepthFeatureEncoder
 from empire.hands.fit import HandFitter, window_fit_inputs
@@ -33,7 +30,6 @@ from empire.hands.mano import load_mano
 from empire.hands.state import hand_state, sample_states, state_to_joints
 from empire.images import decode_jpeg, encode_jpeg
 
-logger = logging.getLogger(__name__)
 
 ROW_KEYS = ("window_id", "source", "reason", "payload", "total")
 
@@ -243,18 +239,17 @@ def normalisation_statistics(moments: list[dict]) -> dict:
 
 
 # --------------------------------------------------------------------------- parts
-PARTS_DIR = "parts"
 LAYOUT_VERSION = 2  # the dataset folder's: 1 had shards/ (one execution per shard), 2 has parts/
+WINDOW_FILES = "windows/*/*.parquet"  # the data files of the build's parts
 
 
 class PartWriter:
-    """Stage 4 (Ray Data tasks): a batch of final rows -> one part, written by the worker.
+    """Stage 4 (Ray Data tasks): a batch of final rows -> one part, written by the worker
+    (`empire.data.parts`).
 
     `OUT/windows/<split>/part-<id>.parquet` per split present, then `OUT/parts/<id>.json`: the
     rows' keys per recording (with the recording's row total), the quarantine entries, the fit
-    error summary and the state moments per split. The summary is written last and is what
-    marks the part done: a crash before it leaves Parquet files that the next run deletes.
-    `<id>` is a digest of the part's row keys, so a part's name follows from its content.
+    error summary and the state moments per split.
     Returns one small row per part (the driver's progress, never the windows).
     """
 
@@ -265,8 +260,7 @@ class PartWriter:
         from empire.data.schema import encode_rows, write_table
 
         rows = [{k: batch[k][i] for k in ROW_KEYS} for i in range(len(batch["window_id"]))]
-        keys = sorted(row_key(r["window_id"], r["source"], r["reason"]) for r in rows)
-        part = hashlib.sha256("\n".join(keys).encode()).hexdigest()[:16]
+        part = part_id(row_key(r["window_id"], r["source"], r["reason"]) for r in rows)
         windows, quarantine, errors = finish_rows(rows)
         by_split: dict[str, list[dict]] = {}
         for w in windows:
@@ -279,34 +273,15 @@ class PartWriter:
         for r in rows:
             entry = recordings.setdefault(str(r["source"]), {"total": int(r["total"]), "keys": []})
             entry["keys"].append(row_key(r["window_id"], r["source"], r["reason"]))
-        summary = {
+        write_summary(self.out, {
             "part": part, "files": files, "windows": {s: [w["window_id"] for w in v] for s, v in by_split.items()},
             "recordings": recordings, "recordings_used": sorted({w["recording"] for w in windows}),
             "quarantined": quarantine, "fit_error_mm": {side: error_summary(e) for side, e in errors.items()},
             "moments": {s: state_moments(np.stack([w["states"] for w in v]), np.stack([w["valid"] for w in v]))
                         for s, v in by_split.items()},
-        }
-        target = self.out / PARTS_DIR / f"{part}.json"
-        target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = target.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(summary))
-        tmp.replace(target)
+        })
         return {"part": np.array([part]), "windows": np.array([len(windows)]), "quarantined": np.array([len(quarantine)]),
                 "recordings": np.array([len(recordings)])}
-
-
-def read_parts(out: Path) -> list[dict]:
-    """The finished parts of a dataset folder; Parquet files no summary names (a run killed
-    between the two writes) and temporary files are deleted, so their rows are built again."""
-    out = Path(out)
-    parts = [json.loads(p.read_text()) for p in sorted((out / PARTS_DIR).glob("*.json"))]
-    named = {f for p in parts for f in p["files"].values()}
-    for f in list((out / "windows").glob("*/*.parquet")) + list(out.glob("windows/*/*.tmp")) + \
-            list((out / PARTS_DIR).glob("*.tmp")):
-        if f.suffix == ".tmp" or str(f.relative_to(out)) not in named:
-            logger.warning("deleting %s: an interrupted write (its rows are built again)", f)
-            f.unlink()
-    return parts
 
 
 def completion(parts: list[dict]) -> tuple[set[str], dict[str, set[str]]]:

@@ -24,6 +24,7 @@ held-out windows beside the constant pose and the null condition).
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 from pathlib import Path
@@ -34,6 +35,8 @@ import pyarrow.parquet as pq
 from torch import nn
 
 from empire.config import config_to_dict
+from empire.data.parts import source_of
+from empire.data.plan_cache import plan_files, read_plan_files
 from empire.data.schema import decode_row
 from empire.eval.motion import aggregate, constant_pose_baseline, window_scores
 from empire.hands.representation import mirror_states, representation
@@ -54,15 +57,19 @@ PLAN_FIELDS = {"plan": "predicted_plan", "token_ids": "plan_token_ids", "hidden"
 
 # --------------------------------------------------------------------------- windows joined with plans
 def shard_pairs(dataset: Path, plans: Path | None, splits) -> list[dict]:
-    """Each window shard with the plan-cache shard the plan cache wrote for it (same split and
-    name; docs/PLAN_CACHE.md), or None when there is no cache (annotated plans)."""
+    """Each window shard with the plan files the plan cache wrote for it (plans/<split>/<shard>/,
+    docs/PLAN_CACHE.md), "" when there are none or no cache (annotated plans); several files
+    are joined by `os.pathsep`, so a pair stays a row of strings for Ray Data."""
     pairs = []
     for split in splits:
         for windows in sorted((dataset / "windows" / split).glob("*.parquet")):
-            plan_file = plans / "plans" / split / windows.name if plans else None
-            pairs.append({"windows": str(windows),
-                          "plans": str(plan_file) if plan_file is not None and plan_file.exists() else ""})
+            files = plan_files(plans, source_of(windows)) if plans else []
+            pairs.append({"windows": str(windows), "plans": os.pathsep.join(str(f) for f in files)})
     return pairs
+
+
+def _plan_table(plans: str, columns: list[str]) -> pa.Table:
+    return read_plan_files([Path(f) for f in plans.split(os.pathsep) if f], columns)
 
 
 def join_shard(windows: str, plans: str, columns: list[str], with_hidden: bool) -> pa.Table:
@@ -72,7 +79,7 @@ def join_shard(windows: str, plans: str, columns: list[str], with_hidden: bool) 
     if not plans:
         return table
     plan_columns = [c for c in PLAN_FIELDS if with_hidden or c not in ("hidden", "hidden_dim")]
-    cached = pq.read_table(plans, columns=["window_id", *[c for c in plan_columns if c != "window_id"]])
+    cached = _plan_table(plans, ["window_id", *[c for c in plan_columns if c != "window_id"]])
     index = {w: i for i, w in enumerate(cached.column("window_id").to_pylist())}
     rows = [i for i, w in enumerate(table.column("window_id").to_pylist()) if w in index]
     take = pa.array([index[w] for w in table.column("window_id").take(pa.array(rows, pa.int64())).to_pylist()],
@@ -107,8 +114,7 @@ def plan_coverage(pairs: list[dict]) -> dict:
     for pair in pairs:
         ids = pq.read_table(pair["windows"], columns=["window_id"]).column("window_id").to_pylist()
         total += len(ids)
-        have = set(pq.read_table(pair["plans"], columns=["window_id"]).column("window_id").to_pylist()) \
-            if pair["plans"] else set()
+        have = set(_plan_table(pair["plans"], ["window_id"]).column("window_id").to_pylist())
         missing += [w for w in ids if w not in have]
     return {"windows": total, "with_plan": total - len(missing), "share": (total - len(missing)) / max(total, 1),
             "missing": missing}
