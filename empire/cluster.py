@@ -41,6 +41,8 @@ class Demand:
 # cluster-config test, tests/test_cluster.py) read it from. The training stages' data stream
 # tasks: Stage I reads Parquet (1 CPU), Stage II joins windows and plans (0.25 CPU).
 DATA_STREAM_CPUS = {"stage1": 1.0, "stage2": 0.25}
+# The batch jobs' shard-reading tasks (empire.data.parts.shard_stream).
+READ_CPUS = 1.0
 
 
 def job_demands(job: str, cfg) -> list[Demand]:
@@ -55,9 +57,10 @@ def job_demands(job: str, cfg) -> list[Demand]:
     if job in DATA_STREAM_CPUS:
         return [Demand.of(getattr(cfg, job).resources, f"{job}.resources"),
                 Demand(f"{job}'s data stream", 1, DATA_STREAM_CPUS[job])]
-    if job in ("plan_cache", "evaluate"):
-        section = "plan_cache" if job == "plan_cache" else "eval"
-        return [Demand.of(getattr(cfg, section).resources, f"{section}.resources"), Demand("the read tasks", 1, 1.0)]
+    if job in ("plan_cache", "evaluate", "annotate"):
+        section = "eval" if job == "evaluate" else job
+        return [Demand.of(getattr(cfg, section).resources, f"{section}.resources"),
+                Demand("the read tasks", 1, READ_CPUS)]
     raise ValueError(f"no resource demands known for job {job!r}")
 
 

@@ -1,14 +1,20 @@
 """Annotate a built window dataset with captions and `<cot>` plans, keep the consistent pairs.
 
     python jobs/annotate.py --config tiny --dataset DATASET --out OUT [key=value ...]
+    .venv/bin/ray job submit --working-dir . -- "$PWD/.venv/bin/python" jobs/annotate.py ...
 
 For every window of DATASET (jobs/build_dataset.py's output): caption -> plan -> consistency
-label, each answer validated and retried (empire.annotate.pipeline). Writes
-  OUT/annotations/part-XXXXX.parquet  every window's answers, status and reject reason
-  OUT/windows/<split>/*.parquet       the dataset's rows with caption and plan, CONSISTENT only
-  OUT/manifest.json, OUT/statistics.json (copied), OUT/config.yaml
-and logs the counts to MLflow. Resumable and idempotent: a rerun annotates only windows that
-have no record yet, and rebuilds the merged dataset from the table.
+label, each answer validated and retried (empire.annotate.pipeline). One streaming Ray Data
+execution over every window shard not yet annotated: read (a task per shard) -> a pool of
+annotate.resources.workers `AnnotateStage` actors, each holding the backend (its models loaded
+once) -> parts written by the workers, annotate.part_windows windows each:
+  OUT/annotations/part-<id>.parquet   every window's answers, status and reject reason
+  OUT/windows/<split>/part-<id>.parquet  the dataset's rows with caption and plan, CONSISTENT only
+  OUT/parts/<id>.json                  the part's summary, which marks its windows done
+The vllm and ray_http backends are Ray Data LLM processors, pipelines of their own: the driver
+runs them part by part, written the same way. At the end OUT/manifest.json (reconciled by
+window id), OUT/statistics.json (copied), OUT/config.yaml, and the counts in MLflow. A rerun
+leaves out every window a summary holds: a killed job resumes, each window once.
 """
 
 from __future__ import annotations
@@ -17,108 +23,129 @@ import json
 import logging
 import shutil
 import sys
+import time
 from collections import Counter
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import pyarrow as pa  # noqa: E402
-import pyarrow.parquet as pq  # noqa: E402
-
-from empire.cli import job_config, job_parser  # noqa: E402
-from empire.errors import user_errors  # noqa: E402
-from empire.annotate.backends import Clip, make_backend  # noqa: E402
-from empire.annotate.pipeline import annotate_clips  # noqa: E402
-from empire.annotate.table import read_annotations, write_part  # noqa: E402
+from empire.annotate.stage import (  # noqa: E402
+    ANNOTATION_FILES,
+    WINDOW_FILES,
+    AnnotateStage,
+    AnnotationWriter,
+    write_annotation_part,
+)
+from empire.cli import job_config, job_parser, start_ray  # noqa: E402
+from empire.cluster import READ_CPUS, job_demands, require  # noqa: E402
 from empire.config import config_to_dict, save_config  # noqa: E402
-from empire.data import read_recording  # noqa: E402
-from empire.data.schema import ARROW_SCHEMA, load_windows, write_table  # noqa: E402
-from empire.tracking import mlflow_run  # noqa: E402
+from empire.data.parts import read_parts, read_shards, shard_stream, shards_to_do, source_of  # noqa: E402
+from empire.errors import UserError, user_errors  # noqa: E402
 from empire.provenance import config_with_assets, dataset_provenance  # noqa: E402
+from empire.tracking import mlflow_run  # noqa: E402
 
 logger = logging.getLogger("empire.annotate")
+PROCESSOR_BACKENDS = ("vllm", "ray_http")  # Ray Data pipelines themselves
 
 
-def clip_frames(data_root: Path, window: dict, cfg) -> list:
-    """The window's frames at annotate.frames_fps (5 s from the observation), resized."""
-    import cv2
+def _stream(shards: list[Path], skip: set[str], cfg, out: Path, data_root: str | None):
+    """The annotation as one streaming Ray Data execution; yields one small row per part."""
+    import ray
 
-    step = cfg.data.source_fps // cfg.annotate.frames_fps
-    frames = []
-    with read_recording(data_root / window["recording"]) as rec:
-        for t in range(window["start_frame"], window["start_frame"] + cfg.data.window_frames, step):
-            image = rec.frame(min(t, rec.num_frames - 1))
-            height = int(round(image.shape[0] * cfg.annotate.frame_width / image.shape[1]))
-            frames.append(cv2.resize(image, (cfg.annotate.frame_width, height), interpolation=cv2.INTER_AREA))
-    return frames
+    resources = cfg.annotate.resources
+    ds = shard_stream(shards, None, skip, READ_CPUS)
+    ds = ds.map_batches(AnnotateStage, fn_constructor_kwargs={"cfg": cfg, "data_root": data_root},
+                        batch_size=cfg.annotate.batch_size, compute=ray.data.ActorPoolStrategy(size=resources.workers),
+                        num_cpus=resources.cpus, num_gpus=resources.gpus, batch_format="pyarrow")
+    ds = ds.map_batches(AnnotationWriter, fn_constructor_kwargs={"out": str(out)}, batch_size=cfg.annotate.part_windows,
+                        compute=ray.data.ActorPoolStrategy(size=1), num_cpus=0, batch_format="pyarrow")
+    yield from ds.iter_rows()
+
+
+def _part_by_part(shards: list[Path], skip: set[str], cfg, out: Path, data_root: str | None):
+    """The processor backends: the driver feeds them part_windows windows at a time (each call
+    runs the processor's own Ray Data execution); yields what `_stream` yields."""
+    import pyarrow as pa
+
+    stage = AnnotateStage(cfg, data_root)
+    step = cfg.annotate.part_windows
+    for shard in shards:
+        table = read_shards(pa.table({"path": [str(shard)]}), None, sorted(skip))
+        for start in range(0, table.num_rows, step):
+            summary = write_annotation_part(out, stage(table.slice(start, step)))
+            status = summary["status"]
+            yield {"part": summary["part"], "windows": sum(status.values()), "consistent": status.get("consistent", 0),
+                   "rejected": status.get("rejected", 0)}
 
 
 def annotate(cfg, dataset: Path, out: Path, data_root: Path | None = None) -> dict:
+    if (out / "annotations").is_dir() and not (out / "parts").is_dir():
+        raise UserError(f"{out} was annotated by an older version (annotations/ without parts/); "
+                        f"annotate into a new --out")
+    shards = sorted(dataset.glob("windows/*/*.parquet"))
+    if not shards:
+        raise UserError(f"--dataset {dataset} has no windows (expected {dataset}/windows/<split>/*.parquet): "
+                        f"pass jobs/build_dataset.py's --out")
     out.mkdir(parents=True, exist_ok=True)
     save_config(cfg, out / "config.yaml")
-    backend = make_backend(cfg)
-    table_dir = out / "annotations"
-    windows = {w["window_id"]: w for w in load_windows(dataset, columns=["window_id", "recording", "start_frame"])}
-    window_ids = list(windows)
-    if backend.needs_frames and data_root is None:
+    if data_root is None and cfg.annotate.backend != "sidecar":  # the others read the windows' frames
         data_root = Path(json.loads((dataset / "manifest.json").read_text())["data_root"])
-    done = read_annotations(table_dir)
-    todo = [w for w in window_ids if w not in done]
-    logger.info("%d windows, %d already annotated, %d to go", len(window_ids), len(window_ids) - len(todo), len(todo))
-    step = cfg.annotate.part_windows
-    for start in range(0, len(todo), step):
-        chunk = todo[start:start + step]
-        clips = [Clip(w, clip_frames(data_root, windows[w], cfg) if backend.needs_frames else []) for w in chunk]
-        records = annotate_clips(backend, clips, cfg.annotate.max_retries, cfg.annotate.prompt_version)
-        path = write_part(table_dir, records)
-        logger.info("annotated %d/%d windows (%s)", start + len(chunk), len(todo), path.name)
-
-    annotations = read_annotations(table_dir)
-    kept = _merge(dataset, out, annotations)
+    parts = read_parts(out, ANNOTATION_FILES, WINDOW_FILES)
+    todo, skip, windows_in = shards_to_do(shards, parts)
+    remaining = sum(windows_in[s] for s in map(source_of, todo)) - len(skip)
+    logger.info("%d windows, %d already annotated, %d to go", sum(windows_in.values()),
+                sum(windows_in.values()) - remaining, remaining)
+    if todo:
+        root = str(data_root) if data_root is not None else None
+        if cfg.annotate.backend in PROCESSOR_BACKENDS:
+            parts_made = _part_by_part(todo, skip, cfg, out, root)
+        else:
+            start_ray(progress_bars=True)
+            require(job_demands("annotate", cfg), "jobs/annotate.py")
+            parts_made = _stream(todo, skip, cfg, out, root)
+        started, annotated = time.time(), 0
+        for part in parts_made:
+            annotated += int(part["windows"])
+            logger.info("part %s written: %d windows annotated, %d consistent, %d rejected (%d/%d, %.0f s)",
+                        part["part"], part["windows"], part["consistent"], part["rejected"], annotated, remaining,
+                        time.time() - started)
     if (dataset / "statistics.json").exists():
         shutil.copy(dataset / "statistics.json", out / "statistics.json")
-    records = [annotations[w] for w in window_ids]
-    status = Counter(r["status"] for r in records)
-    rejected = Counter(r["reject_reason"].split(":")[0] for r in records if r["status"] == "rejected")
+    return _write_manifest(cfg, dataset, out, windows_in)
+
+
+def _write_manifest(cfg, dataset: Path, out: Path, windows_in: dict[str, int]) -> dict:
+    """manifest.json from the part summaries, reconciled by window id."""
+    parts = read_parts(out, ANNOTATION_FILES, WINDOW_FILES)
+    ids = [w for p in parts for v in p["windows"].values() for w in v]
+    if len(ids) != len(set(ids)) or len(ids) != sum(windows_in.values()):
+        raise RuntimeError(f"{out}: {sum(windows_in.values())} windows in, {len(ids)} annotated "
+                           f"({len(ids) - len(set(ids))} ids twice)")
+    status = sum((Counter(p["status"]) for p in parts), Counter())
+    rejected = sorted((r for p in parts for r in p["rejected"]), key=lambda r: r["window_id"])
+    by_step = Counter(r["reason"].split(":")[0] for r in rejected)
+    written = sum(len(v) for p in parts for v in p["written"].values())
     manifest = {
         "dataset": str(dataset.resolve()),  # absolute: read from other working directories (Ray workers)
         "provenance": dataset_provenance(dataset),  # what the windows were made from
         "backend": cfg.annotate.backend,
-        "models": backend.model_ids,
-        "prompt_versions": records[0]["prompt_versions"] if records else "",
+        "models": parts[0]["models"] if parts else {},
+        "prompt_versions": parts[0]["prompt_versions"] if parts else "",
         "counts": {
-            "windows_in": len(window_ids),
-            "annotated": sum(status.values()),
+            "windows_in": sum(windows_in.values()),
+            "annotated": len(ids),
             "consistent": status.get("consistent", 0),
             "inconsistent": status.get("inconsistent", 0),
             "rejected": status.get("rejected", 0),
-            "rejected_by_step": dict(rejected),
-            "windows_written": kept,
+            "rejected_by_step": dict(by_step),
+            "windows_written": written,
+            "parts": len(parts),
         },
-        "rejected": [{"window_id": r["window_id"], "reason": r["reject_reason"]} for r in records
-                     if r["status"] == "rejected"],
+        "rejected": rejected,
         "config": config_to_dict(cfg),
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
     return manifest
-
-
-def _merge(dataset: Path, out: Path, annotations: dict[str, dict]) -> int:
-    """Dataset rows with caption and plan filled, CONSISTENT windows only, shard by shard."""
-    kept = 0
-    for shard in sorted(dataset.glob("windows/*/*.parquet")):
-        table = pq.read_table(shard)
-        ids = table.column("window_id").to_pylist()
-        keep = [i for i, w in enumerate(ids) if annotations.get(w, {}).get("status") == "consistent"]
-        table = table.take(pa.array(keep, pa.int64()))
-        kept_ids = [ids[i] for i in keep]
-        for name in ("caption", "plan"):
-            column = pa.array([annotations[w][name] for w in kept_ids], pa.string())
-            table = table.set_column(table.schema.get_field_index(name), name, column)
-        target = out / "windows" / shard.parent.name / shard.name
-        write_table(table.cast(ARROW_SCHEMA), target)
-        kept += len(keep)
-    return kept
 
 
 @user_errors("jobs/annotate.py")

@@ -6,9 +6,10 @@ import subprocess
 import sys
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
-from conftest import REPO
+from conftest import REPO, kill_after_first_part, windows_in_parts
 from empire.annotate import prompts
 from empire.annotate.backends import Clip, SidecarBackend
 from empire.annotate.parse import AnswerError, parse_caption, parse_label, parse_plan
@@ -118,17 +119,21 @@ def test_annotate_job_with_sidecar_resumes_and_merges(tmp_path, built_dataset, s
         assert w["states"].shape == (61, 2, 51)
     assert (out / "statistics.json").exists()
 
-    parts = sorted((out / "annotations").glob("part-*.parquet"))
-    assert len(parts) == -(-n // 3)
-    # Killed after some parts: the rerun annotates only what is missing.
-    parts[-1].unlink()
-    missing = n - len(read_annotations(out / "annotations"))
+    summaries = [json.loads(p.read_text()) for p in sorted((out / "parts").glob("*.json"))]
+    assert all(sum(len(v) for v in p["windows"].values()) <= 3 for p in summaries)  # annotate.part_windows
+    assert len(list((out / "annotations").glob("part-*.parquet"))) == len(summaries)
+    # A part whose summary is lost (killed between the writes): its files are deleted and its
+    # windows annotated again, once; the others are not redone.
+    lost = sorted((out / "parts").glob("*.json"))[-1]
+    missing = sum(len(v) for v in json.loads(lost.read_text())["windows"].values())
+    lost.unlink()
     done = _annotate(built_dataset, out, sidecar, "annotate.part_windows=3")
-    assert f"{missing} to go" in done.stderr
+    assert f"{missing} to go" in done.stderr and "an interrupted write" in done.stderr
     assert len(read_annotations(out / "annotations")) == n
+    assert {w["window_id"] for w in load_windows(out, columns=["window_id"])} == set(truth)
     done = _annotate(built_dataset, out, sidecar)
     assert "0 to go" in done.stderr
-    assert len(list((out / "annotations").glob("part-*.parquet"))) == len(parts)
+    assert len(list((out / "annotations").glob("part-*.parquet"))) == len(summaries)
     assert json.loads((out / "manifest.json").read_text())["counts"] == manifest["counts"]
 
 
@@ -165,6 +170,30 @@ def test_transformers_backend_end_to_end_rejects_garbage_with_reasons(tmp_path, 
     for plan in plans:
         with pytest.raises(AnswerError):
             parse_plan(plan)
+
+
+def test_a_killed_annotation_resumes_with_every_window_once(tmp_path, built_dataset, tiny_qwen):
+    vl, llm = tiny_qwen
+    out = tmp_path / "killed"
+    cmd = [sys.executable, str(REPO / "jobs" / "annotate.py"), "--config", "tiny", "--dataset", str(built_dataset),
+           "--out", str(out), "annotate.backend=transformers", f"annotate.caption_model={vl}",
+           f"annotate.consistency_model={llm}", "annotate.max_new_tokens=16", "annotate.frame_width=64",
+           "annotate.batch_size=1", "annotate.part_windows=2"]  # parts one by one
+    before = kill_after_first_part(cmd, out, "manifest.json")
+    done_before = windows_in_parts(before)
+
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
+    assert done.returncode == 0, done.stderr[-3000:]
+    manifest = json.loads((out / "manifest.json").read_text())
+    n = manifest["counts"]["windows_in"]
+    assert f"{n} windows, {done_before} already annotated, {n - done_before} to go" in done.stderr
+    annotated = sum(int(k) for k in re.findall(r"written: (\d+) windows annotated", done.stderr))
+    assert annotated == n - done_before > 0
+    assert {p: p.stat().st_mtime_ns for p in before} == before  # finished parts are not redone
+    records = read_annotations(out / "annotations")
+    ids = [w for p in out.glob("annotations/*.parquet") for w in pq.read_table(p).column("window_id").to_pylist()]
+    assert len(ids) == len(set(ids)) == len(records) == n == manifest["counts"]["annotated"]
+    assert all(r["status"] == "rejected" and r["attempts"] == 3 for r in records.values())  # a random VLM
 
 
 @pytest.fixture(scope="module")

@@ -42,8 +42,10 @@ def _ask(step: str, ids: list[int], ask: Callable[[list[int]], list[str]], parse
         records[i]["status"] = "rejected"
 
 
-def annotate_clips(backend, clips: list[Clip], max_retries: int, prompt_version: int = 1) -> list[dict]:
-    """One record per clip (docs/ANNOTATIONS.md)."""
+def annotate_clips(backend, clips: list[Clip], max_retries: int, prompt_version: int = 1,
+                   unreadable: dict[str, str] | None = None) -> list[dict]:
+    """One record per clip (docs/ANNOTATIONS.md). `unreadable` maps the ids of clips whose
+    frames could not be read to the reason: they are rejected with it and nothing is asked."""
     ids = backend.model_ids
     records = [{
         "window_id": c.window_id, "caption_raw": "", "plan_raw": "", "label_raw": "", "caption": "", "plan": "",
@@ -56,7 +58,9 @@ def annotate_clips(backend, clips: list[Clip], max_retries: int, prompt_version:
     # so, rather than letting the empty answer fail the caption's format check.
     absent = backend.absent([c.window_id for c in clips]) if hasattr(backend, "absent") else {}
     for i, c in enumerate(clips):
-        if c.window_id in absent:
+        if unreadable and c.window_id in unreadable:
+            records[i].update(status="rejected", reject_reason=f"frames: {unreadable[c.window_id]}")
+        elif c.window_id in absent:
             records[i].update(status="rejected", reject_reason=f"{backend.name}: {absent[c.window_id]}")
     everyone = [i for i in range(len(clips)) if not records[i]["status"]]
     _ask("caption", everyone, lambda ids_: backend.caption([clips[i] for i in ids_], caption_prompt),

@@ -1,4 +1,5 @@
-"""The annotation table (docs/ANNOTATIONS.md): append-only Parquet parts keyed by window_id."""
+"""The annotation table (docs/ANNOTATIONS.md): Parquet parts keyed by window_id, written by
+`empire.annotate.stage.write_annotation_part`."""
 
 from __future__ import annotations
 
@@ -6,8 +7,6 @@ from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
-
-from empire.data.schema import write_table
 
 ANNOTATION_SCHEMA = pa.schema([
     ("window_id", pa.string()), ("status", pa.string()), ("reject_reason", pa.string()), ("attempts", pa.int32()),
@@ -19,17 +18,9 @@ ANNOTATION_SCHEMA = pa.schema([
 
 
 def read_annotations(folder: Path) -> dict[str, dict]:
-    """Every annotated window, the latest part winning (parts are never rewritten)."""
+    """Every annotated window of the parts in `folder` (OUT/annotations), by window id."""
     out: dict[str, dict] = {}
     for part in sorted(Path(folder).glob("part-*.parquet")):
         for row in pq.read_table(part).to_pylist():
             out[row["window_id"]] = row
     return out
-
-
-def write_part(folder: Path, records: list[dict]) -> Path:
-    folder.mkdir(parents=True, exist_ok=True)
-    index = len(list(folder.glob("part-*.parquet")))
-    path = folder / f"part-{index:05d}.parquet"
-    write_table(pa.Table.from_pylist(records, schema=ANNOTATION_SCHEMA), path)
-    return path

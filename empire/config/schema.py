@@ -210,6 +210,9 @@ class TrainConfig:
     bf16: bool = True
     activation_checkpointing: bool = True
     max_failures: int = 0  # worker failures a run recovers from (from its latest checkpoint)
+    # Ray Train's checkpoints: "" = OUT/ray; else a folder every node shares or a pyarrow
+    # filesystem URI (s3://bucket/prefix; S3-compatible stores: ?endpoint_override=HOST:PORT&scheme=http).
+    storage_path: str = ""
     seed: int = 0
 
 
@@ -310,6 +313,8 @@ class EvalConfig:
     resources: Resources = field(default_factory=Resources)  # inference actors of jobs/evaluate.py
     bf16: bool = True  # on GPU
     batch_size: int = 16  # windows per planner/actor call
+    # Windows per written part (one summary each; a killed evaluation loses at most the parts in flight).
+    part_windows: int = 256
     renders: int = 4  # windows drawn as PNG (observation and later video frames)
     seed: int = 0
     # Another method's predictions (jobs/evaluate.py --predictions): the paper's Being-H0 options.
@@ -326,6 +331,8 @@ class PlanCacheConfig:
     resources: Resources = field(default_factory=Resources)
     bf16: bool = True  # on GPU
     batch_size: int = 32  # windows per generate call
+    # Windows per part written (one summary each; a killed job loses at most the parts in flight).
+    part_windows: int = 512
     # Also cache H_plan (float16, up to 440 KB a window at paper scale); without it Stage II
     # re-encodes prefix + cached plan with the frozen planner, as the paper writes H.
     keep_hidden: bool = False
@@ -362,8 +369,11 @@ class AnnotateConfig:
     http_retries: int = 3
     vllm_engines: int = 1  # vllm backend: vLLM engine actors (one GPU each by default)
     prompt_version: int = 1
-    # Windows per written part: a killed run loses at most one part's work.
+    # Windows per written part: a killed run loses at most the parts in flight.
     part_windows: int = 256
+    # The annotation actors of the streaming execution (sidecar, transformers, openai backends):
+    # each holds the backend (its models loaded once). vllm / ray_http run their own processors.
+    resources: Resources = field(default_factory=lambda: Resources(workers=1, cpus=1.0, gpus=0.0))
 
 
 @dataclass(frozen=True)

@@ -76,10 +76,13 @@ plan_cache:
   splits: [part1, test]     # the held-out windows too: Stage II's held-out flow loss and eval.json
   resources: {workers: 1, cpus: 0.5, gpus: 0}
   batch_size: 8
+  part_windows: 8           # several parts on the demo: resume is exercised
   keep_hidden: true
 eval:
   num_samples: 8            # the paper's K (the tiny actor samples 8 in milliseconds)
   resources: {workers: 1, cpus: 0.5, gpus: 0}
   batch_size: 8
+  part_windows: 8
 annotate:
   part_windows: 8
+  resources: {workers: 1, cpus: 0.5, gpus: 0}

@@ -1,0 +1,123 @@
+"""The annotation job's stages (no Ray here): `jobs/annotate.py` composes them into one
+streaming Ray Data execution, or, for the backends that are Ray Data pipelines themselves
+(vllm, ray_http), calls them part by part from the driver.
+
+    window shard rows --AnnotateStage--> + caption, plan, label, status --AnnotationWriter-->
+    OUT/annotations/part-<id>.parquet + OUT/windows/<split>/part-<id>.parquet + OUT/parts/<id>.json
+
+A part holds every window it annotated in its annotation file (docs/ANNOTATIONS.md) and the
+CONSISTENT ones, with caption and plan filled, in the annotated dataset's window files
+(docs/DATA_SCHEMA.md); its summary marks them done (`empire.data.parts`).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from empire.annotate.backends import Clip, make_backend
+from empire.annotate.pipeline import annotate_clips
+from empire.annotate.table import ANNOTATION_SCHEMA
+from empire.data import read_recording
+from empire.data.parts import part_id, source_of, write_summary
+from empire.data.schema import ARROW_SCHEMA, write_table
+
+ANNOTATION_FILES = "annotations/*.parquet"
+WINDOW_FILES = "windows/*/*.parquet"
+# The window columns the stage reads to find a window's frames.
+CLIP_COLUMNS = ["window_id", "recording", "start_frame"]
+
+
+def clip_frames(data_root: Path, window: dict, cfg) -> list:
+    """The window's frames at annotate.frames_fps (5 s from the observation), resized."""
+    import cv2
+
+    step = cfg.data.source_fps // cfg.annotate.frames_fps
+    frames = []
+    with read_recording(Path(data_root) / window["recording"]) as rec:
+        for t in range(window["start_frame"], window["start_frame"] + cfg.data.window_frames, step):
+            image = rec.frame(min(t, rec.num_frames - 1))
+            height = int(round(image.shape[0] * cfg.annotate.frame_width / image.shape[1]))
+            frames.append(cv2.resize(image, (cfg.annotate.frame_width, height), interpolation=cv2.INTER_AREA))
+    return frames
+
+
+class AnnotateStage:
+    """A Ray Data actor (or a plain callable): window rows (pyarrow) -> the same rows with the
+    annotation's columns (ANNOTATION_SCHEMA; `caption` and `plan` replaced). The backend, and so
+    its models, is made once per actor. A window whose frames cannot be read is rejected with
+    the reason (`frames: ...`), the others are still annotated."""
+
+    def __init__(self, cfg, data_root: str | None, backend=None):
+        self.cfg, self.data_root = cfg, data_root
+        self.backend = backend if backend is not None else make_backend(cfg)
+
+    def __call__(self, table: pa.Table) -> pa.Table:
+        clips, unreadable = [], {}
+        for w in table.select(CLIP_COLUMNS).to_pylist():
+            frames = []
+            if self.backend.needs_frames:
+                try:
+                    frames = clip_frames(self.data_root, w, self.cfg)
+                except Exception as e:  # noqa: BLE001 - the window is rejected with its reason
+                    unreadable[w["window_id"]] = f"{type(e).__name__}: {e}"
+            clips.append(Clip(w["window_id"], frames))
+        records = annotate_clips(self.backend, clips, self.cfg.annotate.max_retries, self.cfg.annotate.prompt_version,
+                                 unreadable)
+        annotations = pa.Table.from_pylist(records, schema=ANNOTATION_SCHEMA)
+        for name in ANNOTATION_SCHEMA.names[1:]:  # window_id is the table's own
+            column = annotations.column(name)
+            if name in table.column_names:
+                table = table.set_column(table.schema.get_field_index(name), name, column)
+            else:
+                table = table.append_column(name, column)
+        return table
+
+
+def write_annotation_part(out: Path, table: pa.Table) -> dict:
+    """`AnnotateStage` rows with their shard's `path` -> one part: the annotation records, the
+    CONSISTENT windows per split, then the summary. Returns the summary."""
+    out = Path(out)
+    ids = table.column("window_id").to_pylist()
+    part = part_id(ids)
+    files = {"annotations": f"annotations/part-{part}.parquet"}
+    write_table(table.select(ANNOTATION_SCHEMA.names).cast(ANNOTATION_SCHEMA), out / files["annotations"])
+    consistent = table.filter(pc.equal(table.column("status"), "consistent"))
+    written: dict[str, list[str]] = {}
+    for split in sorted(set(consistent.column("split").to_pylist())):
+        rows = consistent.filter(pc.equal(consistent.column("split"), split))
+        files[split] = f"windows/{split}/part-{part}.parquet"
+        write_table(rows.select(ARROW_SCHEMA.names).cast(ARROW_SCHEMA), out / files[split])
+        written[split] = rows.column("window_id").to_pylist()
+    windows: dict[str, list[str]] = {}
+    for window_id, path in zip(ids, table.column("path").to_pylist()):
+        windows.setdefault(source_of(path), []).append(window_id)
+    statuses = table.column("status").to_pylist()
+    reasons = table.column("reject_reason").to_pylist()
+    summary = {
+        "part": part, "files": files, "windows": windows, "written": written,
+        "status": dict(Counter(statuses)),
+        "rejected": [{"window_id": w, "reason": r} for w, s, r in zip(ids, statuses, reasons) if s == "rejected"],
+        "models": {"caption": table.column("caption_model")[0].as_py(), "plan": table.column("plan_model")[0].as_py(),
+                   "consistency": table.column("consistency_model")[0].as_py()},
+        "prompt_versions": table.column("prompt_versions")[0].as_py(),
+    }
+    write_summary(out, summary)
+    return summary
+
+
+class AnnotationWriter:
+    """The streaming execution's last stage (one actor): a batch of rows -> one part, written
+    by the worker; returns one small row per part (the driver's progress)."""
+
+    def __init__(self, out: str):
+        self.out = Path(out)
+
+    def __call__(self, table: pa.Table) -> pa.Table:
+        summary = write_annotation_part(self.out, table)
+        status = summary["status"]
+        return pa.table({"part": [summary["part"]], "windows": [table.num_rows],
+                         "consistent": [status.get("consistent", 0)], "rejected": [status.get("rejected", 0)]})
