@@ -16,7 +16,7 @@ stand-in) on synthetic observations, through `empire.inference.PlanThenAct`:
 from __future__ import annotations
 
 import argparse
-import json
+import re
 import sys
 import tempfile
 from pathlib import Path
@@ -71,8 +71,10 @@ def throughput(args, workers: int, out: Path) -> float:
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
     if done.returncode:
         raise RuntimeError(done.stderr[-2000:])
-    markers = [json.loads(p.read_text()) for p in (out / "shards").glob("*/*.json")]
-    return sum(m["scored"] for m in markers) / sum(m["seconds"] for m in markers)
+    # Windows scored over the streaming execution's time (the last part's log line), Ray's and
+    # the actors' start-up left out.
+    scored, seconds = re.findall(r"\((\d+) so far, ([\d.]+) s\)", done.stderr)[-1]
+    return int(scored) / float(seconds)
 
 
 def main() -> None:

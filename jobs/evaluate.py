@@ -4,14 +4,16 @@
         --mano-dir DIR --out OUT [--depth-model D] [key=value ...]
     .venv/bin/ray job submit --working-dir . -- "$PWD/.venv/bin/python" jobs/evaluate.py --config paper ...
 
-Per input shard (DATASET/windows/<split>/*.parquet, splits eval.splits or data.test_splits): Ray
-Data reads the windows -> a pool of eval.resources.workers inference actors (empire.eval.stage:
-the planner decodes each window's plan once, the actor samples eval.num_samples trajectories
-from it with eval.euler_steps Euler steps and guidance eval.cfg_scale) -> OUT/predictions.parquet/
-<split>-<shard>.parquet and a marker OUT/shards/<split>/<shard>.json. A rerun skips finished
-shards; another planner, actor or protocol in the same OUT is refused. Then, from the predictions
-alone (empire.eval.predictions): OUT/metrics.json, OUT/per_task.csv, OUT/plots/*.png and
-OUT/renders/*.png (docs/EVALUATION.md), all logged to MLflow.
+One streaming Ray Data execution over every window shard (DATASET/windows/<split>/*.parquet,
+splits eval.splits or data.test_splits) not yet evaluated: read (a task per shard) -> a pool of
+eval.resources.workers inference actors (empire.eval.stage: the planner decodes each window's
+plan once, the actor samples eval.num_samples trajectories from it with eval.euler_steps Euler
+steps and guidance eval.cfg_scale) -> parts written by the workers, eval.part_windows windows
+each: OUT/predictions.parquet/part-<id>.parquet, then OUT/parts/<id>.json (which marks its
+windows done). A rerun leaves out every window a summary holds, so a killed evaluation resumes,
+each window once; another planner, actor or protocol in the same OUT is refused. Then, from the
+predictions alone (empire.eval.predictions): OUT/metrics.json, OUT/per_task.csv, OUT/plots/*.png
+and OUT/renders/*.png (docs/EVALUATION.md), all logged to MLflow.
 """
 
 from __future__ import annotations
@@ -27,20 +29,18 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
-import pyarrow as pa  # noqa: E402
-import pyarrow.compute as pc  # noqa: E402
 import pyarrow.parquet as pq  # noqa: E402
 
 from empire.cli import job_config, job_parser, start_ray  # noqa: E402
 from empire.config import save_config  # noqa: E402
-from empire.cluster import job_demands, require  # noqa: E402
+from empire.cluster import READ_CPUS, job_demands, require  # noqa: E402
+from empire.data.parts import read_parts, shard_stream, shards_to_do, write_summary  # noqa: E402
 from empire.errors import UserError, user_errors  # noqa: E402
 from empire.models.bundle import planner_fingerprint  # noqa: E402
 from empire.data.schema import write_table  # noqa: E402
 from empire.eval.analysis import difficulty, seen_unseen  # noqa: E402
 from empire.eval.motion import medoid  # noqa: E402
 from empire.eval.predictions import (  # noqa: E402
-    SCHEMA,
     STAGES,
     anchor_wrists,
     horizon_errors,
@@ -50,7 +50,7 @@ from empire.eval.predictions import (  # noqa: E402
     score_predictions,
     window_record,
 )
-from empire.eval.stage import INPUT_COLUMNS, STAGE_SCHEMA, EvaluateStage  # noqa: E402
+from empire.eval.stage import INPUT_COLUMNS, PREDICTION_FILES, EvaluateStage, PredictionWriter  # noqa: E402
 from empire.images import decode_jpeg  # noqa: E402
 from empire.tracking import flatten, mlflow_run  # noqa: E402
 
@@ -107,16 +107,19 @@ def check_inputs(cfg, dataset: Path, planner: Path, actor: Path, mano_dir: str) 
     return shards
 
 
-def _run_shard(shard: Path, cfg, stage: dict) -> pa.Table:
+def _stream(shards: list[Path], skip: set[str], cfg, stage: dict, wanted: dict, out: Path):
+    """The evaluation as one streaming Ray Data execution; yields one small row per part."""
     import ray
 
     resources = cfg.eval.resources
-    ds = ray.data.read_parquet(str(shard), columns=INPUT_COLUMNS)
-    ds = ds.map_batches(EvaluateStage, fn_constructor_kwargs=stage, batch_size=cfg.eval.batch_size,
-                        concurrency=resources.workers, num_cpus=resources.cpus, num_gpus=resources.gpus,
+    ds = shard_stream(shards, INPUT_COLUMNS, skip, READ_CPUS)
+    ds = ds.map_batches(EvaluateStage, fn_constructor_kwargs={**stage, "carry": ("path",)},
+                        batch_size=cfg.eval.batch_size, compute=ray.data.ActorPoolStrategy(size=resources.workers),
+                        num_cpus=resources.cpus, num_gpus=resources.gpus, batch_format="pyarrow")
+    ds = ds.map_batches(PredictionWriter, fn_constructor_kwargs={"out": str(out), "protocol": wanted},
+                        batch_size=cfg.eval.part_windows, compute=ray.data.ActorPoolStrategy(size=1), num_cpus=0,
                         batch_format="pyarrow")
-    tables = [ray.get(ref) for ref in ds.to_arrow_refs()]
-    return pa.concat_tables([t.cast(STAGE_SCHEMA) for t in tables])
+    yield from ds.iter_rows()
 
 
 def evaluate(cfg, dataset: Path, planner: Path, actor: Path, mano_dir: str, out: Path,
@@ -125,11 +128,14 @@ def evaluate(cfg, dataset: Path, planner: Path, actor: Path, mano_dir: str, out:
     mano_dir = str(Path(mano_dir).resolve())
     shards = check_inputs(cfg, dataset, planner, actor, mano_dir)
     wanted = protocol(cfg, planner, actor)
-    for marker in sorted((out / "shards").glob("*/*.json")):  # before any work: never mix two evaluations
-        seen = json.loads(marker.read_text())["protocol"]
-        if seen != wanted:
-            raise Refused(f"{out} holds predictions of another evaluation ({marker}: {seen}); this one is {wanted}: "
-                          f"use a new --out")
+    if (out / "shards").is_dir():
+        raise Refused(f"{out} was written by an older version (shards/, one Ray Data execution per shard); "
+                      f"evaluate into a new --out")
+    parts = read_parts(out, PREDICTION_FILES)
+    for p in parts:  # before any work: never mix two evaluations
+        if p["protocol"] != wanted:
+            raise Refused(f"{out} holds predictions of another evaluation (parts/{p['part']}.json: {p['protocol']}); "
+                          f"this one is {wanted}: use a new --out")
     out.mkdir(parents=True, exist_ok=True)
     save_config(cfg, out / "config.yaml")
     resources = cfg.eval.resources
@@ -137,35 +143,18 @@ def evaluate(cfg, dataset: Path, planner: Path, actor: Path, mano_dir: str, out:
              "k": cfg.eval.num_samples, "steps": cfg.eval.euler_steps, "cfg_scale": cfg.eval.cfg_scale,
              "seed": cfg.eval.seed, "use_gpu": resources.use_gpu, "bf16": cfg.eval.bf16,
              "threads": 0 if resources.use_gpu else max(1, int(resources.cpus))}
-    predictions = out / "predictions.parquet"  # a folder of Parquet files, one per input shard
-    checked = False
-    for index, shard in enumerate(shards):
-        split = shard.parent.name
-        marker = out / "shards" / split / f"{shard.stem}.json"
-        windows_in = pq.read_metadata(shard).num_rows
-        if marker.exists() and json.loads(marker.read_text())["windows_in"] == windows_in:
-            logger.info("shard %d/%d (%s/%s) already evaluated; skipped", index + 1, len(shards), split, shard.name)
-            continue
-        start_ray()
-        if not checked:  # once, before the first shard that needs the pool
-            require(job_demands("evaluate", cfg), "jobs/evaluate.py")
-            checked = True
-        started = time.time()
-        table = _run_shard(shard, cfg, stage)
-        errors = table.column("error").to_pylist()
-        quarantined = [{"window_id": w, "reason": e} for w, e in zip(table.column("window_id").to_pylist(), errors) if e]
-        ok = table.filter(pc.equal(table.column("error"), "")).drop_columns(["error"]).cast(SCHEMA)
-        if windows_in != ok.num_rows + len(quarantined):
-            raise RuntimeError(f"shard {shard}: {windows_in} windows in, {ok.num_rows} scored + "
-                               f"{len(quarantined)} quarantined out")
-        write_table(ok, predictions / f"{split}-{shard.stem}.parquet")
-        marker.parent.mkdir(parents=True, exist_ok=True)
-        marker.write_text(json.dumps({"protocol": wanted, "shard": f"{split}/{shard.name}", "windows_in": windows_in,
-                                      "scored": ok.num_rows, "quarantined": quarantined,
-                                      "seconds": time.time() - started}, indent=2))
-        logger.info("shard %d/%d (%s/%s): %d windows scored, %d quarantined (%.1f s)", index + 1, len(shards), split,
-                    shard.name, ok.num_rows, len(quarantined), time.time() - started)
-    metrics = report(cfg, dataset, out, shards, wanted, reference)
+    todo, skip, windows_in = shards_to_do(shards, parts)
+    logger.info("%d window shards: %d already evaluated; skipped, %d to evaluate (%d of their windows evaluated)",
+                len(shards), len(shards) - len(todo), len(todo), len(skip))
+    if todo:
+        start_ray(progress_bars=True)
+        require(job_demands("evaluate", cfg), "jobs/evaluate.py")
+        started, scored = time.time(), 0
+        for part in _stream(todo, skip, cfg, stage, wanted, out):
+            scored += int(part["scored"])
+            logger.info("part %s written: %d windows scored, %d quarantined (%d so far, %.1f s)", part["part"],
+                        part["scored"], part["quarantined"], scored, time.time() - started)
+    metrics = report(cfg, dataset, out, sum(windows_in.values()), wanted, reference)
     track(cfg, out, metrics)
     return metrics
 
@@ -225,14 +214,13 @@ def score_external(cfg, dataset: Path, predictions: Path, out: Path, reference: 
         records.append(window_record(row, "", False, samples, medoid(samples), [0.0] * len(STAGES)))
     out.mkdir(parents=True, exist_ok=True)
     save_config(cfg, out / "config.yaml")
-    write_table(records_to_table(records), out / "predictions.parquet" / "external.parquet")
-    marker = out / "shards" / "external" / "predictions.json"
-    marker.parent.mkdir(parents=True, exist_ok=True)
+    files = {"predictions": "predictions.parquet/external.parquet"}
+    write_table(records_to_table(records), out / files["predictions"])
     wanted = {"predictions": str(predictions.resolve()), "k": int(joints.shape[1]), "anchor_wrist": cfg.eval.anchor_wrist,
               "joint_order": list(order)}
-    marker.write_text(json.dumps({"protocol": wanted, "windows_in": len(ids), "scored": len(records),
-                                  "quarantined": [], "not_predicted": sorted(set(windows) - set(ids))}, indent=2))
-    metrics = report(cfg, dataset, out, [], {**wanted, "euler_steps": None, "cfg_scale": None}, reference)
+    write_summary(out, {"part": "external", "protocol": wanted, "files": files, "windows": {"external": ids},
+                        "quarantined": [], "not_predicted": sorted(set(windows) - set(ids))})
+    metrics = report(cfg, dataset, out, len(ids), {**wanted, "euler_steps": None, "cfg_scale": None}, reference)
     track(cfg, out, metrics)
     return metrics
 
@@ -260,14 +248,20 @@ def analyses(rows: list[dict], per_task: dict, dataset: Path, cfg, reference: Pa
     return out
 
 
-def report(cfg, dataset: Path, out: Path, shards: list[Path], wanted: dict, reference: Path | None = None) -> dict:
-    """metrics.json, per_task.csv, plots and renders, from the predictions alone."""
-    markers = [json.loads(p.read_text()) for p in sorted((out / "shards").glob("*/*.json"))] if not shards else \
-        [json.loads((out / "shards" / s.parent.name / f"{s.stem}.json").read_text()) for s in shards]
-    rows = list(load_predictions(out / "predictions.parquet")) if any(m["scored"] for m in markers) else []
-    metrics = {**score_predictions(rows), **wanted, "windows_in": sum(m["windows_in"] for m in markers),
-               "quarantined": [q for m in markers for q in m["quarantined"]],
-               "windows_not_predicted": sum(len(m.get("not_predicted", [])) for m in markers),
+def report(cfg, dataset: Path, out: Path, windows_in: int, wanted: dict, reference: Path | None = None) -> dict:
+    """metrics.json, per_task.csv, plots and renders, from the predictions alone (reconciled
+    with the part summaries: windows in = scored + quarantined, by id)."""
+    parts = read_parts(out, PREDICTION_FILES)
+    scored = [w for p in parts for ids in p["windows"].values() for w in ids]
+    quarantined = sorted((q for p in parts for q in p["quarantined"]), key=lambda q: q["window_id"])
+    ids = scored + [q["window_id"] for q in quarantined]
+    if len(ids) != len(set(ids)) or len(ids) != windows_in:
+        raise RuntimeError(f"{out}: {windows_in} windows in, {len(scored)} scored + {len(quarantined)} quarantined "
+                           f"out ({len(ids) - len(set(ids))} ids twice)")
+    rows = list(load_predictions(out / "predictions.parquet")) if scored else []
+    metrics = {**score_predictions(rows), **wanted, "windows_in": windows_in,
+               "quarantined": [{"window_id": q["window_id"], "reason": q["reason"]} for q in quarantined],
+               "windows_not_predicted": sum(len(p.get("not_predicted", [])) for p in parts),
                "choices": "top level = best-of-K, the oracle (lowest MPJPE against the ground truth; every metric from "
                           "that sample); deployable = the medoid of the K samples (no ground truth); sample_mean = the "
                           "mean over the K samples; constant_pose = the current hands held still (frames of hands "

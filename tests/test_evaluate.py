@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import REPO
+from conftest import REPO, kill_after_first_part, windows_in_parts
 from empire.config import load_config
 from empire.data.schema import load_windows
 
@@ -106,6 +106,30 @@ def test_evaluate_job(tmp_path, ray_head, planner_bundle, actor_bundle, mano_dir
     run_id = json.loads((out / "mlflow_run.json").read_text())["run_id"]
     run = mlflow.MlflowClient(tracking_uri=f"sqlite:///{out / 'mlflow.db'}").get_run(run_id)
     assert run.data.metrics["mpjpe_mm"] == pytest.approx(metrics["mpjpe_mm"])
+
+
+def test_a_killed_evaluation_resumes_with_every_window_once(tmp_path, planner_bundle, actor_bundle, mano_dir,
+                                                              annotated_dataset):
+    import re
+
+    from empire.eval.predictions import load_predictions
+
+    out = tmp_path / "killed"
+    cmd = [sys.executable, str(REPO / "jobs" / "evaluate.py"), "--config", "tiny", "--dataset", str(annotated_dataset),
+           "--planner", str(planner_bundle), "--actor", str(actor_bundle), "--mano-dir", str(mano_dir), "--out",
+           str(out), "eval.splits=[part1]", "eval.batch_size=1", "eval.part_windows=2", "eval.renders=0"]
+    before = kill_after_first_part(cmd, out, "metrics.json")
+    done_before = windows_in_parts(before)
+
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
+    assert done.returncode == 0, done.stderr[-3000:]
+    metrics = json.loads((out / "metrics.json").read_text())
+    scored = sum(int(n) for n in re.findall(r"written: (\d+) windows scored", done.stderr))
+    assert scored + done_before == metrics["windows_in"] == metrics["num_windows"] and scored > 0
+    assert {p: p.stat().st_mtime_ns for p in before} == before  # finished parts are not redone
+    ids = [r["window_id"] for r in load_predictions(out / "predictions.parquet")]
+    assert len(ids) == len(set(ids)) == metrics["windows_in"]
+    assert set(ids) == {w["window_id"] for w in load_windows(annotated_dataset, split="part1", columns=["window_id"])}
 
 
 def test_refusals(tmp_path, planner_bundle, actor_bundle, mano_dir, annotated_dataset):

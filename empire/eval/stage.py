@@ -1,4 +1,5 @@
-"""The evaluation's batch stage: window rows -> prediction records (a Ray Data actor or a plain callable).
+"""The evaluation's stages: window rows -> prediction records (`EvaluateStage`, a Ray Data actor
+or a plain callable) -> parts written by the worker (`PredictionWriter`).
 
 Loads the models once (`empire.inference.PlanThenAct`); each batch is planned in one `generate`
 call and sampled K times per window from its one plan encoding. A batch that fails is retried
@@ -8,10 +9,13 @@ are still scored.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pyarrow as pa
 
-from empire.data.schema import predict_or_quarantine
+from empire.data.parts import outcomes, write_summary
+from empire.data.schema import predict_or_quarantine, write_table
 from empire.eval.motion import METRICS
 from empire.eval.predictions import ARRAYS, SCHEMA, STAGES, records_to_table, window_record
 from empire.inference import PlanThenAct, window_seed
@@ -24,9 +28,10 @@ INPUT_COLUMNS = ["window_id", "split", "task", "image_jpeg", "fov", "depth_featu
 class EvaluateStage:
     def __init__(self, planner: str, actor: str, mano_dir: str, depth_model: str | None = None, k: int = 8,
                  steps: int | None = None, cfg_scale: float | None = None, seed: int = 0, use_gpu: bool = False,
-                 bf16: bool = True, threads: int = 0):
+                 bf16: bool = True, threads: int = 0, carry: tuple[str, ...] = ()):
         import torch
 
+        self.carry = tuple(carry)  # input columns passed through to the output (the job's bookkeeping)
         if threads:
             torch.set_num_threads(threads)
         device = "cuda" if use_gpu and torch.cuda.is_available() else "cpu"
@@ -42,9 +47,36 @@ class EvaluateStage:
                 for i, row in enumerate(rows)]
 
     def __call__(self, table: pa.Table) -> pa.Table:
-        records = predict_or_quarantine(table.to_pylist(), self.predict, quarantined)
-        table = records_to_table(records)
-        return table.append_column("error", pa.array([r["error"] for r in records], pa.string()))
+        records = predict_or_quarantine(table.drop_columns(list(self.carry)).to_pylist(), self.predict, quarantined)
+        out = records_to_table(records).append_column("error", pa.array([r["error"] for r in records], pa.string()))
+        for name in self.carry:  # the records keep the input's row order
+            out = out.append_column(name, table.column(name))
+        return out
+
+
+PREDICTION_FILES = "predictions.parquet/*.parquet"
+
+
+class PredictionWriter:
+    """The evaluation's last stage (Ray Data, one actor): a batch of `EvaluateStage` rows, with
+    the `path` of the window shard each came from -> one part (`empire.data.parts`):
+    OUT/predictions.parquet/part-<id>.parquet (the scored windows), then OUT/parts/<id>.json
+    with the protocol, the window ids scored per shard and the quarantine. Returns one small
+    row per part."""
+
+    def __init__(self, out: str, protocol: dict):
+        self.out, self.protocol = Path(out), protocol
+
+    def __call__(self, table: pa.Table) -> pa.Table:
+        done = outcomes(table)
+        files = {}
+        if done.ok:
+            files["predictions"] = f"predictions.parquet/part-{done.part}.parquet"
+            scored = table.take(pa.array(done.ok, pa.int64())).select(SCHEMA.names).cast(SCHEMA)
+            write_table(scored, self.out / files["predictions"])
+        write_summary(self.out, {"part": done.part, "protocol": self.protocol, "files": files, "windows": done.windows,
+                                 "quarantined": done.quarantined})
+        return pa.table({"part": [done.part], "scored": [len(done.ok)], "quarantined": [len(done.quarantined)]})
 
 
 def quarantined(row: dict, reason: str) -> dict:
