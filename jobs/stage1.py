@@ -64,19 +64,23 @@ def stage1(cfg, dataset: Path, out: Path, base: str | None = None) -> dict:
         raise UserError(f"the windows under {dataset} have no plans (not annotated): run jobs/annotate.py "
                         f"--dataset {dataset} --out ANNOTATED and train on ANNOTATED")
     base = base_checkpoint(cfg, out, base)
-    targets = target_lengths(files, base, cfg.planner.max_plan_tokens)
-    (out / "targets.json").write_text(json.dumps(targets, indent=2))
-    logger.info("%d training plans, %.1f tokens on average, %d longer than the %d-token generation limit (trained "
-                "on in full)", targets["plans"], targets["mean_tokens"], targets["over_limit"], targets["generation_limit"])
     statistics = json.loads((dataset / "statistics.json").read_text()) if (dataset / "statistics.json").exists() else {}
     task = Stage1Task(cfg, out, dataset, base, statistics, held_out_rows(dataset, cfg, cfg.stage1.eval_windows),
                       provenance)
     if task.check_finished_run():
         logger.info("Stage I already finished in %s", out)
         return json.loads((out / "eval.json").read_text())
+    targets_file = out / "targets.json"  # written once: a resumed run trains on the same windows
+    if targets_file.exists():
+        targets = json.loads(targets_file.read_text())
+    else:
+        targets = target_lengths(files, base, cfg.planner.max_plan_tokens)
+        targets_file.write_text(json.dumps(targets, indent=2))
+    logger.info("%d training plans, %.1f tokens on average, %d longer than the %d-token generation limit (trained "
+                "on in full)", targets["plans"], targets["mean_tokens"], targets["over_limit"], targets["generation_limit"])
 
     start_ray(log_to_driver=True)
-    run_id = fit(task, {"train": ray.data.read_parquet(files, columns=TRAIN_COLUMNS)},
+    run_id = fit(task, {"train": ray.data.read_parquet(files).select_columns(TRAIN_COLUMNS)},
                  {"base": base, "dataset": str(dataset), "train_files": len(files)})
     evaluation = json.loads((out / "eval.json").read_text()) if (out / "eval.json").exists() else {}
     with mlflow_run(cfg, out, "stage1", run_id=run_id):

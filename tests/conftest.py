@@ -3,6 +3,7 @@ small synthetic EgoDex-format dataset generated once per test session."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 from pathlib import Path
@@ -199,9 +200,8 @@ def actor_bundle(tmp_path_factory, planner_bundle, annotated_dataset):
                       extra={"planner_fingerprint": planner_fingerprint(planner_bundle)})
 
 
-def stop_after_first_checkpoint(ray_cli: str, address: str, started, snapshot: Path, timeout: float = 600) -> int:
-    """A job submitted with --no-wait (`started`: its `ray job submit` result) is stopped with
-    `ray job stop` once Ray Train registered its first checkpoint; returns that checkpoint's step."""
+def _first_checkpoint(ray_cli: str, address: str, started, snapshot: Path, timeout: float) -> tuple[str, int]:
+    """(job id, step) of a --no-wait job's first checkpoint, once Ray Train has registered it."""
     import json
     import re
     import subprocess
@@ -214,8 +214,93 @@ def stop_after_first_checkpoint(ray_cli: str, address: str, started, snapshot: P
         time.sleep(0.5)
     assert snapshot.exists(), subprocess.run([ray_cli, "job", "logs", "--address", address, job_id],
                                              capture_output=True, text=True).stdout[-3000:]
+    return job_id, json.loads(snapshot.read_text())["latest_checkpoint_result"]["metrics"]["step"]
+
+
+def stop_after_first_checkpoint(ray_cli: str, address: str, started, snapshot: Path, timeout: float = 600) -> int:
+    """A job submitted with --no-wait (`started`: its `ray job submit` result) is stopped with
+    `ray job stop` once Ray Train registered its first checkpoint; returns that checkpoint's step."""
+    import subprocess
+
+    job_id, step = _first_checkpoint(ray_cli, address, started, snapshot, timeout)
     subprocess.run([ray_cli, "job", "stop", "--address", address, job_id], capture_output=True, timeout=120)
-    return json.loads(snapshot.read_text())["latest_checkpoint_result"]["metrics"]["step"]
+    return step
+
+
+def kill_a_worker_and_finish(ray_cli: str, address: str, started, snapshot: Path, max_steps: int,
+                             timeout: float = 900) -> int:
+    """Ray Train's failure handling, checked: once a --no-wait training job (train.max_failures
+    >= 1) registered its first checkpoint, one of its training worker processes is killed
+    (SIGKILL). The job must succeed, its workers must have resumed from a checkpoint at or after
+    that one, and the run must end at `max_steps`, as an uninterrupted run does. Returns the
+    step of the checkpoint before the kill."""
+    import json
+    import re
+    import signal
+    import subprocess
+
+    job_id, step = _first_checkpoint(ray_cli, address, started, snapshot, 600)
+    actors = json.loads(subprocess.run(
+        [ray_cli, "list", "actors", "--address", address, "--format", "json", "--detail", "--filter",
+         "state=ALIVE", "--limit", "1000"], capture_output=True, text=True, timeout=120, check=True).stdout)
+    workers = [a for a in actors if a.get("class_name") == "RayTrainWorker" and a.get("pid")]
+    assert len(workers) >= 2, [a.get("class_name") for a in actors]
+    os.kill(int(workers[-1]["pid"]), signal.SIGKILL)
+    status = job_status(ray_cli, address, job_id, timeout)
+    logs = subprocess.run([ray_cli, "job", "logs", "--address", address, job_id], capture_output=True, text=True,
+                          timeout=120).stdout
+    assert status == "SUCCEEDED", (status, logs[-4000:])
+    resumed = [int(s) for s in re.findall(r"resumed from \S+ at step (\d+)", logs)]
+    assert resumed and all(step <= s < max_steps for s in resumed), logs[-4000:]
+    final = json.loads(snapshot.read_text())["latest_checkpoint_result"]["metrics"]
+    assert final["step"] == max_steps and final["final"]
+    return step
+
+
+def job_status(ray_cli: str, address: str, submission_id: str, timeout: float = 900, env=None) -> str:
+    """The job's status (`ray list jobs`) once it is SUCCEEDED, FAILED or STOPPED, or at the timeout."""
+    import json
+    import subprocess
+    import time
+
+    deadline, status = time.time() + timeout, ""
+    while time.time() < deadline:
+        listed = subprocess.run([ray_cli, "list", "jobs", "--address", address, "--format", "json", "--detail"],
+                                capture_output=True, text=True, timeout=120, env=env)
+        jobs = json.loads(listed.stdout) if listed.returncode == 0 else []
+        status = next((j["status"] for j in jobs if j.get("submission_id") == submission_id), "")
+        if status in ("SUCCEEDED", "FAILED", "STOPPED"):
+            break
+        time.sleep(2)
+    return status
+
+
+def kill_after_first_part(cmd: list[str], out: Path, finished: str, timeout: float = 600) -> dict[Path, int]:
+    """A batch job (its own local Ray) started in a new session and killed with its Ray
+    (SIGKILL to the process group) as soon as its first part summary exists. Asserts it was
+    killed mid-run (no `finished` file in OUT yet); returns the summaries left, with their mtimes."""
+    import signal
+    import subprocess
+    import time
+
+    started = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                               start_new_session=True)
+    deadline = time.monotonic() + timeout
+    while not list((out / "parts").glob("*.json")) and started.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    os.killpg(started.pid, signal.SIGKILL)
+    started.wait()
+    assert not (out / finished).exists()  # killed mid-run
+    parts = {p: p.stat().st_mtime_ns for p in (out / "parts").glob("*.json")}
+    assert parts
+    return parts
+
+
+def windows_in_parts(parts) -> int:
+    """How many windows the part summaries hold (their `windows`: source or split -> ids)."""
+    import json
+
+    return sum(len(ids) for p in parts for ids in json.loads(Path(p).read_text())["windows"].values())
 
 
 def _free_port() -> int:
@@ -226,11 +311,15 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="module")
-def ray_head():
-    """A real single-node Ray cluster started as a user would (`ray start --head`), per module."""
+@contextlib.contextmanager
+def ray_cluster(cpus_per_node: list[float], node_args: dict[int, list[str]] | None = None):
+    """A real Ray cluster started as a user would: `ray start --head`, then `ray start --address`
+    for every further node (separate processes with their own CPUs, on this machine; `node_args`
+    adds options to node i's `ray start`). Yields (ray CLI, dashboard address, the environment
+    the CLI ran with) once the job agent answers; `ray stop --force` at the end."""
     import subprocess
     import sys
+    import time
 
     ray_cli = os.path.join(os.path.dirname(sys.executable), "ray")
     port, dashboard = _free_port(), _free_port()
@@ -238,14 +327,17 @@ def ray_head():
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0",
            "PATH": os.path.dirname(sys.executable) + os.pathsep + os.environ.get("PATH", "")}
     env.pop("MLFLOW_TRACKING_URI", None)  # jobs on this cluster keep their runs in their own --out
+    head, *others = cpus_per_node
     subprocess.run([ray_cli, "start", "--head", "--port", str(port), "--dashboard-port", str(dashboard),
-                    "--num-cpus", "2", "--include-dashboard", "true", "--disable-usage-stats"],
+                    "--num-cpus", f"{head:g}", "--include-dashboard", "true", "--disable-usage-stats"],
                    check=True, capture_output=True, timeout=180, env=env)
+    for i, cpus in enumerate(others, start=1):
+        subprocess.run([ray_cli, "start", "--address", f"127.0.0.1:{port}", "--num-cpus", f"{cpus:g}",
+                        "--disable-usage-stats", *(node_args or {}).get(i, [])], check=True, capture_output=True,
+                       timeout=180, env=env)
     address = f"http://127.0.0.1:{dashboard}"
     # `ray start` returns before the job agent answers; a submission then fails with "No available
     # agent to submit job". Wait until a no-op job is accepted (a user would simply retry).
-    import time
-
     deadline = time.time() + 120
     while time.time() < deadline:
         accepted = subprocess.run([ray_cli, "job", "submit", "--address", address, "--no-wait", "--", "true"],
@@ -254,6 +346,13 @@ def ray_head():
             break
         time.sleep(1)
     try:
-        yield ray_cli, address
+        yield ray_cli, address, env
     finally:
-        subprocess.run([ray_cli, "stop", "--force"], capture_output=True, timeout=120, check=False)
+        subprocess.run([ray_cli, "stop", "--force"], capture_output=True, timeout=120, env=env, check=False)
+
+
+@pytest.fixture(scope="module")
+def ray_head():
+    """A real single-node Ray cluster (2 CPUs) started with `ray start --head`, per module."""
+    with ray_cluster([2]) as (ray_cli, address, _):
+        yield ray_cli, address

@@ -1,12 +1,13 @@
 """Stage I by `ray job submit` against a real `ray start --head`: DeepSpeed ZeRO-3 on 2 CPU
-workers, interrupted with `ray job stop` after its first checkpoint, resubmitted, resumed."""
+workers, interrupted with `ray job stop` after its first checkpoint, resubmitted, resumed; and
+a training worker killed mid-run, replaced by Ray Train from the latest checkpoint."""
 
 import json
 import subprocess
 
 import pytest
 
-from conftest import REPO, stop_after_first_checkpoint
+from conftest import REPO, kill_a_worker_and_finish, stop_after_first_checkpoint
 from empire.config import load_config
 from empire.train.deepspeed import deepspeed_config, gradient_accumulation
 
@@ -83,3 +84,17 @@ def test_stage1_job_is_interrupted_and_resumes(tmp_path, annotated_dataset, ray_
     assert run.data.params["train.zero_stage"] == "3" and "eval.planner.template" in run.data.metrics
     assert any(a.path.startswith("plans") for a in client.list_artifacts(run_id))
     assert run.info.artifact_uri.startswith((out / "mlartifacts").resolve().as_uri())  # beside its database
+
+
+def test_a_killed_training_worker_is_replaced_and_the_run_ends_at_its_step_count(tmp_path, annotated_dataset,
+                                                                                ray_head):
+    """Ray Train's failure handling: one of the two DeepSpeed workers is killed mid-run; with
+    train.max_failures=1 the worker group restarts from the latest checkpoint and the run ends
+    at the same optimizer step as an uninterrupted one (stage1.max_steps)."""
+    ray_cli, address = ray_head
+    out = tmp_path / "stage1"
+    started = _submit(ray_cli, address, out, annotated_dataset, "train.max_failures=1", wait=False)
+    killed_after = kill_a_worker_and_finish(ray_cli, address, started, out / "ray" / "stage1" /
+                                            "checkpoint_manager_snapshot.json", max_steps=12)
+    assert 4 <= killed_after < 12
+    assert (out / "planner" / "planner.json").exists()

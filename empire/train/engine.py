@@ -193,6 +193,8 @@ def train_loop_per_worker(loop: dict) -> None:
     state = {"epoch": 0, "micro_batches_in_epoch": 0, "global_step": 0, "windows_seen": 0}
     checkpoint = ray.train.get_checkpoint()
     resume = checkpoint.to_directory() if checkpoint else loop.get("resume_from")
+    if resume and "://" in resume:  # under a train.storage_path URI: fetched to this worker first
+        resume = ray.train.Checkpoint(resume).to_directory()
     if resume:
         engine.load_checkpoint(resume, tag=DS_TAG)
         state = json.loads((Path(resume) / STATE_FILE).read_text())
@@ -318,20 +320,38 @@ def export(task: Task, engine, rank: int, zero_stage: int) -> None:
 
 
 # --------------------------------------------------------------------------- the driver
-def latest_checkpoint(run_dir: Path) -> Path | None:
-    """The newest checkpoint Ray Train registered for this run (complete on every rank).
+def storage_path(task: Task) -> str:
+    """Where Ray Train keeps the run's checkpoints: `train.storage_path` (a shared folder or a
+    pyarrow filesystem URI such as `s3://bucket/prefix`, which every worker reaches), else OUT/ray."""
+    return task.cfg.train.storage_path or str(task.out / "ray")
+
+
+def latest_checkpoint(storage: str, name: str) -> str | None:
+    """The newest checkpoint Ray Train registered for run `name` under `storage` (a local path or
+    a filesystem URI), complete on every rank; None before the first.
 
     A rerun with the same RunConfig(name, storage_path) gets it from `ray.train.get_checkpoint()`
     as well; the path also goes to the workers explicitly, so the resume does not hinge on that.
     """
-    snapshot = run_dir / "checkpoint_manager_snapshot.json"
-    if not snapshot.exists():
+    import pyarrow.fs as pafs
+
+    fs, root = pafs.FileSystem.from_uri(storage if "://" in storage else str(Path(storage).resolve()))
+    run = f"{root.rstrip('/')}/{name}"
+    if fs.get_file_info(f"{run}/checkpoint_manager_snapshot.json").type != pafs.FileType.File:
         return None
-    latest = json.loads(snapshot.read_text()).get("latest_checkpoint_result")
+    with fs.open_input_stream(f"{run}/checkpoint_manager_snapshot.json") as f:
+        latest = json.loads(f.read()).get("latest_checkpoint_result")
     if not latest:
         return None
-    path = run_dir / latest["checkpoint_dir_name"]
-    return path if (path / STATE_FILE).exists() else None
+    path = f"{run}/{latest['checkpoint_dir_name']}"
+    if fs.get_file_info(f"{path}/{STATE_FILE}").type != pafs.FileType.File:
+        return None
+    return path if "://" not in storage else f"{storage.split('://')[0]}://{path}{_query(storage)}"
+
+
+def _query(uri: str) -> str:
+    """A URI's `?...` options (an S3 endpoint, say), to carry over to the paths under it."""
+    return uri[uri.index("?"):] if "?" in uri else ""
 
 
 def mlflow_run_id(task: Task, params: dict) -> str:
@@ -355,8 +375,8 @@ def fit(task: Task, datasets: dict, params: dict) -> str:
     from ray.train.torch import TorchTrainer
 
     run_id = mlflow_run_id(task, params)
-    storage = task.out / "ray"
-    resume = latest_checkpoint(storage / task.name)
+    storage = storage_path(task)
+    resume = latest_checkpoint(storage, task.name)
     if resume:
         logger.info("resuming from %s", resume)
     loop = {"task": task, "tracking_uri": tracking_uri(task.cfg, task.out), "mlflow_run_id": run_id,
@@ -372,7 +392,7 @@ def fit(task: Task, datasets: dict, params: dict) -> str:
         scaling_config=ScalingConfig(num_workers=resources.workers, use_gpu=resources.use_gpu,
                                      resources_per_worker={"CPU": resources.cpus,
                                                            **({"GPU": resources.gpus} if resources.use_gpu else {})}),
-        run_config=RunConfig(name=task.name, storage_path=str(storage),
+        run_config=RunConfig(name=task.name, storage_path=storage,
                              checkpoint_config=CheckpointConfig(num_to_keep=2),
                              failure_config=FailureConfig(max_failures=task.cfg.train.max_failures)))
     result = trainer.fit()
