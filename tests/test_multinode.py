@@ -4,16 +4,14 @@ neither fits one node, so their tasks and actors run on both, and the build's wi
 the single-node build's (the session's `built_dataset`, same recordings and preset)."""
 
 import json
-import os
 import re
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 
-from conftest import REPO, _free_port
+from conftest import REPO, ray_cluster
 from empire.data.schema import load_windows
 
 
@@ -23,27 +21,10 @@ def _ray(ray_cli, *args, env=None, timeout=180, check=True):
 
 @pytest.fixture(scope="module")
 def two_nodes():
-    ray_cli = os.path.join(os.path.dirname(sys.executable), "ray")
-    port, dashboard = _free_port(), _free_port()
-    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0",
-           "PATH": os.path.dirname(sys.executable) + os.pathsep + os.environ.get("PATH", "")}
-    env.pop("MLFLOW_TRACKING_URI", None)
-    _ray(ray_cli, "start", "--head", "--port", str(port), "--dashboard-port", str(dashboard), "--num-cpus", "1",
-         "--include-dashboard", "true", "--disable-usage-stats", env=env)
-    _ray(ray_cli, "start", "--address", f"127.0.0.1:{port}", "--num-cpus", "1", "--disable-usage-stats", env=env)
-    address = f"http://127.0.0.1:{dashboard}"
-    deadline = time.time() + 120
-    while time.time() < deadline:  # the job agent answers a little after `ray start` returns
-        if _ray(ray_cli, "job", "submit", "--address", address, "--no-wait", "--", "true", env=env,
-                check=False).returncode == 0:
-            break
-        time.sleep(1)
-    try:
+    with ray_cluster([1, 1]) as (ray_cli, address, env):
         nodes = json.loads(_ray(ray_cli, "list", "nodes", "--address", address, "--format", "json", env=env).stdout)
         assert len([n for n in nodes if n["state"] == "ALIVE"]) == 2, nodes
         yield ray_cli, address, env, {n["node_id"] for n in nodes}
-    finally:
-        _ray(ray_cli, "stop", "--force", env=env, check=False)
 
 
 def _submit(ray_cli, address, env, script, *args) -> str:
@@ -103,3 +84,70 @@ def test_the_build_and_stage1_run_on_both_nodes(tmp_path, two_nodes, synthetic_r
     snapshot = json.loads((stage1 / "ray" / "stage1" / "checkpoint_manager_snapshot.json").read_text())
     assert snapshot["latest_checkpoint_result"]["metrics"]["step"] == 4
     assert (stage1 / "planner" / "planner.json").exists()
+
+
+def _raylet_pid(node_manager_port: int) -> int:
+    """The raylet process of the node started with --node-manager-port (this machine's /proc)."""
+    from pathlib import Path
+
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            args = (proc / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if args and args[0].endswith(b"raylet") and f"--node_manager_port={node_manager_port}".encode() in args:
+            return int(proc.name)
+    raise AssertionError(f"no raylet with --node_manager_port={node_manager_port}")
+
+
+def test_the_build_finishes_when_a_node_is_lost(tmp_path, synthetic_root, mano_dir, depth_model, built_dataset):
+    """Three one-CPU nodes; once the build's first part is written, the third node's raylet is
+    killed (the node is lost with its workers). Ray Data retries the lost tasks and replaces the
+    lost actors on the two nodes left (1.5 CPUs asked, 2 left): the job succeeds, and its
+    windows equal the single-node build's."""
+    import os
+    import signal
+    import time
+
+    from conftest import _free_port, job_status
+
+    port = _free_port()
+    with ray_cluster([1, 1, 1], {2: ["--node-manager-port", str(port), "--resources", '{"doomed": 1}']}) as \
+            (ray_cli, address, env):
+        out = tmp_path / "dataset"
+        small = ["data.part_windows=2", "data.fit_batch_windows=2", "data.depth_batch_windows=2"]
+        for _ in range(10):  # a third node's agent may still be coming up: a user would retry
+            started = _ray(ray_cli, "job", "submit", "--address", address, "--no-wait", "--", "python",
+                           str(REPO / "jobs" / "build_dataset.py"), "--config", "tiny", "--data-root",
+                           str(synthetic_root), "--out", str(out), "--mano-dir", str(mano_dir), "--depth-model",
+                           str(depth_model), *small, env=env, check=False)
+            if started.returncode == 0:
+                break
+            time.sleep(3)
+        assert started.returncode == 0, started.stdout + started.stderr
+        submission = re.search(r"raysubmit_\w+", started.stdout + started.stderr).group(0)
+        deadline = time.time() + 600
+        while not list((out / "parts").glob("*.json")) and time.time() < deadline:
+            time.sleep(0.2)
+        nodes = json.loads(_ray(ray_cli, "list", "nodes", "--address", address, "--format", "json", "--detail",
+                                env=env).stdout)
+        doomed = next(n["node_id"] for n in nodes if "doomed" in (n.get("resources_total") or {}))
+        os.kill(_raylet_pid(port), signal.SIGKILL)
+        status = job_status(ray_cli, address, submission, deadline - time.time(), env)
+        logs = _ray(ray_cli, "job", "logs", "--address", address, submission, env=env, check=False).stdout
+        assert status == "SUCCEEDED", (status, logs[-4000:])
+        nodes = json.loads(_ray(ray_cli, "list", "nodes", "--address", address, "--format", "json", "--detail",
+                                env=env).stdout)
+        assert {n["node_id"]: n["state"] for n in nodes}[doomed] == "DEAD"
+
+    columns = ["window_id", "states", "depth_features", "depth_shape"]
+    here = {w["window_id"]: w for w in load_windows(out, columns=columns)}
+    single = {w["window_id"]: w for w in load_windows(built_dataset, columns=columns)}
+    assert set(here) == set(single)
+    for window_id, w in here.items():
+        np.testing.assert_array_equal(w["states"], single[window_id]["states"])
+        np.testing.assert_array_equal(w["depth_features"], single[window_id]["depth_features"])
+    assert json.loads((out / "manifest.json").read_text())["counts"] == \
+        json.loads((built_dataset / "manifest.json").read_text())["counts"]
