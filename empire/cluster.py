@@ -45,6 +45,18 @@ DATA_STREAM_CPUS = {"stage1": 1.0, "stage2": 0.25}
 READ_CPUS = 1.0
 
 
+def actor_pool(size: int, max_size: int = 0):
+    """A Ray Data actor pool of `size` actors, autoscaling up to `max_size` when that is larger
+    (`*.resources.max_workers`, `data.*_workers_max`). `require` checks the `size` actors that
+    must fit at once; Ray Data adds the others while the pool's input queues and the cluster
+    has room."""
+    import ray.data
+
+    if max_size > size:
+        return ray.data.ActorPoolStrategy(min_size=size, max_size=max_size)
+    return ray.data.ActorPoolStrategy(size=size)
+
+
 def job_demands(job: str, cfg) -> list[Demand]:
     """`job` is a script name under jobs/ without `.py` (build_dataset, stage1, stage2, plan_cache, evaluate)."""
     if job == "build_dataset":

@@ -10,7 +10,6 @@ files. The fingerprint hashes each file's relative path, its size and its first 
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 from pathlib import Path
 
@@ -68,10 +67,12 @@ def data_source(data_root: os.PathLike | str) -> str:
 def dataset_provenance(dataset: os.PathLike | str) -> dict:
     """The build's provenance, followed through an annotated dataset to the dataset it came from;
     `{}` for a dataset built before provenance was recorded."""
-    manifest = Path(dataset) / "manifest.json"
-    if not manifest.exists():
+    from empire.storage import as_store
+
+    store = as_store(dataset)
+    if not store.is_file("manifest.json"):
         return {}
-    meta = json.loads(manifest.read_text())
+    meta = store.read_json("manifest.json")
     if "provenance" in meta:
         return meta["provenance"]
     return dataset_provenance(meta["dataset"]) if meta.get("dataset") else {}

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import json
 import logging
-import shutil
+import re
 import sys
 import time
 from collections import Counter
@@ -36,11 +36,12 @@ from empire.annotate.stage import (  # noqa: E402
     AnnotationWriter,
     write_annotation_part,
 )
-from empire.cli import job_config, job_parser, start_ray  # noqa: E402
-from empire.cluster import READ_CPUS, job_demands, require  # noqa: E402
-from empire.config import config_to_dict, save_config  # noqa: E402
+from empire.cli import job_config, job_parser, local_path, start_ray  # noqa: E402
+from empire.cluster import READ_CPUS, actor_pool, job_demands, require  # noqa: E402
+from empire.config import config_to_dict, config_yaml  # noqa: E402
 from empire.data.parts import read_parts, read_shards, shard_stream, shards_to_do, source_of  # noqa: E402
 from empire.errors import UserError, user_errors  # noqa: E402
+from empire.storage import Store, as_store, run_folder  # noqa: E402
 from empire.provenance import config_with_assets, dataset_provenance  # noqa: E402
 from empire.tracking import mlflow_run  # noqa: E402
 
@@ -48,21 +49,21 @@ logger = logging.getLogger("empire.annotate")
 PROCESSOR_BACKENDS = ("vllm", "ray_http")  # Ray Data pipelines themselves
 
 
-def _stream(shards: list[Path], skip: set[str], cfg, out: Path, data_root: str | None):
+def _stream(shards: list[str], skip: set[str], cfg, out: Store, data_root: str | None):
     """The annotation as one streaming Ray Data execution; yields one small row per part."""
     import ray
 
     resources = cfg.annotate.resources
     ds = shard_stream(shards, None, skip, READ_CPUS)
     ds = ds.map_batches(AnnotateStage, fn_constructor_kwargs={"cfg": cfg, "data_root": data_root},
-                        batch_size=cfg.annotate.batch_size, compute=ray.data.ActorPoolStrategy(size=resources.workers),
+                        batch_size=cfg.annotate.batch_size, compute=actor_pool(resources.workers, resources.max_workers),
                         num_cpus=resources.cpus, num_gpus=resources.gpus, batch_format="pyarrow")
-    ds = ds.map_batches(AnnotationWriter, fn_constructor_kwargs={"out": str(out)}, batch_size=cfg.annotate.part_windows,
+    ds = ds.map_batches(AnnotationWriter, fn_constructor_kwargs={"out": out}, batch_size=cfg.annotate.part_windows,
                         compute=ray.data.ActorPoolStrategy(size=1), num_cpus=0, batch_format="pyarrow")
     yield from ds.iter_rows()
 
 
-def _part_by_part(shards: list[Path], skip: set[str], cfg, out: Path, data_root: str | None):
+def _part_by_part(shards: list[str], skip: set[str], cfg, out: Store, data_root: str | None):
     """The processor backends: the driver feeds them part_windows windows at a time (each call
     runs the processor's own Ray Data execution); yields what `_stream` yields."""
     import pyarrow as pa
@@ -70,7 +71,7 @@ def _part_by_part(shards: list[Path], skip: set[str], cfg, out: Path, data_root:
     stage = AnnotateStage(cfg, data_root)
     step = cfg.annotate.part_windows
     for shard in shards:
-        table = read_shards(pa.table({"path": [str(shard)]}), None, sorted(skip))
+        table = read_shards(pa.table({"path": [shard]}), None, sorted(skip))
         for start in range(0, table.num_rows, step):
             summary = write_annotation_part(out, stage(table.slice(start, step)))
             status = summary["status"]
@@ -78,18 +79,22 @@ def _part_by_part(shards: list[Path], skip: set[str], cfg, out: Path, data_root:
                    "rejected": status.get("rejected", 0)}
 
 
-def annotate(cfg, dataset: Path, out: Path, data_root: Path | None = None) -> dict:
-    if (out / "annotations").is_dir() and not (out / "parts").is_dir():
-        raise UserError(f"{out} was annotated by an older version (annotations/ without parts/); "
-                        f"annotate into a new --out")
-    shards = sorted(dataset.glob("windows/*/*.parquet"))
+def annotate(cfg, dataset: Store | Path | str, out: Store | Path | str, data_root: Path | None = None) -> dict:
+    """Annotate (or resume) DATASET into OUT, each a folder or a filesystem URI (empire.storage)."""
+    dataset, out = as_store(dataset), as_store(out)
+    # The older version's files were annotations/part-<5 digits>.parquet; this one's are named by
+    # the part's 16-hex id (a run killed before its first summary leaves one without parts/).
+    if any(re.fullmatch(r"annotations/part-\d{5}\.parquet", f) for f in out.list("annotations", ".parquet")):
+        raise UserError(f"{out} was annotated by an older version (annotations/part-NNNNN.parquet, one merge at "
+                        f"the end); annotate into a new --out")
+    shards = [dataset.file_uri(f) for f in dataset.glob(WINDOW_FILES)]
     if not shards:
         raise UserError(f"--dataset {dataset} has no windows (expected {dataset}/windows/<split>/*.parquet): "
                         f"pass jobs/build_dataset.py's --out")
-    out.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, out / "config.yaml")
+    out.make_dirs()
+    out.write_text("config.yaml", config_yaml(cfg))
     if data_root is None and cfg.annotate.backend != "sidecar":  # the others read the windows' frames
-        data_root = Path(json.loads((dataset / "manifest.json").read_text())["data_root"])
+        data_root = Path(dataset.read_json("manifest.json")["data_root"])
     parts = read_parts(out, ANNOTATION_FILES, WINDOW_FILES)
     todo, skip, windows_in = shards_to_do(shards, parts)
     remaining = sum(windows_in[s] for s in map(source_of, todo)) - len(skip)
@@ -109,12 +114,12 @@ def annotate(cfg, dataset: Path, out: Path, data_root: Path | None = None) -> di
             logger.info("part %s written: %d windows annotated, %d consistent, %d rejected (%d/%d, %.0f s)",
                         part["part"], part["windows"], part["consistent"], part["rejected"], annotated, remaining,
                         time.time() - started)
-    if (dataset / "statistics.json").exists():
-        shutil.copy(dataset / "statistics.json", out / "statistics.json")
+    if dataset.is_file("statistics.json"):
+        out.write_bytes("statistics.json", dataset.read_bytes("statistics.json"))
     return _write_manifest(cfg, dataset, out, windows_in)
 
 
-def _write_manifest(cfg, dataset: Path, out: Path, windows_in: dict[str, int]) -> dict:
+def _write_manifest(cfg, dataset: Store, out: Store, windows_in: dict[str, int]) -> dict:
     """manifest.json from the part summaries, reconciled by window id."""
     parts = read_parts(out, ANNOTATION_FILES, WINDOW_FILES)
     ids = [w for p in parts for v in p["windows"].values() for w in v]
@@ -126,7 +131,7 @@ def _write_manifest(cfg, dataset: Path, out: Path, windows_in: dict[str, int]) -
     by_step = Counter(r["reason"].split(":")[0] for r in rejected)
     written = sum(len(v) for p in parts for v in p["written"].values())
     manifest = {
-        "dataset": str(dataset.resolve()),  # absolute: read from other working directories (Ray workers)
+        "dataset": dataset.uri,  # absolute (or a URI): read from other working directories (Ray workers)
         "provenance": dataset_provenance(dataset),  # what the windows were made from
         "backend": cfg.annotate.backend,
         "models": parts[0]["models"] if parts else {},
@@ -144,24 +149,28 @@ def _write_manifest(cfg, dataset: Path, out: Path, windows_in: dict[str, int]) -
         "rejected": rejected,
         "config": config_to_dict(cfg),
     }
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    out.write_json("manifest.json", manifest, indent=2)
     return manifest
 
 
 @user_errors("jobs/annotate.py")
 def main(argv: list[str] | None = None) -> dict:
     parser = job_parser(__doc__)
-    parser.add_argument("--dataset", type=Path, required=True, help="output of jobs/build_dataset.py")
-    parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--data-root", type=Path, help="EgoDex root for the videos (default: the dataset manifest's)")
+    parser.add_argument("--dataset", required=True, help="output of jobs/build_dataset.py (a folder or a URI)")
+    parser.add_argument("--out", required=True, help="a folder, or a filesystem URI (s3://bucket/prefix)")
+    parser.add_argument("--data-root", type=local_path, help="EgoDex root for the videos (default: the dataset manifest's)")
     args = parser.parse_args(argv)
     cfg = config_with_assets(job_config(args), dataset_provenance(args.dataset))
-    manifest = annotate(cfg, args.dataset, args.out, args.data_root)
-    with mlflow_run(cfg, args.out, run_name="annotate"):
+    out = as_store(args.out)
+    manifest = annotate(cfg, args.dataset, out, args.data_root)
+    run_dir = run_folder(out)
+    if not out.local:  # a local copy for MLflow's artifact upload
+        (run_dir / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    with mlflow_run(cfg, run_dir, run_name="annotate"):
         import mlflow
 
         mlflow.log_metrics({k: v for k, v in manifest["counts"].items() if isinstance(v, int)})
-        mlflow.log_artifact(str(args.out / "manifest.json"))
+        mlflow.log_artifact(str(run_dir / "manifest.json"))
     c = manifest["counts"]
     print(f"{c['windows_in']} windows: {c['consistent']} consistent, {c['inconsistent']} inconsistent, "
           f"{c['rejected']} rejected {c['rejected_by_step']}; {c['windows_written']} written to {args.out}")

@@ -24,8 +24,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-from empire.cli import job_config, job_parser, start_ray  # noqa: E402
-from empire.config import config_to_dict, save_config  # noqa: E402
+from empire.cli import job_config, job_parser, local_path, start_ray  # noqa: E402
+from empire.config import config_to_dict, config_yaml  # noqa: E402
 from empire.data import list_recordings  # noqa: E402
 from empire.data.build import (  # noqa: E402
     LAYOUT_VERSION,
@@ -42,15 +42,16 @@ from empire.data.build import (  # noqa: E402
 from empire.data.parts import read_parts  # noqa: E402
 from empire.data.schema import SCHEMA_VERSION  # noqa: E402
 
-from empire.cluster import job_demands, require  # noqa: E402
+from empire.cluster import actor_pool, job_demands, require  # noqa: E402
 from empire.errors import UserError, user_errors  # noqa: E402
+from empire.storage import Store, as_store, run_folder  # noqa: E402
 from empire.tracking import flatten, mlflow_run  # noqa: E402
 from empire.provenance import asset, config_with_assets, data_source, mano_asset  # noqa: E402
 
 logger = logging.getLogger("empire.build_dataset")
 
 
-def _stream(todo: list[tuple[Path, frozenset]], root: Path, cfg, out: Path, mano_dir: str, depth_model: str):
+def _stream(todo: list[tuple[Path, frozenset]], root: Path, cfg, out: Store, mano_dir: str, depth_model: str):
     """The whole build as one streaming Ray Data execution: actor pools that live for the run
     (each loads its model once), parts written by the workers; yields one small row per part."""
     import ray
@@ -61,27 +62,29 @@ def _stream(todo: list[tuple[Path, frozenset]], root: Path, cfg, out: Path, mano
     ds = ds.flat_map(lambda item: window_rows(item["path"], str(root), data, frozenset(item["done"])),
                      num_cpus=data.cpus_per_actor)
     ds = ds.map_batches(FitStage, fn_constructor_kwargs={"mano_dir": mano_dir, "hands_cfg": cfg.hands, "threads": 1},
-                        batch_size=data.fit_batch_windows, compute=ray.data.ActorPoolStrategy(size=data.fit_workers),
+                        batch_size=data.fit_batch_windows, compute=actor_pool(data.fit_workers, data.fit_workers_max),
                         num_cpus=data.cpus_per_actor, batch_format="numpy")
     ds = ds.map_batches(DepthStage, fn_constructor_kwargs={"encoder_path": depth_model, "grid": cfg.planner.depth_grid,
                                                            "layer": cfg.planner.depth_layer, "threads": 1,
                                                            "use_gpu": data.depth_gpus > 0},
-                        batch_size=data.depth_batch_windows, compute=ray.data.ActorPoolStrategy(size=data.depth_workers),
+                        batch_size=data.depth_batch_windows, compute=actor_pool(data.depth_workers, data.depth_workers_max),
                         num_cpus=data.cpus_per_actor, num_gpus=data.depth_gpus, batch_format="numpy")
-    ds = ds.map_batches(PartWriter, fn_constructor_kwargs={"out": str(out)}, batch_size=data.part_windows,
+    ds = ds.map_batches(PartWriter, fn_constructor_kwargs={"out": out}, batch_size=data.part_windows,
                         compute=ray.data.ActorPoolStrategy(size=1), num_cpus=0, batch_format="numpy")
     yield from ds.iter_rows()
 
 
-def build(cfg, data_root: Path, out: Path, mano_dir: str, depth_model: str) -> dict:
-    """Build (or resume) the dataset; returns the manifest."""
-    out.mkdir(parents=True, exist_ok=True)
-    if (out / "shards").is_dir():
+def build(cfg, data_root: Path, out: Store | Path | str, mano_dir: str, depth_model: str) -> dict:
+    """Build (or resume) the dataset into OUT (a local folder or a filesystem URI: empire.storage);
+    returns the manifest."""
+    out = as_store(out)
+    out.make_dirs()
+    if out.is_dir("shards"):
         raise UserError(f"{out} was built by an older version (shards/, one Ray Data execution per shard); "
                         f"build into a new --out")
     provenance = {"source": data_source(data_root), "mano": mano_asset(mano_dir), "depth_encoder": asset(depth_model)}
     cfg = config_with_assets(cfg, provenance)
-    save_config(cfg, out / "config.yaml")
+    out.write_text("config.yaml", config_yaml(cfg))
     paths = recordings(data_root)
     start_ray(progress_bars=True)  # the read tasks, the fit pool and the depth pool run at once
     require(job_demands("build_dataset", cfg), "jobs/build_dataset.py")
@@ -115,7 +118,7 @@ def quarantine_line(counts: dict) -> str:
             f"{counts['spans_left_out']} frame spans in no episode")
 
 
-def _write_manifest(cfg, data_root: Path, out: Path, paths: list[Path], provenance: dict) -> dict:
+def _write_manifest(cfg, data_root: Path, out: Store, paths: list[Path], provenance: dict) -> dict:
     """manifest.json and statistics.json from the parts on disk (this run's and earlier ones')."""
     parts = read_parts(out, WINDOW_FILES)
     windows_by_split: dict[str, int] = {}
@@ -151,22 +154,22 @@ def _write_manifest(cfg, data_root: Path, out: Path, paths: list[Path], provenan
         "fit_error_mm": {side: error_stats([p["fit_error_mm"][side] for p in parts]) for side in ("left", "right")},
         "quarantined": quarantined,
     }
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    out.write_json("manifest.json", manifest, indent=2)
 
     train = [s for s in cfg.data.train_splits if s in windows_by_split] or sorted(windows_by_split)
     moments = [p["moments"][s] for p in parts for s in train if s in p["moments"]]
     if moments:
         statistics = {"splits": train, "windows": sum(windows_by_split[s] for s in train),
                       **normalisation_statistics(moments)}
-        (out / "statistics.json").write_text(json.dumps(statistics, indent=2))
+        out.write_json("statistics.json", statistics, indent=2)
     return manifest
 
 
 @user_errors("jobs/build_dataset.py")
 def main(argv: list[str] | None = None) -> dict:
     parser = job_parser(__doc__)
-    parser.add_argument("--data-root", type=Path, required=True)
-    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--data-root", type=local_path, required=True)
+    parser.add_argument("--out", required=True, help="a folder, or a filesystem URI (s3://bucket/prefix)")
     parser.add_argument("--mano-dir", help="folder with MANO_RIGHT.pkl and MANO_LEFT.pkl (default: hands.mano_dir)")
     parser.add_argument("--depth-model", help="depth encoder checkpoint (default: planner.depth_encoder)")
     args = parser.parse_args(argv)
@@ -187,16 +190,20 @@ def main(argv: list[str] | None = None) -> dict:
             find_mano_file(mano_dir, side)
     except Exception as e:  # noqa: BLE001 - the loader's message names the file and the fix
         raise UserError(f"--mano-dir: {e}") from None
-    manifest = build(cfg, args.data_root, args.out, mano_dir, depth_model)
+    out = as_store(args.out)
+    manifest = build(cfg, args.data_root, out, mano_dir, depth_model)
     counts = manifest["counts"]
-    with mlflow_run(config_with_assets(cfg, manifest["provenance"]), args.out, run_name="build_dataset"):
+    run_dir = run_folder(out)
+    if not out.local:  # a local copy for MLflow's artifact upload
+        (run_dir / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    with mlflow_run(config_with_assets(cfg, manifest["provenance"]), run_dir, run_name="build_dataset"):
         import mlflow
 
         mlflow.log_metrics({k: v for k, v in counts.items() if isinstance(v, int)})
         mlflow.log_metrics({f"fit_error_mm.{side}.{k}": v for side, e in manifest["fit_error_mm"].items()
                             for k, v in e.items() if v is not None})
         mlflow.set_tags(flatten({"provenance": manifest["provenance"]}))
-        mlflow.log_artifact(str(args.out / "manifest.json"))
+        mlflow.log_artifact(str(run_dir / "manifest.json"))
     print(f"{counts['recordings_seen']} recordings -> {counts['windows_written']} windows "
           f"{counts['windows_by_split']}; {quarantine_line(counts)}; "
           f"fit error mm {json.dumps(manifest['fit_error_mm'])}")

@@ -29,13 +29,13 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
-import pyarrow.parquet as pq  # noqa: E402
 
-from empire.cli import job_config, job_parser, start_ray  # noqa: E402
+from empire.cli import job_config, job_parser, local_path, start_ray  # noqa: E402
 from empire.config import save_config  # noqa: E402
-from empire.cluster import READ_CPUS, job_demands, require  # noqa: E402
+from empire.cluster import READ_CPUS, actor_pool, job_demands, require  # noqa: E402
 from empire.data.parts import read_parts, shard_stream, shards_to_do, write_summary  # noqa: E402
 from empire.errors import UserError, user_errors  # noqa: E402
+from empire.storage import Store, as_store  # noqa: E402
 from empire.models.bundle import planner_fingerprint  # noqa: E402
 from empire.data.schema import write_table  # noqa: E402
 from empire.eval.analysis import difficulty, seen_unseen  # noqa: E402
@@ -82,7 +82,7 @@ def trained_planner(actor: Path) -> Path:
     return Path(named)
 
 
-def check_inputs(cfg, dataset: Path, planner: Path, actor: Path, mano_dir: str) -> list[Path]:
+def check_inputs(cfg, dataset: Store, planner: Path, actor: Path, mano_dir: str) -> list[str]:
     if not (planner / "planner.json").exists():
         raise Refused(f"--planner {planner} is not a planner bundle (no planner.json); jobs/stage1.py writes OUT/planner")
     if not (actor / "actor.json").exists():
@@ -99,22 +99,22 @@ def check_inputs(cfg, dataset: Path, planner: Path, actor: Path, mano_dir: str) 
     except Exception as e:  # noqa: BLE001 - the loader's message names the file and the fix
         raise Refused(f"--mano-dir: {e}") from None
     splits = cfg.eval.splits or cfg.data.test_splits
-    shards = [f for s in splits for f in sorted((dataset / "windows" / s).glob("*.parquet"))]
+    shards = [dataset.file_uri(f) for s in splits for f in dataset.list(f"windows/{s}", ".parquet")]
     if not shards:
-        found = sorted(p.name for p in (dataset / "windows").glob("*")) if (dataset / "windows").is_dir() else []
+        found = dataset.folders("windows")
         raise Refused(f"no windows of splits {list(splits)} under {dataset}/windows/ (found: {found or 'none'}); "
                       f"set eval.splits")
     return shards
 
 
-def _stream(shards: list[Path], skip: set[str], cfg, stage: dict, wanted: dict, out: Path):
+def _stream(shards: list[str], skip: set[str], cfg, stage: dict, wanted: dict, out: Path):
     """The evaluation as one streaming Ray Data execution; yields one small row per part."""
     import ray
 
     resources = cfg.eval.resources
     ds = shard_stream(shards, INPUT_COLUMNS, skip, READ_CPUS)
     ds = ds.map_batches(EvaluateStage, fn_constructor_kwargs={**stage, "carry": ("path",)},
-                        batch_size=cfg.eval.batch_size, compute=ray.data.ActorPoolStrategy(size=resources.workers),
+                        batch_size=cfg.eval.batch_size, compute=actor_pool(resources.workers, resources.max_workers),
                         num_cpus=resources.cpus, num_gpus=resources.gpus, batch_format="pyarrow")
     ds = ds.map_batches(PredictionWriter, fn_constructor_kwargs={"out": str(out), "protocol": wanted},
                         batch_size=cfg.eval.part_windows, compute=ray.data.ActorPoolStrategy(size=1), num_cpus=0,
@@ -122,9 +122,10 @@ def _stream(shards: list[Path], skip: set[str], cfg, stage: dict, wanted: dict, 
     yield from ds.iter_rows()
 
 
-def evaluate(cfg, dataset: Path, planner: Path, actor: Path, mano_dir: str, out: Path,
+def evaluate(cfg, dataset: Store | Path | str, planner: Path, actor: Path, mano_dir: str, out: Path,
              depth_model: str | None = None, reference: Path | None = None) -> dict:
-    dataset, planner, actor, out = dataset.resolve(), planner.resolve(), actor.resolve(), out.resolve()
+    """Evaluate the planner and actor on DATASET (a folder or a filesystem URI) into OUT."""
+    dataset, planner, actor, out = as_store(dataset), planner.resolve(), actor.resolve(), out.resolve()
     mano_dir = str(Path(mano_dir).resolve())
     shards = check_inputs(cfg, dataset, planner, actor, mano_dir)
     wanted = protocol(cfg, planner, actor)
@@ -175,12 +176,13 @@ def track(cfg, out: Path, metrics: dict) -> None:
         run_file.write_text(json.dumps({"run_id": run.info.run_id}))
 
 
-def score_external(cfg, dataset: Path, predictions: Path, out: Path, reference: Path | None = None) -> dict:
+def score_external(cfg, dataset: Store | Path | str, predictions: Path, out: Path, reference: Path | None = None
+                   ) -> dict:
     """Another method's predictions, scored with the same code (docs/EVALUATION.md: an .npz with
     `window_ids` (n,) and `joints` (n, K, 60, 2, 21, 3), metres, camera frame of the observation)."""
     from empire.data.schema import load_windows
 
-    dataset, out = dataset.resolve(), out.resolve()
+    dataset, out = as_store(dataset), out.resolve()
     if not predictions.exists():
         raise Refused(f"--predictions {predictions} does not exist")
     data = np.load(predictions, allow_pickle=False)
@@ -200,7 +202,7 @@ def score_external(cfg, dataset: Path, predictions: Path, out: Path, reference: 
         joints = remapped
     splits = cfg.eval.splits or cfg.data.test_splits
     columns = ["window_id", "task", "split", "joints", "arkit_joints", "valid"]
-    windows = {w["window_id"]: w for s in splits if (dataset / "windows" / s).is_dir()
+    windows = {w["window_id"]: w for s in splits if dataset.is_dir(f"windows/{s}")
                for w in load_windows(dataset, split=s, columns=columns)}
     unknown = [w for w in ids if w not in windows]
     if unknown:
@@ -225,13 +227,13 @@ def score_external(cfg, dataset: Path, predictions: Path, out: Path, reference: 
     return metrics
 
 
-def training_tasks(dataset: Path, cfg) -> set[str]:
+def training_tasks(dataset: Store, cfg) -> set[str]:
     """The tasks of the training splits (what makes a test task "seen")."""
-    files = [f for s in cfg.data.train_splits for f in sorted((dataset / "windows" / s).glob("*.parquet"))]
-    return {t for f in files for t in pq.read_table(f, columns=["task"]).column("task").to_pylist()}
+    files = [f for s in cfg.data.train_splits for f in dataset.list(f"windows/{s}", ".parquet")]
+    return {t for f in files for t in dataset.read_table(f, columns=["task"]).column("task").to_pylist()}
 
 
-def analyses(rows: list[dict], per_task: dict, dataset: Path, cfg, reference: Path | None) -> dict:
+def analyses(rows: list[dict], per_task: dict, dataset: Store, cfg, reference: Path | None) -> dict:
     """Seen/unseen tasks, error against the horizon and, given a reference evaluation's
     metrics.json, the difficulty buckets of the paper's Table 3."""
     scores, tasks = [per_window(r) for r in rows], [r["task"] for r in rows]
@@ -248,7 +250,7 @@ def analyses(rows: list[dict], per_task: dict, dataset: Path, cfg, reference: Pa
     return out
 
 
-def report(cfg, dataset: Path, out: Path, windows_in: int, wanted: dict, reference: Path | None = None) -> dict:
+def report(cfg, dataset: Store, out: Path, windows_in: int, wanted: dict, reference: Path | None = None) -> dict:
     """metrics.json, per_task.csv, plots and renders, from the predictions alone (reconciled
     with the part summaries: windows in = scored + quarantined, by id)."""
     parts = read_parts(out, PREDICTION_FILES)
@@ -318,7 +320,7 @@ def plots(rows: list[dict], per_task: dict, folder: Path) -> None:
     plt.close(fig)
 
 
-def renders(rows: list[dict], dataset: Path, folder: Path) -> None:
+def renders(rows: list[dict], dataset: Store, folder: Path) -> None:
     """Predicted (deployable) and true hands on the observation image and, where the recording's
     video exists, on the video frames 2.5 s and 5 s later."""
     import cv2
@@ -363,14 +365,13 @@ def renders(rows: list[dict], dataset: Path, folder: Path) -> None:
             cv2.imwrite(str(folder / f"{name}{suffix}.png"), cv2.cvtColor(panel, cv2.COLOR_RGB2BGR))
 
 
-def source_root(dataset: Path) -> Path | None:
+def source_root(dataset: Store) -> Path | None:
     """The EgoDex data root the windows were built from (through an annotated dataset's manifest)."""
-    manifest = dataset / "manifest.json"
-    if not manifest.exists():
+    if not dataset.is_file("manifest.json"):
         return None
-    meta = json.loads(manifest.read_text())
+    meta = dataset.read_json("manifest.json")
     if "data_root" not in meta and meta.get("dataset"):
-        return source_root(Path(meta["dataset"]))
+        return source_root(Store(meta["dataset"]))
     return Path(meta["data_root"]) if meta.get("data_root") else None
 
 
@@ -389,14 +390,14 @@ def summary_line(metrics: dict) -> str:
 @user_errors("jobs/evaluate.py")
 def main(argv: list[str] | None = None) -> dict:
     parser = job_parser(__doc__)
-    parser.add_argument("--dataset", type=Path, required=True, help="annotated dataset (jobs/annotate.py's output)")
-    parser.add_argument("--planner", type=Path, help="planner bundle (default: the one the actor was trained with)")
-    parser.add_argument("--actor", type=Path, help="Stage II actor bundle")
-    parser.add_argument("--predictions", type=Path, help="score another method's predictions (.npz) instead")
-    parser.add_argument("--reference", type=Path, help="a reference evaluation's metrics.json (difficulty buckets)")
+    parser.add_argument("--dataset", required=True, help="annotated dataset (jobs/annotate.py's output; a folder or a URI)")
+    parser.add_argument("--planner", type=local_path, help="planner bundle (default: the one the actor was trained with)")
+    parser.add_argument("--actor", type=local_path, help="Stage II actor bundle")
+    parser.add_argument("--predictions", type=local_path, help="score another method's predictions (.npz) instead")
+    parser.add_argument("--reference", type=local_path, help="a reference evaluation's metrics.json (difficulty buckets)")
     parser.add_argument("--mano-dir", help="MANO folder (default: hands.mano_dir)")
     parser.add_argument("--depth-model", help="depth encoder, for windows without depth features")
-    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--out", type=local_path, required=True)
     args = parser.parse_args(argv)
     cfg = job_config(args)
     if args.predictions:

@@ -26,8 +26,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-from empire.cli import job_config, job_parser, start_ray  # noqa: E402
-from empire.config import config_to_dict, save_config  # noqa: E402
+from empire.cli import job_config, job_parser, local_path, start_ray  # noqa: E402
+from empire.config import config_to_dict, config_yaml  # noqa: E402
 from empire.data.parts import read_parts, shard_stream, shards_to_do  # noqa: E402
 from empire.data.plan_cache import (  # noqa: E402
     INPUT_COLUMNS,
@@ -40,21 +40,22 @@ from empire.inference import PlanStage  # noqa: E402
 from empire.models.bundle import planner_fingerprint  # noqa: E402
 from empire.tracking import mlflow_run  # noqa: E402
 
-from empire.cluster import READ_CPUS, job_demands, require  # noqa: E402
+from empire.cluster import READ_CPUS, actor_pool, job_demands, require  # noqa: E402
 from empire.errors import UserError, user_errors  # noqa: E402
+from empire.storage import Store, as_store, run_folder  # noqa: E402
 
 logger = logging.getLogger("empire.plan_cache")
 
 
-def input_shards(dataset: Path, splits) -> list[Path]:
-    shards = [f for s in splits for f in sorted((dataset / "windows" / s).glob("*.parquet"))]
+def input_shards(dataset: Store, splits) -> list[str]:
+    shards = [dataset.file_uri(f) for s in splits for f in dataset.list(f"windows/{s}", ".parquet")]
     if not shards:
         raise UserError(f"--dataset {dataset} has no window shards of splits {list(splits)} "
                         f"(expected {dataset}/windows/<split>/*.parquet): pass jobs/annotate.py's --out")
     return shards
 
 
-def _stream(shards: list[Path], skip: set[str], cfg, bundle: str, fingerprint: str, out: Path):
+def _stream(shards: list[str], skip: set[str], cfg, bundle: str, fingerprint: str, out: Store):
     """The whole cache as one streaming Ray Data execution; yields one small row per part."""
     import ray
 
@@ -64,25 +65,27 @@ def _stream(shards: list[Path], skip: set[str], cfg, bundle: str, fingerprint: s
              "threads": threads, "carry": ("path",)}
     ds = shard_stream(shards, INPUT_COLUMNS, skip, READ_CPUS)
     ds = ds.map_batches(PlanStage, fn_constructor_kwargs=stage, batch_size=opts.batch_size,
-                        compute=ray.data.ActorPoolStrategy(size=resources.workers), num_cpus=resources.cpus,
+                        compute=actor_pool(resources.workers, resources.max_workers), num_cpus=resources.cpus,
                         num_gpus=resources.gpus, batch_format="pyarrow")
-    ds = ds.map_batches(PlanWriter, fn_constructor_kwargs={"out": str(out), "planner": fingerprint},
+    ds = ds.map_batches(PlanWriter, fn_constructor_kwargs={"out": out, "planner": fingerprint},
                         batch_size=opts.part_windows, compute=ray.data.ActorPoolStrategy(size=1), num_cpus=0,
                         batch_format="pyarrow")
     yield from ds.iter_rows()
 
 
-def plan_cache(cfg, dataset: Path, bundle: Path, out: Path) -> dict:
-    """Cache (or resume caching) the plans; returns the manifest."""
-    if (out / "shards").is_dir():
+def plan_cache(cfg, dataset: Store | Path | str, bundle: Path, out: Store | Path | str) -> dict:
+    """Cache (or resume caching) the plans of DATASET into OUT (each a folder or a filesystem
+    URI: empire.storage); returns the manifest."""
+    dataset, out = as_store(dataset), as_store(out)
+    if out.is_dir("shards"):
         raise UserError(f"{out} was written by an older version (shards/, one Ray Data execution per shard); "
                         f"cache into a new --out")
-    out.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, out / "config.yaml")
+    out.make_dirs()
+    out.write_text("config.yaml", config_yaml(cfg))
     bundle = Path(bundle).resolve()  # the actors may run in another working directory
     fingerprint = planner_fingerprint(bundle)
     splits = cfg.plan_cache.splits or cfg.data.train_splits
-    splits = [s for s in splits if (dataset / "windows" / s).is_dir()]
+    splits = [s for s in splits if dataset.is_dir(f"windows/{s}")]
     shards = input_shards(dataset, splits)
     parts = read_parts(out, PLAN_FILES)
     for p in parts:  # before any work: never mix two planners
@@ -105,7 +108,8 @@ def plan_cache(cfg, dataset: Path, bundle: Path, out: Path) -> dict:
     return _write_manifest(cfg, dataset, bundle, fingerprint, out, windows_in)
 
 
-def _write_manifest(cfg, dataset: Path, bundle: Path, fingerprint: str, out: Path, windows_in: dict[str, int]) -> dict:
+def _write_manifest(cfg, dataset: Store, bundle: Path, fingerprint: str, out: Store, windows_in: dict[str, int]
+                    ) -> dict:
     """manifest.json from the parts on disk, reconciled by window id."""
     parts = read_parts(out, PLAN_FILES)
     written = [(source, w) for p in parts for source, ids in p["windows"].items() for w in ids]
@@ -121,7 +125,7 @@ def _write_manifest(cfg, dataset: Path, bundle: Path, fingerprint: str, out: Pat
     manifest = {
         "plan_schema_version": PLAN_SCHEMA_VERSION,
         "layout_version": LAYOUT_VERSION,
-        "dataset": str(dataset.resolve()),  # absolute: read from other working directories (Ray workers)
+        "dataset": dataset.uri,  # absolute (or a URI): read from other working directories (Ray workers)
         "planner": str(bundle),
         "planner_fingerprint": fingerprint,
         "hidden": cfg.plan_cache.keep_hidden,
@@ -137,25 +141,29 @@ def _write_manifest(cfg, dataset: Path, bundle: Path, fingerprint: str, out: Pat
         "quarantined": sorted(quarantined, key=lambda q: q["window_id"]),
         "config": config_to_dict(cfg),
     }
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    out.write_json("manifest.json", manifest, indent=2)
     return manifest
 
 
 @user_errors("jobs/plan_cache.py")
 def main(argv: list[str] | None = None) -> dict:
     parser = job_parser(__doc__)
-    parser.add_argument("--dataset", type=Path, required=True, help="annotated dataset (jobs/annotate.py's output)")
-    parser.add_argument("--planner", type=Path, required=True, help="Stage I planner bundle (jobs/stage1.py: OUT/planner)")
-    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--dataset", required=True, help="annotated dataset (jobs/annotate.py's output; a folder or a URI)")
+    parser.add_argument("--planner", type=local_path, required=True, help="Stage I planner bundle (jobs/stage1.py: OUT/planner)")
+    parser.add_argument("--out", required=True, help="a folder, or a filesystem URI (s3://bucket/prefix)")
     args = parser.parse_args(argv)
     cfg = job_config(args)
-    manifest = plan_cache(cfg, args.dataset, args.planner, args.out)
+    out = as_store(args.out)
+    manifest = plan_cache(cfg, args.dataset, args.planner, out)
     counts = manifest["counts"]
-    with mlflow_run(cfg, args.out, run_name="plan_cache"):
+    run_dir = run_folder(out)
+    if not out.local:  # a local copy for MLflow's artifact upload
+        (run_dir / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    with mlflow_run(cfg, run_dir, run_name="plan_cache"):
         import mlflow
 
         mlflow.log_metrics({k: float(v) for k, v in counts.items() if isinstance(v, (int, float))})
-        mlflow.log_artifact(str(args.out / "manifest.json"))
+        mlflow.log_artifact(str(run_dir / "manifest.json"))
     print(f"{counts['windows_in']} windows -> {counts['plans_written']} plans {counts['plans_by_split']} "
           f"({counts['closed']} closed, {counts['mean_plan_tokens']:.1f} tokens on average); "
           f"{counts['windows_quarantined']} quarantined; {args.out}")

@@ -31,9 +31,10 @@ import pyarrow.parquet as pq
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
-from empire.cli import job_config, job_parser, start_ray  # noqa: E402
+from empire.cli import job_config, job_parser, local_path, start_ray  # noqa: E402
 from empire.config import save_config  # noqa: E402
 from empire.errors import UserError, user_errors  # noqa: E402
+from empire.storage import Store, as_store  # noqa: E402
 from empire.standins.planner import base_checkpoint  # noqa: E402
 from empire.provenance import config_with_assets, dataset_provenance  # noqa: E402
 from empire.tracking import mlflow_run  # noqa: E402
@@ -43,28 +44,28 @@ from empire.train.stage1 import TRAIN_COLUMNS, Stage1Task, held_out_rows, split_
 logger = logging.getLogger("empire.stage1")
 
 
-def stage1(cfg, dataset: Path, out: Path, base: str | None = None) -> dict:
+def stage1(cfg, dataset: Store | Path | str, out: Path, base: str | None = None) -> dict:
+    """Train (or resume) Stage I on DATASET (a folder or a filesystem URI) into OUT."""
     import mlflow
     import ray
 
-    out, dataset = out.resolve(), dataset.resolve()
+    out, dataset = out.resolve(), as_store(dataset)
     out.mkdir(parents=True, exist_ok=True)
     provenance = dataset_provenance(dataset)
     cfg = config_with_assets(cfg, provenance)  # the depth features are the dataset's encoder's
     save_config(cfg, out / "config.yaml")
     files = split_files(dataset, cfg.data.train_splits)
     if not files:
-        found = sorted(p.name for p in (dataset / "windows").glob("*") if p.is_dir()) \
-            if (dataset / "windows").is_dir() else []
+        found = dataset.folders("windows")
         raise UserError(f"no training windows under {dataset}/windows/<{'|'.join(cfg.data.train_splits)}> (splits "
                         f"found: {found or 'none'}): " + (f"set data.train_splits=[{','.join(found)}]" if found else
                                                           "build it with jobs/build_dataset.py, then jobs/annotate.py"))
-    if not any(pq.read_table(f, columns=["plan"]).column("plan").to_pylist() != [""] * pq.read_metadata(f).num_rows
+    if not any(any(pq.read_table(f, columns=["plan"], filesystem=dataset.fs).column("plan").to_pylist())
                for f in files):
         raise UserError(f"the windows under {dataset} have no plans (not annotated): run jobs/annotate.py "
                         f"--dataset {dataset} --out ANNOTATED and train on ANNOTATED")
     base = base_checkpoint(cfg, out, base)
-    statistics = json.loads((dataset / "statistics.json").read_text()) if (dataset / "statistics.json").exists() else {}
+    statistics = dataset.read_json("statistics.json") if dataset.is_file("statistics.json") else {}
     task = Stage1Task(cfg, out, dataset, base, statistics, held_out_rows(dataset, cfg, cfg.stage1.eval_windows),
                       provenance)
     if task.check_finished_run():
@@ -74,14 +75,14 @@ def stage1(cfg, dataset: Path, out: Path, base: str | None = None) -> dict:
     if targets_file.exists():
         targets = json.loads(targets_file.read_text())
     else:
-        targets = target_lengths(files, base, cfg.planner.max_plan_tokens)
+        targets = target_lengths(files, base, cfg.planner.max_plan_tokens, dataset.fs)
         targets_file.write_text(json.dumps(targets, indent=2))
     logger.info("%d training plans, %.1f tokens on average, %d longer than the %d-token generation limit (trained "
                 "on in full)", targets["plans"], targets["mean_tokens"], targets["over_limit"], targets["generation_limit"])
 
     start_ray(log_to_driver=True)
-    run_id = fit(task, {"train": ray.data.read_parquet(files).select_columns(TRAIN_COLUMNS)},
-                 {"base": base, "dataset": str(dataset), "train_files": len(files)})
+    train = ray.data.read_parquet(files, filesystem=dataset.fs).select_columns(TRAIN_COLUMNS)
+    run_id = fit(task, {"train": train}, {"base": base, "dataset": dataset.uri, "train_files": len(files)})
     evaluation = json.loads((out / "eval.json").read_text()) if (out / "eval.json").exists() else {}
     with mlflow_run(cfg, out, "stage1", run_id=run_id):
         mlflow.log_metrics({f"targets.{k}": v for k, v in targets.items()})
@@ -95,8 +96,8 @@ def stage1(cfg, dataset: Path, out: Path, base: str | None = None) -> dict:
 @user_errors("jobs/stage1.py")
 def main(argv: list[str] | None = None) -> dict:
     parser = job_parser(__doc__)
-    parser.add_argument("--dataset", type=Path, required=True, help="jobs/annotate.py output")
-    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--dataset", required=True, help="jobs/annotate.py output (a folder or a filesystem URI)")
+    parser.add_argument("--out", type=local_path, required=True)
     parser.add_argument("--base", help="PaliGemma checkpoint to start from (default: planner.pretrained)")
     args = parser.parse_args(argv)
     cfg = job_config(args)

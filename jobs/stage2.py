@@ -32,14 +32,14 @@ import logging
 import sys
 from pathlib import Path
 
-import pyarrow.parquet as pq  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
-from empire.cli import job_config, job_parser, start_ray  # noqa: E402
+from empire.cli import job_config, job_parser, local_path, start_ray  # noqa: E402
 from empire.cluster import DATA_STREAM_CPUS  # noqa: E402
 from empire.config import save_config  # noqa: E402
 from empire.errors import UserError, user_errors  # noqa: E402
+from empire.storage import Store, as_store, num_rows  # noqa: E402
 from empire.models.bundle import planner_fingerprint  # noqa: E402
 from empire.hands.representation import representation  # noqa: E402
 from empire.models.planner import text_width  # noqa: E402
@@ -63,11 +63,10 @@ class Refused(UserError):
     """The inputs do not fit together; the message names them and the fix."""
 
 
-def plan_cache_manifest(plans: Path, fingerprint: str, planner: Path) -> dict:
-    manifest = plans / "manifest.json"
-    if not manifest.exists():
+def plan_cache_manifest(plans: Store, fingerprint: str, planner: Path) -> dict:
+    if not plans.is_file("manifest.json"):
         raise Refused(f"{plans} is not a plan cache (no manifest.json); run jobs/plan_cache.py with --planner {planner}")
-    meta = json.loads(manifest.read_text())
+    meta = plans.read_json("manifest.json")
     if meta.get("planner_fingerprint") != fingerprint:
         raise Refused(f"plan cache {plans} was made by planner {meta.get('planner_fingerprint')} ({meta.get('planner')}), "
                       f"not by --planner {planner} ({fingerprint}); cache its plans with jobs/plan_cache.py "
@@ -75,14 +74,15 @@ def plan_cache_manifest(plans: Path, fingerprint: str, planner: Path) -> dict:
     return meta
 
 
-def stage2(cfg, dataset: Path, planner: Path | None, out: Path, plans: Path | None = None, mano_dir: str | None = None,
-           base_vlm: str | None = None) -> dict:
+def stage2(cfg, dataset: Store | Path | str, planner: Path | None, out: Path, plans: Store | Path | str | None = None,
+           mano_dir: str | None = None, base_vlm: str | None = None) -> dict:
+    """Train (or resume) Stage II into OUT; DATASET and PLANS are folders or filesystem URIs."""
     import mlflow
     import ray
 
-    out, dataset = out.resolve(), dataset.resolve()
+    out, dataset = out.resolve(), as_store(dataset)
     planner = planner.resolve() if planner else None
-    plans = plans.resolve() if plans else None
+    plans = as_store(plans) if plans else None
     stage = cfg.stage2
     if mano_dir:  # checked here, before any work; the workers read it from another directory
         from empire.hands.mano import SIDE_FILES, find_mano_file
@@ -121,7 +121,7 @@ def stage2(cfg, dataset: Path, planner: Path | None, out: Path, plans: Path | No
         raise Refused(f"stage2.flip_prob={stage.flip_prob} mirrors the image, but the condition comes from the cached "
                       f"H_plan of {plans}, which a flip cannot change; set stage2.condition=reencode (the frozen "
                       f"planner re-encodes the mirrored prefix) or stage2.flip_prob=0")
-    train_splits = [s for s in cfg.data.train_splits if (dataset / "windows" / s).is_dir()]
+    train_splits = [s for s in cfg.data.train_splits if dataset.is_dir(f"windows/{s}")]
     if not train_splits:
         raise Refused(f"no training windows under {dataset}/windows/<{'|'.join(cfg.data.train_splits)}>; "
                       f"run jobs/annotate.py first, or set data.train_splits")
@@ -150,7 +150,7 @@ def stage2(cfg, dataset: Path, planner: Path | None, out: Path, plans: Path | No
             logger.warning("%d training windows have no cached plan and are left out (%s)", len(coverage["missing"]),
                            out / "coverage.json")
     else:  # the annotated plans: every window has one
-        windows = sum(pq.read_metadata(p["windows"]).num_rows for p in pairs)
+        windows = sum(num_rows(p["windows"]) for p in pairs)
         coverage = {"windows": windows, "with_plan": windows, "share": 1.0, "missing": []}
 
     rep = representation(cfg.actor.representation)
@@ -160,10 +160,10 @@ def stage2(cfg, dataset: Path, planner: Path | None, out: Path, plans: Path | No
         statistics = rep.statistics(statistics_batches(pairs))
         stats_file.write_text(json.dumps(statistics, indent=2))
 
-    test_splits = [s for s in cfg.data.test_splits if (dataset / "windows" / s).is_dir()]
+    test_splits = [s for s in cfg.data.test_splits if dataset.is_dir(f"windows/{s}")]
     held_out = [p for p in shard_pairs(dataset, source, test_splits) if source is None or p["plans"]]
     held_out_windows = plan_coverage(held_out)["with_plan"] if source is not None else \
-        sum(pq.read_metadata(p["windows"]).num_rows for p in held_out)
+        sum(num_rows(p["windows"]) for p in held_out)
     if not held_out_windows:
         logger.warning("no held-out windows with a plan (splits %s): no held-out flow loss, empty eval.json; "
                        "cache the test split's plans too (plan_cache.splits)", cfg.data.test_splits)
@@ -177,7 +177,7 @@ def stage2(cfg, dataset: Path, planner: Path | None, out: Path, plans: Path | No
     train_ds = ray.data.from_items(pairs, override_num_blocks=len(pairs)).map_batches(
         join_batch, fn_kwargs={"columns": WINDOW_COLUMNS, "with_hidden": cached_hidden}, batch_size=1,
         batch_format="numpy", num_cpus=DATA_STREAM_CPUS["stage2"])
-    params = {"dataset": str(dataset), "plans": str(plans), "planner": str(planner or base),
+    params = {"dataset": str(dataset), "plans": str(plans or None), "planner": str(planner or base),
               "planner_fingerprint": fingerprint, "planner_training": stage.planner,
               "condition": "prefix" if not with_plans else "cached H_plan" if cached_hidden else "re-encoded",
               "train_windows": coverage["windows"],
@@ -223,11 +223,11 @@ def summary_line(evaluation: dict) -> str:
 @user_errors("jobs/stage2.py")
 def main(argv: list[str] | None = None) -> dict:
     parser = job_parser(__doc__)
-    parser.add_argument("--dataset", type=Path, required=True, help="jobs/annotate.py output")
-    parser.add_argument("--plans", type=Path, help="jobs/plan_cache.py output (stage2.plan_source=predicted)")
-    parser.add_argument("--planner", type=Path, help="the Stage I planner bundle (all but the single-stage baseline)")
+    parser.add_argument("--dataset", required=True, help="jobs/annotate.py output (a folder or a URI)")
+    parser.add_argument("--plans", help="jobs/plan_cache.py output (stage2.plan_source=predicted; a folder or a URI)")
+    parser.add_argument("--planner", type=local_path, help="the Stage I planner bundle (all but the single-stage baseline)")
     parser.add_argument("--base", help="single-stage baseline: the VLM to start from (default: planner.pretrained)")
-    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--out", type=local_path, required=True)
     parser.add_argument("--mano-dir", help="MANO folder for eval.json's MPJPE (default: hands.mano_dir)")
     args = parser.parse_args(argv)
     cfg = job_config(args)

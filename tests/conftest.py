@@ -217,62 +217,72 @@ def _first_checkpoint(ray_cli: str, address: str, started, snapshot: Path, timeo
     return job_id, json.loads(snapshot.read_text())["latest_checkpoint_result"]["metrics"]["step"]
 
 
-def stop_after_first_checkpoint(ray_cli: str, address: str, started, snapshot: Path, timeout: float = 600) -> int:
-    """A job submitted with --no-wait (`started`: its `ray job submit` result) is stopped with
-    `ray job stop` once Ray Train registered its first checkpoint; returns that checkpoint's step."""
-    import subprocess
+def _snapshot_step(snapshot: Path) -> int:
+    """The step of the newest checkpoint Ray Train registered (retried while it rewrites the file)."""
+    import json
+    import time
 
-    job_id, step = _first_checkpoint(ray_cli, address, started, snapshot, timeout)
-    subprocess.run([ray_cli, "job", "stop", "--address", address, job_id], capture_output=True, timeout=120)
-    return step
+    for _ in range(50):
+        try:
+            return json.loads(snapshot.read_text())["latest_checkpoint_result"]["metrics"]["step"]
+        except (json.JSONDecodeError, KeyError, TypeError):
+            time.sleep(0.1)
+    raise AssertionError(f"{snapshot} did not parse")
 
 
-def kill_a_worker_and_finish(ray_cli: str, address: str, started, snapshot: Path, max_steps: int,
-                             timeout: float = 900) -> int:
-    """Ray Train's failure handling, checked: once a --no-wait training job (train.max_failures
-    >= 1) registered its first checkpoint, one of its training worker processes is killed
-    (SIGKILL). The job must succeed, its workers must have resumed from a checkpoint at or after
-    that one, and the run must end at `max_steps`, as an uninterrupted run does. Returns the
-    step of the checkpoint before the kill."""
+def kill_a_worker_then_stop(ray_cli: str, address: str, started, snapshot: Path, timeout: float = 600
+                            ) -> tuple[int, int]:
+    """Both kinds of interruption in one training run. Once a --no-wait training job
+    (train.max_failures >= 1) registered its first checkpoint, one of its training worker
+    processes is killed (SIGKILL): Ray Train must restart the worker group from a checkpoint at
+    or after that one, within the job (its log says "resumed from ... at step N"). Then the job
+    is stopped with `ray job stop`, for the caller to resubmit. Returns (the step of the
+    checkpoint before the kill, the step of the newest checkpoint once the job is stopped)."""
     import json
     import re
     import signal
     import subprocess
+    import time
 
-    job_id, step = _first_checkpoint(ray_cli, address, started, snapshot, 600)
+    job_id, killed_after = _first_checkpoint(ray_cli, address, started, snapshot, timeout)
     actors = json.loads(subprocess.run(
         [ray_cli, "list", "actors", "--address", address, "--format", "json", "--detail", "--filter",
          "state=ALIVE", "--limit", "1000"], capture_output=True, text=True, timeout=120, check=True).stdout)
     workers = [a for a in actors if a.get("class_name") == "RayTrainWorker" and a.get("pid")]
     assert len(workers) >= 2, [a.get("class_name") for a in actors]
     os.kill(int(workers[-1]["pid"]), signal.SIGKILL)
-    status = job_status(ray_cli, address, job_id, timeout)
-    logs = subprocess.run([ray_cli, "job", "logs", "--address", address, job_id], capture_output=True, text=True,
-                          timeout=120).stdout
-    assert status == "SUCCEEDED", (status, logs[-4000:])
-    resumed = [int(s) for s in re.findall(r"resumed from \S+ at step (\d+)", logs)]
-    assert resumed and all(step <= s < max_steps for s in resumed), logs[-4000:]
-    final = json.loads(snapshot.read_text())["latest_checkpoint_result"]["metrics"]
-    assert final["step"] == max_steps and final["final"]
-    return step
+
+    def logs() -> str:
+        return subprocess.run([ray_cli, "job", "logs", "--address", address, job_id], capture_output=True, text=True,
+                              timeout=120).stdout
+
+    deadline, resumed = time.time() + timeout, []
+    while not resumed and time.time() < deadline:  # the restarted group has loaded a checkpoint
+        time.sleep(2)
+        resumed = [int(s) for s in re.findall(r"resumed from \S+ at step (\d+)", logs())]
+    assert resumed and resumed[0] >= killed_after, logs()[-4000:]
+    subprocess.run([ray_cli, "job", "stop", "--address", address, job_id], capture_output=True, timeout=120)
+    status = job_status(ray_cli, address, job_id, 120)
+    assert status == "STOPPED", (status, logs()[-4000:])  # stopped before it finished: a resubmission resumes
+    return killed_after, _snapshot_step(snapshot)
 
 
 def job_status(ray_cli: str, address: str, submission_id: str, timeout: float = 900, env=None) -> str:
-    """The job's status (`ray list jobs`) once it is SUCCEEDED, FAILED or STOPPED, or at the timeout."""
+    """The job's status (`ray list jobs`) once it is SUCCEEDED, FAILED or STOPPED, or at the
+    timeout (0: the status now)."""
     import json
     import subprocess
     import time
 
-    deadline, status = time.time() + timeout, ""
-    while time.time() < deadline:
+    deadline = time.time() + timeout
+    while True:  # asked at least once (timeout 0: the status now)
         listed = subprocess.run([ray_cli, "list", "jobs", "--address", address, "--format", "json", "--detail"],
                                 capture_output=True, text=True, timeout=120, env=env)
         jobs = json.loads(listed.stdout) if listed.returncode == 0 else []
         status = next((j["status"] for j in jobs if j.get("submission_id") == submission_id), "")
-        if status in ("SUCCEEDED", "FAILED", "STOPPED"):
-            break
+        if status in ("SUCCEEDED", "FAILED", "STOPPED") or time.time() >= deadline:
+            return status
         time.sleep(2)
-    return status
 
 
 def kill_after_first_part(cmd: list[str], out: Path, finished: str, timeout: float = 600) -> dict[Path, int]:
@@ -338,13 +348,16 @@ def ray_cluster(cpus_per_node: list[float], node_args: dict[int, list[str]] | No
     address = f"http://127.0.0.1:{dashboard}"
     # `ray start` returns before the job agent answers; a submission then fails with "No available
     # agent to submit job". Wait until a no-op job is accepted (a user would simply retry).
-    deadline = time.time() + 120
+    deadline, accepted = time.time() + 180, None
     while time.time() < deadline:
         accepted = subprocess.run([ray_cli, "job", "submit", "--address", address, "--no-wait", "--", "true"],
                                   capture_output=True, text=True, timeout=60, env=env, check=False)
         if accepted.returncode == 0:
             break
         time.sleep(1)
+    if accepted is None or accepted.returncode != 0:
+        subprocess.run([ray_cli, "stop", "--force"], capture_output=True, timeout=120, env=env, check=False)
+        raise AssertionError(f"the cluster's job agent did not accept a job in 180 s: {accepted and accepted.stderr}")
     try:
         yield ray_cli, address, env
     finally:

@@ -80,3 +80,22 @@ def test_resolved_config_round_trips(tmp_path):
     again = load_config(path)
     assert again == cfg
     assert isinstance(again, EmpireConfig) and dataclasses.is_dataclass(again)
+
+
+def test_actor_pools_autoscale_between_their_bounds_and_training_groups_stay_fixed():
+    from empire.cluster import actor_pool, job_demands
+
+    cfg = load_config("tiny", ["plan_cache.resources.max_workers=3", "data.fit_workers=1", "data.fit_workers_max=2"])
+    pool = actor_pool(cfg.plan_cache.resources.workers, cfg.plan_cache.resources.max_workers)
+    assert (pool.min_size, pool.max_size) == (1, 3)
+    fixed = actor_pool(cfg.data.depth_workers, cfg.data.depth_workers_max)
+    assert fixed.min_size == fixed.max_size == cfg.data.depth_workers
+    # What must fit at once is the pools' starting size; Ray Data adds actors where there is room.
+    assert [d.count for d in job_demands("build_dataset", cfg)][1] == 1
+    with pytest.raises(ConfigError, match="max_workers=1 is below workers=2"):
+        load_config("tiny", ["eval.resources.workers=2", "eval.resources.max_workers=1"])
+    with pytest.raises(ConfigError, match="data.fit_workers_max=1: .* at least data.fit_workers"):
+        load_config("tiny", ["data.fit_workers=2", "data.fit_workers_max=1"])
+    for stage in ("stage1", "stage2"):
+        with pytest.raises(ConfigError, match="a training stage's worker group is fixed"):
+            load_config("tiny", [f"{stage}.resources.max_workers=4"])

@@ -1,17 +1,23 @@
-"""A multi-node Ray cluster on one machine: a head and a second node, separate `ray start`
-processes with one CPU each. The dataset build and Stage I are submitted with `ray job submit`;
-neither fits one node, so their tasks and actors run on both, and the build's windows equal
-the single-node build's (the session's `built_dataset`, same recordings and preset)."""
+"""A multi-node Ray cluster on one machine: a head and two more nodes, separate `ray start`
+processes with one CPU each. The dataset build is submitted with `ray job submit`; it does not
+fit one node, so its tasks and actors run on several. Once its first part is written, the third
+node's raylet is killed (the node is lost with its workers): the build must finish on the two
+nodes left, and its windows must equal the single-node build's (the session's `built_dataset`,
+same recordings and preset). Stage I then runs on the two nodes left, on both."""
 
 import json
+import os
 import re
+import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from conftest import REPO, ray_cluster
+from conftest import REPO, _free_port, job_status, ray_cluster
 from empire.data.schema import load_windows
 
 
@@ -19,43 +25,98 @@ def _ray(ray_cli, *args, env=None, timeout=180, check=True):
     return subprocess.run([ray_cli, *args], capture_output=True, text=True, timeout=timeout, env=env, check=check)
 
 
+def _list(ray_cli, address, env, what: str, *filters: str) -> list[dict]:
+    args = [f"--filter={f}" for f in filters]
+    return json.loads(_ray(ray_cli, "list", what, "--address", address, "--format", "json", "--detail", "--limit",
+                           "10000", *args, env=env).stdout)
+
+
 @pytest.fixture(scope="module")
-def two_nodes():
-    with ray_cluster([1, 1]) as (ray_cli, address, env):
-        nodes = json.loads(_ray(ray_cli, "list", "nodes", "--address", address, "--format", "json", env=env).stdout)
-        assert len([n for n in nodes if n["state"] == "ALIVE"]) == 2, nodes
-        yield ray_cli, address, env, {n["node_id"] for n in nodes}
+def three_nodes():
+    """(ray CLI, address, env, the doomed node's raylet port) of a three-node cluster; the third
+    node carries a `doomed` resource so that the test can find it."""
+    port = _free_port()
+    with ray_cluster([1, 1, 1], {2: ["--node-manager-port", str(port), "--resources", '{"doomed": 1}']}) as \
+            (ray_cli, address, env):
+        nodes = _list(ray_cli, address, env, "nodes")
+        assert len([n for n in nodes if n["state"] == "ALIVE"]) == 3, nodes
+        yield ray_cli, address, env, port
 
 
-def _submit(ray_cli, address, env, script, *args) -> str:
-    """Submits and waits; returns the job's Ray job id (its tasks carry it)."""
-    # No --working-dir: two nodes on one machine share Ray's runtime-resources folder, and the
-    # second node's agent deletes a working_dir package its tasks no longer use, under the
-    # driver's feet. Each node has the checkout installed instead, as on a real cluster.
-    done = _ray(ray_cli, "job", "submit", "--address", address, "--", "python", str(REPO / script), *args,
-                env=env, timeout=1200, check=False)
-    assert done.returncode == 0 and "succeeded" in (done.stdout + done.stderr).lower(), done.stdout[-4000:]
-    submission = re.search(r"raysubmit_\w+", done.stdout + done.stderr).group(0)
-    jobs = json.loads(_ray(ray_cli, "list", "jobs", "--address", address, "--format", "json", "--detail",
-                           env=env).stdout)
-    return next(j["job_id"] for j in jobs if j.get("submission_id") == submission)
+def _submit(ray_cli, address, env, script, *args, wait: bool = True):
+    """`ray job submit` of a job script; returns the submission id (waiting: once it succeeded)."""
+    # No --working-dir: nodes on one machine share Ray's runtime-resources folder, and another
+    # node's agent deletes a working_dir package its tasks no longer use, under the driver's
+    # feet. Each node has the checkout installed instead, as on a real cluster.
+    done = _ray(ray_cli, "job", "submit", "--address", address, *([] if wait else ["--no-wait"]), "--", "python",
+                str(REPO / script), *args, env=env, timeout=1200, check=False)
+    log = done.stdout + done.stderr
+    assert done.returncode == 0 and (not wait or "succeeded" in log.lower()), log[-4000:]
+    return re.search(r"raysubmit_\w+", log).group(0)
+
+
+def _job_id(ray_cli, address, env, submission: str) -> str:
+    """The Ray job id of a submission (set once its driver runs; its tasks carry it)."""
+    return next(j for j in _list(ray_cli, address, env, "jobs") if j.get("submission_id") == submission)["job_id"]
 
 
 def _nodes_used(ray_cli, address, env, job_id: str) -> set[str]:
     """The nodes on which the job's tasks and actors ran."""
-    tasks = json.loads(_ray(ray_cli, "list", "tasks", "--address", address, "--format", "json", "--detail",
-                            "--limit", "10000", "--filter", f"job_id={job_id}", env=env).stdout)
-    return {t["node_id"] for t in tasks if t.get("node_id")}
+    return {t["node_id"] for t in _list(ray_cli, address, env, "tasks", f"job_id={job_id}") if t.get("node_id")}
 
 
-def test_the_build_and_stage1_run_on_both_nodes(tmp_path, two_nodes, synthetic_root, mano_dir, depth_model,
-                                                built_dataset):
-    ray_cli, address, env, node_ids = two_nodes
+def _raylet_pid(node_manager_port: int) -> int:
+    """The raylet process of the node started with --node-manager-port (this machine's /proc)."""
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            args = (proc / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if args and args[0].endswith(b"raylet") and f"--node_manager_port={node_manager_port}".encode() in args:
+            return int(proc.name)
+    raise AssertionError(f"no raylet with --node_manager_port={node_manager_port}")
+
+
+def test_a_build_that_loses_a_node_finishes_and_stage1_runs_on_the_nodes_left(
+        tmp_path, three_nodes, synthetic_root, mano_dir, depth_model, built_dataset):
+    ray_cli, address, env, port = three_nodes
+    nodes = _list(ray_cli, address, env, "nodes")
+    doomed = next(n["node_id"] for n in nodes if "doomed" in (n.get("resources_total") or {}))
+    left = {n["node_id"] for n in nodes} - {doomed}
+
+    # read 0.5 + fit 0.5 + depth 0.5 CPU at once: more than a node's CPU; small parts, so that
+    # the first is written while most windows are still to build.
     out = tmp_path / "dataset"
-    # read 0.5 + fit 0.5 + depth 0.5 CPU at once: more than one node's CPU.
-    job = _submit(ray_cli, address, env, "jobs/build_dataset.py", "--config", "tiny", "--data-root", str(synthetic_root),
-            "--out", str(out), "--mano-dir", str(mano_dir), "--depth-model", str(depth_model))
-    assert _nodes_used(ray_cli, address, env, job) == node_ids
+    submission = _submit(ray_cli, address, env, "jobs/build_dataset.py", "--config", "tiny", "--data-root",
+                         str(synthetic_root), "--out", str(out), "--mano-dir", str(mano_dir), "--depth-model",
+                         str(depth_model), "data.part_windows=2", "data.fit_batch_windows=2",
+                         "data.depth_batch_windows=2", wait=False)
+    deadline, polls = time.time() + 600, 0
+    while not list((out / "parts").glob("*.json")) and time.time() < deadline:
+        polls += 1
+        if polls % 25 == 0:  # every 5 s: a job that failed is not waited for
+            assert job_status(ray_cli, address, submission, 0, env) not in ("FAILED", "STOPPED"), \
+                _ray(ray_cli, "job", "logs", "--address", address, submission, env=env, check=False).stdout[-4000:]
+        time.sleep(0.2)
+    job = next(j for j in _list(ray_cli, address, env, "jobs") if j.get("submission_id") == submission)
+    assert job["status"] == "RUNNING", job  # mid-run: windows still to build
+    lost_work = [a for a in _list(ray_cli, address, env, "actors", f"job_id={job['job_id']}", "state=ALIVE")
+                 if a.get("node_id") == doomed]
+    os.kill(_raylet_pid(port), signal.SIGKILL)
+    status = job_status(ray_cli, address, submission, max(deadline - time.time(), 60), env)
+    logs = _ray(ray_cli, "job", "logs", "--address", address, submission, env=env, check=False).stdout
+    assert status == "SUCCEEDED", (status, logs[-4000:])
+    used = _nodes_used(ray_cli, address, env, job["job_id"])
+    assert left <= used and (lost_work or doomed in used), "the build did not run on every node"
+    state = ""
+    for _ in range(60):  # the head marks the node dead after its missed health checks
+        state = {n["node_id"]: n["state"] for n in _list(ray_cli, address, env, "nodes")}[doomed]
+        if state == "DEAD":
+            break
+        time.sleep(1)
+    assert state == "DEAD"
 
     columns = ["window_id", "states", "valid", "depth_features", "depth_shape"]
     here = {w["window_id"]: w for w in load_windows(out, columns=columns)}
@@ -70,17 +131,17 @@ def test_the_build_and_stage1_run_on_both_nodes(tmp_path, two_nodes, synthetic_r
     counts = json.loads((out / "manifest.json").read_text())["counts"]
     assert counts == json.loads((built_dataset / "manifest.json").read_text())["counts"]
 
-    # Stage I: 2 workers x 0.5 CPU and the 1-CPU Parquet stream: the whole two-node cluster.
+    # Stage I: 2 workers x 0.5 CPU and the 1-CPU Parquet stream: the two nodes left, both.
     annotated = tmp_path / "annotated"
     done = subprocess.run([sys.executable, str(REPO / "jobs" / "annotate.py"), "--dataset", str(out), "--out",
                            str(annotated), f"annotate.sidecar_path={synthetic_root}"], capture_output=True, text=True,
                           timeout=600, cwd=REPO, check=False)
     assert done.returncode == 0, done.stderr[-3000:]
     stage1 = tmp_path / "stage1"
-    job = _submit(ray_cli, address, env, "jobs/stage1.py", "--config", "tiny", "--dataset", str(annotated), "--out",
-            str(stage1), "stage1.max_steps=4", "stage1.checkpoint_every_steps=4", "stage1.eval_every_steps=0",
-            "stage1.final_eval_windows=2")
-    assert _nodes_used(ray_cli, address, env, job) == node_ids
+    submission = _submit(ray_cli, address, env, "jobs/stage1.py", "--config", "tiny", "--dataset", str(annotated),
+                         "--out", str(stage1), "stage1.max_steps=4", "stage1.checkpoint_every_steps=4",
+                         "stage1.eval_every_steps=0", "stage1.final_eval_windows=2")
+    assert _nodes_used(ray_cli, address, env, _job_id(ray_cli, address, env, submission)) == left
     snapshot = json.loads((stage1 / "ray" / "stage1" / "checkpoint_manager_snapshot.json").read_text())
     assert snapshot["latest_checkpoint_result"]["metrics"]["step"] == 4
     assert (stage1 / "planner" / "planner.json").exists()

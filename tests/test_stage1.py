@@ -1,13 +1,14 @@
 """Stage I by `ray job submit` against a real `ray start --head`: DeepSpeed ZeRO-3 on 2 CPU
-workers, interrupted with `ray job stop` after its first checkpoint, resubmitted, resumed; and
-a training worker killed mid-run, replaced by Ray Train from the latest checkpoint."""
+workers; a training worker killed after the first checkpoint, replaced by Ray Train from it
+within the job; the job then stopped with `ray job stop`, resubmitted, resumed from its newest
+checkpoint, and ended at its step count."""
 
 import json
 import subprocess
 
 import pytest
 
-from conftest import REPO, kill_a_worker_and_finish, stop_after_first_checkpoint
+from conftest import REPO, kill_a_worker_then_stop
 from empire.config import load_config
 from empire.train.deepspeed import deepspeed_config, gradient_accumulation
 
@@ -31,18 +32,19 @@ def _submit(ray_cli, address, out, dataset, *extra, wait=True):
     cmd = [ray_cli, "job", "submit", "--address", address, "--working-dir", str(REPO)]
     cmd += [] if wait else ["--no-wait"]
     cmd += ["--", "python", "jobs/stage1.py", "--config", "tiny", "--dataset", str(dataset), "--out", str(out),
-            "train.zero_stage=3", "stage1.max_steps=12", "stage1.checkpoint_every_steps=4", "stage1.eval_every_steps=4",
+            "train.zero_stage=3", "train.max_failures=1", "stage1.max_steps=16", "stage1.checkpoint_every_steps=4",
+            "stage1.eval_every_steps=4",
             "stage1.log_every_steps=2", "data.test_splits=[part1]", *extra]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
 
 
-def test_stage1_job_is_interrupted_and_resumes(tmp_path, annotated_dataset, ray_head):
+def test_stage1_survives_a_killed_worker_and_a_stopped_job(tmp_path, annotated_dataset, ray_head):
     ray_cli, address = ray_head
     out = tmp_path / "stage1"
     started = _submit(ray_cli, address, out, annotated_dataset, wait=False)
     snapshot = out / "ray" / "stage1" / "checkpoint_manager_snapshot.json"
-    interrupted = stop_after_first_checkpoint(ray_cli, address, started, snapshot)
-    assert 4 <= interrupted < 12
+    killed_after, interrupted = kill_a_worker_then_stop(ray_cli, address, started, snapshot)
+    assert 4 <= killed_after <= interrupted < 16
     assert not (out / "planner").exists()
 
     done = _submit(ray_cli, address, out, annotated_dataset)
@@ -50,7 +52,7 @@ def test_stage1_job_is_interrupted_and_resumes(tmp_path, annotated_dataset, ray_
     assert done.returncode == 0 and "succeeded" in log.lower(), log[-4000:]
     assert f"at step {interrupted}" in log  # the workers loaded the checkpoint, not step 0
     final = json.loads(snapshot.read_text())["latest_checkpoint_result"]["metrics"]
-    assert final["step"] == 12 and final["final"]
+    assert final["step"] == 16 and final["final"]  # the uninterrupted run's step count
 
     # The exported bundle loads with nothing else and decodes plans.
     from empire.models.planner import Planner
@@ -78,23 +80,10 @@ def test_stage1_job_is_interrupted_and_resumes(tmp_path, annotated_dataset, ray_
     run_id = tracking["run_id"]
     client = mlflow.MlflowClient(tracking_uri=tracking["tracking_uri"])
     steps = [m.step for m in client.get_metric_history(run_id, "loss")]
-    assert min(steps) < interrupted < max(steps) == 12
-    assert [m.value for m in client.get_metric_history(run_id, "resumed_at_step")] == [0, interrupted]
+    assert min(steps) < interrupted < max(steps) == 16
+    resumed = [m.value for m in client.get_metric_history(run_id, "resumed_at_step")]
+    assert resumed[0] == 0 and resumed[-1] == interrupted and killed_after <= resumed[1] <= interrupted
     run = client.get_run(run_id)
     assert run.data.params["train.zero_stage"] == "3" and "eval.planner.template" in run.data.metrics
     assert any(a.path.startswith("plans") for a in client.list_artifacts(run_id))
     assert run.info.artifact_uri.startswith((out / "mlartifacts").resolve().as_uri())  # beside its database
-
-
-def test_a_killed_training_worker_is_replaced_and_the_run_ends_at_its_step_count(tmp_path, annotated_dataset,
-                                                                                ray_head):
-    """Ray Train's failure handling: one of the two DeepSpeed workers is killed mid-run; with
-    train.max_failures=1 the worker group restarts from the latest checkpoint and the run ends
-    at the same optimizer step as an uninterrupted one (stage1.max_steps)."""
-    ray_cli, address = ray_head
-    out = tmp_path / "stage1"
-    started = _submit(ray_cli, address, out, annotated_dataset, "train.max_failures=1", wait=False)
-    killed_after = kill_a_worker_and_finish(ray_cli, address, started, out / "ray" / "stage1" /
-                                            "checkpoint_manager_snapshot.json", max_steps=12)
-    assert 4 <= killed_after < 12
-    assert (out / "planner" / "planner.json").exists()

@@ -1,7 +1,8 @@
 """Stage II: the task's parts (a frozen planner, the flip, the state masking) without Ray, the
 job's refusals before any work, and the job by `ray job submit` against a real `ray start
---head`: 2 CPU workers, stopped after its first checkpoint, resubmitted, resumed to the same
-step count in the same MLflow run, with an actor bundle that loads alone."""
+--head`: 2 CPU workers, one killed after the first checkpoint and replaced by Ray Train, the
+job then stopped, resubmitted, resumed to the same step count in the same MLflow run, with an
+actor bundle that loads alone."""
 
 import json
 import shutil
@@ -14,7 +15,7 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from conftest import REPO, kill_a_worker_and_finish, stop_after_first_checkpoint
+from conftest import REPO, kill_a_worker_then_stop
 from empire.config import load_config
 from empire.models.bundle import planner_fingerprint
 from empire.data.schema import write_table
@@ -134,35 +135,24 @@ def _submit(ray_cli, address, out, dataset, plans, planner, mano_dir, *extra, wa
     cmd = [ray_cli, "job", "submit", "--address", address, "--working-dir", str(REPO)]
     cmd += [] if wait else ["--no-wait"]
     cmd += ["--", "python", "jobs/stage2.py", "--config", "tiny", "--dataset", str(dataset), "--plans", str(plans),
-            "--planner", str(planner), "--out", str(out), "--mano-dir", str(mano_dir), "stage2.max_steps=40",
+            "--planner", str(planner), "--out", str(out), "--mano-dir", str(mano_dir), "train.max_failures=1",
+            "stage2.max_steps=60",
             "stage2.checkpoint_every_steps=10", "stage2.eval_every_steps=10", "stage2.log_every_steps=5",
             "data.test_splits=[part1]", *extra]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
 
 
-def test_a_killed_training_worker_is_replaced_and_the_run_ends_at_its_step_count(
-        tmp_path, annotated_dataset, plan_cache, planner_bundle, mano_dir, ray_head):
-    """One of the two workers is killed mid-run; with train.max_failures=1 Ray Train restarts the
-    worker group from the latest checkpoint and the run ends at stage2.max_steps."""
-    ray_cli, address = ray_head
-    out = tmp_path / "stage2"
-    started = _submit(ray_cli, address, out, annotated_dataset, plan_cache, planner_bundle, mano_dir,
-                      "train.max_failures=1", wait=False)
-    killed_after = kill_a_worker_and_finish(ray_cli, address, started, out / "ray" / "stage2" /
-                                            "checkpoint_manager_snapshot.json", max_steps=40)
-    assert 10 <= killed_after < 40
-    assert (out / "actor" / "actor.json").exists()
-
-
-def test_stage2_job_is_interrupted_and_resumes(tmp_path, annotated_dataset, plan_cache, planner_bundle, mano_dir,
-                                               ray_head):
+def test_stage2_survives_a_killed_worker_and_a_stopped_job(tmp_path, annotated_dataset, plan_cache, planner_bundle,
+                                                           mano_dir, ray_head):
+    """A training worker killed after the first checkpoint (Ray Train restarts the group from it),
+    then the job stopped once the group has resumed, and resubmitted: it ends at stage2.max_steps (60)."""
     ray_cli, address = ray_head
     out = tmp_path / "stage2"
     args = (annotated_dataset, plan_cache, planner_bundle, mano_dir)
     started = _submit(ray_cli, address, out, *args, wait=False)
     snapshot = out / "ray" / "stage2" / "checkpoint_manager_snapshot.json"
-    interrupted = stop_after_first_checkpoint(ray_cli, address, started, snapshot)
-    assert 10 <= interrupted < 40
+    killed_after, interrupted = kill_a_worker_then_stop(ray_cli, address, started, snapshot)
+    assert 10 <= killed_after <= interrupted < 60
     assert not (out / "actor").exists()
 
     done = _submit(ray_cli, address, out, *args)
@@ -170,7 +160,7 @@ def test_stage2_job_is_interrupted_and_resumes(tmp_path, annotated_dataset, plan
     assert done.returncode == 0 and "succeeded" in log.lower(), log[-4000:]
     assert f"at step {interrupted}" in log  # the workers loaded the checkpoint, not step 0
     final = json.loads(snapshot.read_text())["latest_checkpoint_result"]["metrics"]
-    assert final["step"] == 40 and final["final"]
+    assert final["step"] == 60 and final["final"]
 
     # The actor bundle loads with nothing else and names the planner it was trained against.
     from empire.models.actor import load_actor
@@ -197,10 +187,11 @@ def test_stage2_job_is_interrupted_and_resumes(tmp_path, annotated_dataset, plan
     client = mlflow.MlflowClient(tracking_uri=tracking["tracking_uri"])
     run_id = tracking["run_id"]
     steps = [m.step for m in client.get_metric_history(run_id, "loss")]
-    assert min(steps) < interrupted < max(steps) == 40
-    assert [m.value for m in client.get_metric_history(run_id, "resumed_at_step")] == [0, interrupted]
+    assert min(steps) < interrupted < max(steps) == 60
+    resumed = [m.value for m in client.get_metric_history(run_id, "resumed_at_step")]
+    assert resumed[0] == 0 and resumed[-1] == interrupted and killed_after <= resumed[1] <= interrupted
     held_out = client.get_metric_history(run_id, "heldout.flow_loss")
-    assert {m.step for m in held_out} >= {10, 40}
+    assert {m.step for m in held_out} >= {10, 60}
     run = client.get_run(run_id)
     assert run.data.params["planner_fingerprint"] == planner_fingerprint(planner_bundle)
     assert "eval.motion.plan.deployable.mpjpe" in run.data.metrics and "windows_per_s" in run.data.metrics

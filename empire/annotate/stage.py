@@ -23,7 +23,8 @@ from empire.annotate.pipeline import annotate_clips
 from empire.annotate.table import ANNOTATION_SCHEMA
 from empire.data import read_recording
 from empire.data.parts import part_id, source_of, write_summary
-from empire.data.schema import ARROW_SCHEMA, write_table
+from empire.data.schema import ARROW_SCHEMA
+from empire.storage import Store, as_store
 
 ANNOTATION_FILES = "annotations/*.parquet"
 WINDOW_FILES = "windows/*/*.parquet"
@@ -77,20 +78,21 @@ class AnnotateStage:
         return table
 
 
-def write_annotation_part(out: Path, table: pa.Table) -> dict:
+def write_annotation_part(out: Store | Path | str, table: pa.Table) -> dict:
     """`AnnotateStage` rows with their shard's `path` -> one part: the annotation records, the
-    CONSISTENT windows per split, then the summary. Returns the summary."""
-    out = Path(out)
+    CONSISTENT windows per split, then the summary, in OUT (a folder or a filesystem URI).
+    Returns the summary."""
+    out = as_store(out)
     ids = table.column("window_id").to_pylist()
     part = part_id(ids)
     files = {"annotations": f"annotations/part-{part}.parquet"}
-    write_table(table.select(ANNOTATION_SCHEMA.names).cast(ANNOTATION_SCHEMA), out / files["annotations"])
+    out.write_table(table.select(ANNOTATION_SCHEMA.names).cast(ANNOTATION_SCHEMA), files["annotations"])
     consistent = table.filter(pc.equal(table.column("status"), "consistent"))
     written: dict[str, list[str]] = {}
     for split in sorted(set(consistent.column("split").to_pylist())):
         rows = consistent.filter(pc.equal(consistent.column("split"), split))
         files[split] = f"windows/{split}/part-{part}.parquet"
-        write_table(rows.select(ARROW_SCHEMA.names).cast(ARROW_SCHEMA), out / files[split])
+        out.write_table(rows.select(ARROW_SCHEMA.names).cast(ARROW_SCHEMA), files[split])
         written[split] = rows.column("window_id").to_pylist()
     windows: dict[str, list[str]] = {}
     for window_id, path in zip(ids, table.column("path").to_pylist()):
@@ -113,8 +115,8 @@ class AnnotationWriter:
     """The streaming execution's last stage (one actor): a batch of rows -> one part, written
     by the worker; returns one small row per part (the driver's progress)."""
 
-    def __init__(self, out: str):
-        self.out = Path(out)
+    def __init__(self, out: Store | str):
+        self.out = as_store(out)
 
     def __call__(self, table: pa.Table) -> pa.Table:
         summary = write_annotation_part(self.out, table)

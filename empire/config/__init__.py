@@ -4,6 +4,7 @@ from empire.config.loader import (
     ConfigError,
     available_presets,
     config_to_dict,
+    config_yaml,
     load_config,
     row_fields,
     row_overrides,
@@ -27,5 +28,5 @@ from empire.config.schema import (
 __all__ = [
     "ActorConfig", "AnnotateConfig", "ConfigError", "DataConfig", "EmpireConfig", "EvalConfig", "HandsConfig",
     "PlanCacheConfig", "PlannerConfig", "ServeConfig", "SyntheticConfig", "TrackingConfig", "TrainConfig",
-    "available_presets", "config_to_dict", "load_config", "row_fields", "row_overrides", "save_config",
+    "available_presets", "config_to_dict", "config_yaml", "load_config", "row_fields", "row_overrides", "save_config",
 ]

@@ -211,10 +211,14 @@ def config_to_dict(cfg: Any) -> dict:
     return plain(dataclasses.asdict(cfg))
 
 
+def config_yaml(cfg: EmpireConfig) -> str:
+    """The resolved config (every field, no inheritance) as YAML, so an output can be rebuilt."""
+    return yaml.safe_dump(config_to_dict(cfg), sort_keys=False)
+
+
 def save_config(cfg: EmpireConfig, path: str | os.PathLike) -> Path:
-    """Write the resolved config (every field, no inheritance) so an output can be rebuilt."""
+    """Write `config_yaml(cfg)` to a local file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w") as f:
-        yaml.safe_dump(config_to_dict(cfg), f, sort_keys=False)
+    path.write_text(config_yaml(cfg))
     return path

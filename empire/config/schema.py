@@ -62,6 +62,10 @@ class DataConfig:
     part_windows: int = 256
     fit_workers: int = 2
     depth_workers: int = 1
+    # Autoscaling: the pools grow up to these many actors while their input queues and the
+    # cluster has room (0 = fixed at fit_workers / depth_workers).
+    fit_workers_max: int = 0
+    depth_workers_max: int = 0
     cpus_per_actor: float = 1.0
     fit_batch_windows: int = 32
     depth_batch_windows: int = 16
@@ -76,6 +80,11 @@ class DataConfig:
                 f"data.window_frames={self.window_frames} at {self.source_fps} fps does not give "
                 f"data.future_frames={self.future_frames} at {self.target_fps} fps"
             )
+        for name in ("fit", "depth"):
+            low, high = getattr(self, f"{name}_workers"), getattr(self, f"{name}_workers_max")
+            if low < 1 or (high and high < low):
+                raise ValueError(f"data.{name}_workers={low}, data.{name}_workers_max={high}: at least 1 actor, and "
+                                 f"the maximum 0 (a fixed pool) or at least data.{name}_workers")
         if self.window_stride_frames < 0:
             raise ValueError(f"data.window_stride_frames={self.window_stride_frames}: 0 (non-overlapping) or a "
                              f"positive number of source frames")
@@ -183,15 +192,22 @@ class ActorConfig:
 @dataclass(frozen=True)
 class Resources:
     """What a job asks Ray for: `workers` (training workers, or actors of a pool), each with
-    `cpus` CPUs (fractional on small machines) and `gpus` GPUs (0 = CPU only)."""
+    `cpus` CPUs (fractional on small machines) and `gpus` GPUs (0 = CPU only). An actor pool
+    (plan cache, evaluation, annotation) grows up to `max_workers` actors while its input
+    queues and the cluster has room (Ray Data's autoscaling actor pool), and starts with
+    `workers`; 0 keeps it at `workers`. A training stage's worker group is fixed."""
 
     workers: int = 8
     cpus: float = 1.0
     gpus: float = 1.0
+    max_workers: int = 0
 
     def __post_init__(self) -> None:
         if self.workers < 1 or self.cpus < 0 or self.gpus < 0:
             raise ValueError(f"resources need workers >= 1 and non-negative cpus/gpus, got {self}")
+        if self.max_workers and self.max_workers < self.workers:
+            raise ValueError(f"resources.max_workers={self.max_workers} is below workers={self.workers}: "
+                             f"0 (a fixed pool) or at least workers")
 
     @property
     def use_gpu(self) -> bool:
@@ -235,6 +251,11 @@ class StageConfig:
     # instead of one Ray Data execution (seconds of start-up) per epoch.
     cache_shard: bool = False
     resources: Resources = field(default_factory=Resources)
+
+    def __post_init__(self) -> None:
+        if self.resources.max_workers:
+            raise ValueError(f"resources.max_workers={self.resources.max_workers}: a training stage's worker group "
+                             f"is fixed (Ray Train); set resources.workers")
 
 
 @dataclass(frozen=True)
@@ -285,6 +306,7 @@ class Stage2Config(StageConfig):
     final_eval_windows: int = 256
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         choices = {"plan_source": ("predicted", "annotated"), "condition": ("auto", "reencode", "prefix"),
                    "planner": ("frozen", "trainable"), "loss_weighting": ("component", "flat")}
         for name, allowed in choices.items():

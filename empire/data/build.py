@@ -23,6 +23,7 @@ import numpy as np
 from empire.config import DataConfig, HandsConfig
 from empire.data.egodex import fov_from_intrinsics, read_recording
 from empire.data.parts import part_id, write_summary
+from empire.storage import Store, as_store
 from empire.data.windows import windows_from_recording
 from empire.depth import DepthFeatureEncoder
 from empire.hands.fit import HandFitter, window_fit_inputs
@@ -253,11 +254,11 @@ class PartWriter:
     Returns one small row per part (the driver's progress, never the windows).
     """
 
-    def __init__(self, out: str):
-        self.out = Path(out)
+    def __init__(self, out: Store | str):
+        self.out = as_store(out)  # a local folder or a filesystem URI (empire.storage)
 
     def __call__(self, batch: dict) -> dict:
-        from empire.data.schema import encode_rows, write_table
+        from empire.data.schema import encode_rows
 
         rows = [{k: batch[k][i] for k in ROW_KEYS} for i in range(len(batch["window_id"]))]
         part = part_id(row_key(r["window_id"], r["source"], r["reason"]) for r in rows)
@@ -268,7 +269,7 @@ class PartWriter:
         files = {}
         for split, split_rows in sorted(by_split.items()):
             files[split] = f"windows/{split}/part-{part}.parquet"
-            write_table(encode_rows(split_rows), self.out / files[split])
+            self.out.write_table(encode_rows(split_rows), files[split])
         recordings: dict[str, dict] = {}
         for r in rows:
             entry = recordings.setdefault(str(r["source"]), {"total": int(r["total"]), "keys": []})

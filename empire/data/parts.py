@@ -14,14 +14,14 @@ content. A rerun reads the summaries and leaves out every row they hold (docs/DA
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
+
+from empire.storage import Store, as_store, num_rows, read_table, without_options
 
 logger = logging.getLogger(__name__)
 
@@ -33,28 +33,23 @@ def part_id(keys) -> str:
     return hashlib.sha256("\n".join(sorted(keys)).encode()).hexdigest()[:16]
 
 
-def write_summary(out: Path, summary: dict) -> Path:
-    """OUT/parts/<summary['part']>.json, atomically: the part is done once this returns."""
-    target = Path(out) / PARTS_DIR / f"{summary['part']}.json"
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(summary))
-    tmp.replace(target)
-    return target
+def write_summary(out: Store | Path | str, summary: dict) -> str:
+    """OUT/parts/<summary['part']>.json, whole or not at all: the part is done once this returns."""
+    return as_store(out).write_json(f"{PARTS_DIR}/{summary['part']}.json", summary)
 
 
-def read_parts(out: Path, *outputs: str) -> list[dict]:
+def read_parts(out: Store | Path | str, *outputs: str) -> list[dict]:
     """The finished parts of OUT. Data files matching the globs `outputs` (relative to OUT) that
     no summary's `files` names, a run killed between the two writes, and temporary files are
     deleted, so their rows are done again."""
-    out = Path(out)
-    parts = [json.loads(p.read_text()) for p in sorted((out / PARTS_DIR).glob("*.json"))]
+    store = as_store(out)
+    parts = [store.read_json(p) for p in store.list(PARTS_DIR, ".json")]
     named = {f for p in parts for f in p["files"].values()}
-    stale = [f for pattern in outputs for f in out.glob(pattern) if str(f.relative_to(out)) not in named]
-    stale += [f for pattern in outputs for f in out.glob(pattern + ".tmp")] + list((out / PARTS_DIR).glob("*.tmp"))
+    stale = [f for pattern in outputs for f in store.glob(pattern) if f not in named]
+    stale += [f for pattern in outputs for f in store.glob(pattern + "*.tmp")] + store.list(PARTS_DIR, ".tmp")
     for f in stale:
-        logger.warning("deleting %s: an interrupted write (its rows are done again)", f)
-        f.unlink()
+        logger.warning("deleting %s/%s: an interrupted write (its rows are done again)", store, f)
+        store.delete(f)
     return parts
 
 
@@ -87,8 +82,8 @@ def outcomes(table: pa.Table) -> Outcomes:
 
 # --------------------------------------------------------------------------- reading window shards
 def source_of(path: str) -> str:
-    """`<split>/<stem>` of a window shard's path: what a part records its rows under."""
-    path = Path(str(path))
+    """`<split>/<stem>` of a window shard's path or URI: what a part records its rows under."""
+    path = Path(without_options(str(path)))
     return f"{path.parent.name}/{path.stem}"
 
 
@@ -103,10 +98,11 @@ def done_by_source(parts: list[dict]) -> dict[str, set[str]]:
     return done
 
 
-def shards_to_do(shards: list[Path], parts: list[dict]) -> tuple[list[Path], set[str], dict[str, int]]:
+def shards_to_do(shards: list[str], parts: list[dict]) -> tuple[list[str], set[str], dict[str, int]]:
     """(the window shards with windows no part holds, the done windows of those shards, the
-    windows of every shard by `source_of`), from the shards' Parquet footers."""
-    windows_in = {source_of(s): pq.read_metadata(s).num_rows for s in shards}
+    windows of every shard by `source_of`), from the shards' Parquet footers. A shard is a
+    local path or a file URI (`Store.file_uri`)."""
+    windows_in = {source_of(s): num_rows(str(s)) for s in shards}
     done = done_by_source(parts)
     todo = [s for s in shards if len(done.get(source_of(s), ())) < windows_in[source_of(s)]]
     return todo, {w for s in todo for w in done.get(source_of(s), ())}, windows_in
@@ -121,15 +117,15 @@ def read_shards(batch: pa.Table, columns: list[str] | None = None, skip: list[st
     job's writer until most of its work was done."""
     tables = []
     for path in batch.column("path").to_pylist():
-        table = pq.read_table(path, columns=columns)
+        table = read_table(path, columns=columns)
         if skip:
             table = table.filter(pc.invert(pc.is_in(table.column("window_id"), pa.array(skip, pa.string()))))
         tables.append(table.append_column("path", pa.array([path] * table.num_rows, pa.string())))
     return pa.concat_tables(tables)
 
 
-def shard_stream(shards: list[Path], columns: list[str] | None, skip: set[str], num_cpus: float):
-    """A Ray Dataset of the shards' rows, a block per shard (`read_shards`)."""
+def shard_stream(shards: list[str], columns: list[str] | None, skip: set[str], num_cpus: float):
+    """A Ray Dataset of the shards' rows (local paths or file URIs), a block per shard (`read_shards`)."""
     import ray
 
     ds = ray.data.from_items([{"path": str(s)} for s in shards], override_num_blocks=len(shards))

@@ -20,9 +20,9 @@ from typing import Iterator
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from empire.data.parts import outcomes, write_summary
+from empire.storage import Store, as_store, is_uri, read_table
 
 PLAN_SCHEMA_VERSION = 1
 LAYOUT_VERSION = 2  # the cache folder's: 1 had shards/ (one execution per shard), 2 has parts/
@@ -58,15 +58,17 @@ def records_to_table(records: list[dict], schema: pa.Schema = PLAN_SCHEMA) -> pa
     return pa.table(columns, schema=schema)
 
 
-def plan_files(cache: Path | str, source: str) -> list[Path]:
-    """The plan files of the window shard `<split>/<stem>`."""
-    return sorted((Path(cache) / "plans" / source).glob("*.parquet"))
+def plan_files(cache, source: str) -> list[str]:
+    """The plan files of the window shard `<split>/<stem>` in the cache (a folder, a URI or a
+    Store), as locations `read_plan_files` reads anywhere (local paths or file URIs)."""
+    cache = as_store(cache)
+    return [cache.file_uri(f) for f in cache.list(f"plans/{source}", ".parquet")]
 
 
-def read_plan_files(files: list[Path], columns: list[str] | None = None) -> pa.Table:
+def read_plan_files(files: list[str], columns: list[str] | None = None) -> pa.Table:
     """The plan files as one table (the plan schema when there are none)."""
     schema = PLAN_SCHEMA if columns is None else pa.schema([PLAN_SCHEMA.field(c) for c in columns])
-    tables = [pq.read_table(f, columns=columns) for f in files]
+    tables = [read_table(str(f), columns=columns) for f in files]
     return pa.concat_tables(tables) if tables else schema.empty_table()
 
 
@@ -77,18 +79,16 @@ class PlanWriter:
     with the planner's fingerprint, the window ids written and quarantined per shard, and the
     counts. Returns one small row per part."""
 
-    def __init__(self, out: str, planner: str):
-        self.out, self.planner = Path(out), planner
+    def __init__(self, out, planner: str):
+        self.out, self.planner = as_store(out), planner  # a local folder or a filesystem URI (empire.storage)
 
     def __call__(self, table: pa.Table) -> pa.Table:
-        from empire.data.schema import write_table
-
         done = outcomes(table)
         files = {}
         for source, rows in sorted(done.rows.items()):
             files[source] = f"plans/{source}/part-{done.part}.parquet"
             plans = table.take(pa.array(rows, pa.int64())).select(PLAN_SCHEMA.names).cast(PLAN_SCHEMA)
-            write_table(plans, self.out / files[source])
+            self.out.write_table(plans, files[source])
         closed, tokens = table.column("closed").to_pylist(), table.column("token_ids").to_pylist()
         write_summary(self.out, {
             "part": done.part, "planner": self.planner, "files": files, "windows": done.windows,
@@ -98,26 +98,28 @@ class PlanWriter:
         return pa.table({"part": [done.part], "plans": [len(done.ok)], "quarantined": [len(done.quarantined)]})
 
 
-def load_plans(path: Path | str, split: str | None = None, hidden: bool = True) -> Iterator[dict]:
-    """Cached plans of a plan-cache folder (or one of its Parquet files) as dicts:
-    window_id, plan, token_ids (int32 array), closed and hidden: (len, d) float16, or None when not
-    cached or `hidden=False`. A `split` the cache does not hold is an error naming those it holds."""
-    path = Path(path)
-    files = [path] if path.is_file() else sorted(path.glob(PLAN_FILES))
+def load_plans(path, split: str | None = None, hidden: bool = True) -> Iterator[dict]:
+    """Cached plans of a plan-cache folder (a path, URI or Store, or one local Parquet file) as
+    dicts: window_id, plan, token_ids (int32 array), closed and hidden: (len, d) float16, or None
+    when not cached or `hidden=False`. A `split` the cache does not hold is an error naming those
+    it holds."""
+    single = not isinstance(path, Store) and not is_uri(path) and Path(path).is_file()
+    store = as_store(Path(path).parent if single else path)
+    files = [Path(path).name] if single else store.glob(PLAN_FILES)
     if not files:
-        raise FileNotFoundError(f"no plan files under {path} (expected {path}/{PLAN_FILES})")
-    if split is not None and not path.is_file():
-        cached = sorted({f.parent.parent.name for f in files})
-        files = [f for f in files if f.parent.parent.name == split]
+        raise FileNotFoundError(f"no plan files under {store} (expected {store}/{PLAN_FILES})")
+    if split is not None and not single:
+        cached = sorted({Path(f).parent.parent.name for f in files})
+        files = [f for f in files if Path(f).parent.parent.name == split]
         if not files:
-            raise FileNotFoundError(f"no cached plans of split '{split}' under {path} (splits cached: {cached}); "
+            raise FileNotFoundError(f"no cached plans of split '{split}' under {store} (splits cached: {cached}); "
                                     f"cache it with jobs/plan_cache.py plan_cache.splits=[{split}]")
     columns = None if hidden else [f.name for f in PLAN_SCHEMA if f.name not in ("hidden", "hidden_dim")]
     for file in files:
-        table = pq.read_table(file, columns=columns)
-        version = (pq.read_schema(file).metadata or {}).get(b"empire_plan_schema_version", b"?").decode()
+        table = store.read_table(file, columns=columns)
+        version = (table.schema.metadata or {}).get(b"empire_plan_schema_version", b"?").decode()
         if version != str(PLAN_SCHEMA_VERSION):
-            raise ValueError(f"{file} has plan schema version {version}; this code reads {PLAN_SCHEMA_VERSION}")
+            raise ValueError(f"{store}/{file} has plan schema version {version}; this code reads {PLAN_SCHEMA_VERSION}")
         for row in table.to_pylist():
             row["token_ids"] = np.asarray(row["token_ids"], np.int32)
             h, d = row.pop("hidden", None), row.pop("hidden_dim", 0)

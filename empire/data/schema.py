@@ -113,18 +113,24 @@ def write_table(table: pa.Table, path: Path) -> None:
     tmp.replace(path)
 
 
-def load_windows(path: Path | str, split: str | None = None, columns: list[str] | None = None) -> Iterator[dict]:
-    """Windows of a built dataset (a dataset folder or one Parquet file) as dicts of numpy arrays."""
-    path = Path(path)
-    files = [path] if path.is_file() else sorted(path.glob("windows/*/*.parquet"))
+def load_windows(path, split: str | None = None, columns: list[str] | None = None) -> Iterator[dict]:
+    """Windows of a built dataset (a dataset folder, a filesystem URI or Store, or one local
+    Parquet file) as dicts of numpy arrays."""
+    from empire.storage import Store, as_store, is_uri
+
+    if not isinstance(path, Store) and not is_uri(path) and Path(path).is_file():
+        store, files = as_store(Path(path).parent), [Path(path).name]
+    else:
+        store = as_store(path)
+        files = store.glob("windows/*/*.parquet")
     if not files:
-        raise FileNotFoundError(f"no window shards under {path} (expected {path}/windows/<split>/*.parquet)")
+        raise FileNotFoundError(f"no window shards under {store} (expected {store}/windows/<split>/*.parquet)")
     for file in files:
-        if split is not None and file.parent.name != split:
+        if split is not None and Path(file).parent.name != split:
             continue
-        table = pq.read_table(file, columns=columns)
+        table = store.read_table(file, columns=columns)
         version = (table.schema.metadata or {}).get(b"empire_schema_version", b"?").decode()
         if version != str(SCHEMA_VERSION):
-            raise ValueError(f"{file} has window schema version {version}; this code reads {SCHEMA_VERSION}")
+            raise ValueError(f"{store}/{file} has window schema version {version}; this code reads {SCHEMA_VERSION}")
         for row in table.to_pylist():
             yield decode_row(row)

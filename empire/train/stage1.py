@@ -16,22 +16,24 @@ from empire.data.schema import load_windows
 from empire.data.synthetic import plan_catalogue
 from empire.eval.plans import chance_plans, plan_scores
 from empire.models.planner import Planner
+from empire.storage import Store, as_store
 from empire.train.engine import Task, WorkerContext, parameter_groups
 
 TRAIN_COLUMNS = ["window_id", "split", "image_jpeg", "fov", "depth_features", "depth_shape", "caption", "plan"]
 
 
-def split_files(dataset: Path, splits) -> list[str]:
-    return [str(f) for s in splits for f in sorted((dataset / "windows" / s).glob("*.parquet"))]
+def split_files(dataset: Store, splits) -> list[str]:
+    """The window files of `splits`, as paths on the dataset's filesystem (`dataset.fs`)."""
+    return [dataset.path(f) for s in splits for f in dataset.list(f"windows/{s}", ".parquet")]
 
 
-def held_out_rows(dataset: Path, cfg, limit: int | None = None) -> list[dict]:
-    rows = [r for s in cfg.data.test_splits if (dataset / "windows" / s).exists()
+def held_out_rows(dataset: Store, cfg, limit: int | None = None) -> list[dict]:
+    rows = [r for s in cfg.data.test_splits if dataset.is_dir(f"windows/{s}")
             for r in load_windows(dataset, split=s, columns=TRAIN_COLUMNS)]
     return rows[:limit] if limit else rows
 
 
-def target_lengths(files: list[str], base: str, limit: int) -> dict:
+def target_lengths(files: list[str], base: str, limit: int, fs=None) -> dict:
     """Token counts of the training plan targets: how many exceed generation's `limit` (96)
     and would be cut if targets were cut there (they are not: docs/PLANNER.md)."""
     import numpy as np
@@ -39,25 +41,24 @@ def target_lengths(files: list[str], base: str, limit: int) -> dict:
     from transformers import AutoTokenizer
 
     tokenizer = AutoTokenizer.from_pretrained(base)
-    plans = [p for f in files for p in pq.read_table(f, columns=["plan"]).column("plan").to_pylist() if p]
+    plans = [p for f in files for p in pq.read_table(f, columns=["plan"], filesystem=fs).column("plan").to_pylist() if p]
     n = np.array([len(ids) for ids in tokenizer(plans, add_special_tokens=False)["input_ids"]]) if plans else np.zeros(0)
     return {"plans": len(plans), "generation_limit": limit, "over_limit": int((n > limit).sum()),
             "mean_tokens": float(n.mean()) if n.size else 0.0, "max_tokens": int(n.max()) if n.size else 0}
 
 
-def is_synthetic(dataset: Path) -> bool:
+def is_synthetic(dataset: Store) -> bool:
     """Whether the windows come from the synthetic generator (its plans form a known catalogue)."""
-    manifest = dataset / "manifest.json"
-    if not manifest.exists():
+    if not dataset.is_file("manifest.json"):
         return False
-    meta = json.loads(manifest.read_text())
+    meta = dataset.read_json("manifest.json")
     if "data_root" not in meta and meta.get("dataset"):  # an annotated dataset: look at its source
-        return is_synthetic(Path(meta["dataset"]))
+        return is_synthetic(Store(meta["dataset"]))
     root = meta.get("data_root")
     return bool(root) and (Path(root) / "synthetic.json").exists()
 
 
-def score_plans(predicted: list[str], rows: list[dict], dataset: Path, cfg) -> dict:
+def score_plans(predicted: list[str], rows: list[dict], dataset: Store, cfg) -> dict:
     """Decoded held-out plans against the ground truth, beside the chance baseline (each window
     gets a random training plan); template and slot accuracy where the data are synthetic."""
 
@@ -65,7 +66,7 @@ def score_plans(predicted: list[str], rows: list[dict], dataset: Path, cfg) -> d
     catalogue = None
     if is_synthetic(dataset):
         catalogue = plan_catalogue()
-    train_plans = [r["plan"] for s in cfg.data.train_splits if (dataset / "windows" / s).exists()
+    train_plans = [r["plan"] for s in cfg.data.train_splits if dataset.is_dir(f"windows/{s}")
                    for r in load_windows(dataset, split=s, columns=["plan"])]
     return {"planner": plan_scores(predicted, truth, catalogue),
             "chance": plan_scores(chance_plans(train_plans, len(truth), cfg.train.seed), truth, catalogue),
@@ -78,10 +79,10 @@ def score_plans(predicted: list[str], rows: list[dict], dataset: Path, cfg) -> d
 class Stage1Task(Task):
     name = "stage1"
 
-    def __init__(self, cfg, out: Path, dataset: Path, base: str, statistics: dict, eval_rows: list[dict],
-                 provenance: dict | None = None):
+    def __init__(self, cfg, out: Path, dataset: Store | Path | str, base: str, statistics: dict,
+                 eval_rows: list[dict], provenance: dict | None = None):
         super().__init__(cfg, out)
-        self.dataset, self.base, self.statistics, self.eval_rows = Path(dataset), base, statistics, eval_rows
+        self.dataset, self.base, self.statistics, self.eval_rows = as_store(dataset), base, statistics, eval_rows
         self.provenance = provenance or {}
 
     def bundle_path(self) -> Path:
@@ -133,7 +134,7 @@ class Stage1Task(Task):
 
     def export(self, module, out: Path) -> None:
         module.save_pretrained(out, self.processor, self.statistics, config_to_dict(self.cfg),
-                               {"stage": "stage1", "base": self.base, "dataset": str(self.dataset),
+                               {"stage": "stage1", "base": self.base, "dataset": self.dataset.uri,
                                 "provenance": self.provenance})
 
     def finish(self, engine, ctx: WorkerContext) -> None:

@@ -24,14 +24,12 @@ held-out windows beside the constant pose and the null condition).
 from __future__ import annotations
 
 import json
-import os
 import re
 import shutil
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 from torch import nn
 
 from empire.config import config_to_dict
@@ -46,6 +44,7 @@ from empire.inference import trajectories
 from empire.models.actor import Actor, Normaliser, pad_spans, save_actor
 from empire.models.bundle import planner_fingerprint
 from empire.models.planner import Planner
+from empire.storage import as_store, parquet_file, read_table
 from empire.train.engine import Task, WorkerContext, parameter_groups
 
 WINDOW_COLUMNS = ["window_id", "split", "task", "image_jpeg", "fov", "depth_features", "depth_shape", "caption",
@@ -56,26 +55,32 @@ PLAN_FIELDS = {"plan": "predicted_plan", "token_ids": "plan_token_ids", "hidden"
 
 
 # --------------------------------------------------------------------------- windows joined with plans
-def shard_pairs(dataset: Path, plans: Path | None, splits) -> list[dict]:
-    """Each window shard with the plan files the plan cache wrote for it (plans/<split>/<shard>/,
-    docs/PLAN_CACHE.md), "" when there are none or no cache (annotated plans); several files
-    are joined by `os.pathsep`, so a pair stays a row of strings for Ray Data."""
+PLAN_FILE_SEPARATOR = "\n"  # between a pair's plan files: no path or URI holds one (`:` and `;` may)
+
+
+def shard_pairs(dataset, plans, splits) -> list[dict]:
+    """Each window shard of the dataset (a folder, URI or Store) with the plan files the plan
+    cache (likewise) wrote for it (plans/<split>/<shard>/, docs/PLAN_CACHE.md), "" when there
+    are none or no cache (annotated plans). Both as local paths or file URIs (`Store.file_uri`);
+    several plan files are joined by PLAN_FILE_SEPARATOR, so a pair stays a row of strings for
+    Ray Data."""
+    dataset = as_store(dataset)
     pairs = []
     for split in splits:
-        for windows in sorted((dataset / "windows" / split).glob("*.parquet")):
+        for windows in dataset.list(f"windows/{split}", ".parquet"):
             files = plan_files(plans, source_of(windows)) if plans else []
-            pairs.append({"windows": str(windows), "plans": os.pathsep.join(str(f) for f in files)})
+            pairs.append({"windows": dataset.file_uri(windows), "plans": PLAN_FILE_SEPARATOR.join(files)})
     return pairs
 
 
 def _plan_table(plans: str, columns: list[str]) -> pa.Table:
-    return read_plan_files([Path(f) for f in plans.split(os.pathsep) if f], columns)
+    return read_plan_files([f for f in plans.split(PLAN_FILE_SEPARATOR) if f], columns)
 
 
 def join_shard(windows: str, plans: str, columns: list[str], with_hidden: bool) -> pa.Table:
     """One window shard joined with its plans on window_id (inner: windows without a plan are
     left out; `plan_coverage` counts and names them before training)."""
-    table = pq.read_table(windows, columns=columns)
+    table = read_table(windows, columns=columns)
     if not plans:
         return table
     plan_columns = [c for c in PLAN_FIELDS if with_hidden or c not in ("hidden", "hidden_dim")]
@@ -112,7 +117,7 @@ def plan_coverage(pairs: list[dict]) -> dict:
     """Windows with and without a cached plan, by id (read from the window_id columns only)."""
     total, missing = 0, []
     for pair in pairs:
-        ids = pq.read_table(pair["windows"], columns=["window_id"]).column("window_id").to_pylist()
+        ids = read_table(pair["windows"], columns=["window_id"]).column("window_id").to_pylist()
         total += len(ids)
         have = set(_plan_table(pair["plans"], ["window_id"]).column("window_id").to_pylist())
         missing += [w for w in ids if w not in have]
@@ -123,7 +128,7 @@ def plan_coverage(pairs: list[dict]) -> dict:
 def statistics_batches(pairs: list[dict], batch_rows: int = 1024):
     """(states (N, 61, 2, 51), valid (N, 61, 2)) of the training windows, streamed shard by shard."""
     for pair in pairs:
-        file = pq.ParquetFile(pair["windows"])
+        file = parquet_file(pair["windows"])
         for batch in file.iter_batches(batch_size=batch_rows, columns=["states", "valid"]):
             states = np.stack([np.asarray(v, np.float32) for v in batch.column("states").to_pylist()])
             valid = np.stack([np.asarray(v, bool) for v in batch.column("valid").to_pylist()])

@@ -1,0 +1,197 @@
+"""Where a job's folders live: a local path, a mounted share (NFS), or an object store URI.
+
+A `Store` is a folder on a pyarrow filesystem, named by what the user typed: `/data/empire651k`,
+`s3://bucket/empire651k`, or, for an S3-compatible server, `s3://bucket/x?endpoint_override=
+host:port&scheme=http` (pyarrow's URI options; credentials come from the environment,
+AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY, as every S3 client takes them). The dataset
+build, the annotation and Stage I read and write their datasets through it, so the same code
+runs on every filesystem Ray Data and Ray Train reach (docs/STORAGE.md).
+
+A file is written whole or not at all: locally under a temporary name and renamed, on an
+object store by one upload (an object appears only once its upload completes, a multipart one
+included), so a part's summary, which marks its rows done (empire.data.parts), never names
+half a file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import uuid
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.fs as pafs
+import pyarrow.parquet as pq
+
+
+def is_uri(where: str | os.PathLike) -> bool:
+    return "://" in str(where)
+
+
+def as_store(where: Store | str | os.PathLike) -> Store:
+    return where if isinstance(where, Store) else Store(where)
+
+
+class Store:
+    """A folder `where` (a path or a filesystem URI); the methods take paths relative to it."""
+
+    def __init__(self, where: str | os.PathLike):
+        where = str(where)
+        self.uri = where if is_uri(where) else str(Path(where).resolve())
+        self.fs, root = pafs.FileSystem.from_uri(self.uri)
+        self.root = root.rstrip("/")
+        self.local = isinstance(self.fs, pafs.LocalFileSystem)
+
+    def __repr__(self) -> str:  # without the URI's options, for messages
+        return self.uri.split("?")[0]
+
+    def __reduce__(self):  # to Ray workers as the URI it came from (the filesystem is rebuilt there)
+        return Store, (self.uri,)
+
+    def path(self, rel: str = "") -> str:
+        """The filesystem path of `rel` (what pyarrow and Ray Data take with `filesystem=self.fs`)."""
+        return f"{self.root}/{rel}".rstrip("/") if rel else self.root
+
+    def file_uri(self, rel: str) -> str:
+        """`rel` as a location of its own (a local path, or a URI with this store's options), for
+        what travels in Ray Data rows: `read_table(store.file_uri(rel))` reads it anywhere."""
+        if self.local:
+            return self.path(rel)
+        base, _, query = self.uri.partition("?")
+        return f"{base.rstrip('/')}/{rel}" + (f"?{query}" if query else "")
+
+    def child(self, rel: str) -> Store:
+        """The folder `rel` under this one, as a Store of its own."""
+        if not is_uri(self.uri):
+            return Store(Path(self.uri) / rel)
+        base, _, query = self.uri.partition("?")
+        return Store(f"{base.rstrip('/')}/{rel}" + (f"?{query}" if query else ""))
+
+    # ------------------------------------------------------------------ questions
+    def exists(self, rel: str = "") -> bool:
+        return self.fs.get_file_info(self.path(rel)).type != pafs.FileType.NotFound
+
+    def is_file(self, rel: str) -> bool:
+        return self.fs.get_file_info(self.path(rel)).type == pafs.FileType.File
+
+    def is_dir(self, rel: str = "") -> bool:
+        """A folder; on an object store, a prefix that holds any object (pyarrow reports it so)."""
+        return self.fs.get_file_info(self.path(rel)).type == pafs.FileType.Directory
+
+    def list(self, rel: str = "", suffix: str = "", recursive: bool = False) -> list[str]:
+        """Files under `rel` whose names end with `suffix`, relative to this folder, sorted."""
+        selector = pafs.FileSelector(self.path(rel), allow_not_found=True, recursive=recursive)
+        found = [i.path for i in self.fs.get_file_info(selector) if i.type == pafs.FileType.File]
+        return sorted(p[len(self.root) + 1:] for p in found if p.endswith(suffix))
+
+    def glob(self, pattern: str) -> list[str]:
+        """Files matching `pattern` (fnmatch, relative to this folder, `*` within one name), sorted."""
+        import fnmatch
+
+        depth = pattern.count("/")
+        top = pattern.split("/")[0] if not any(c in pattern.split("/")[0] for c in "*?[") and depth else ""
+        return [f for f in self.list(top, recursive=depth > 0)
+                if f.count("/") == depth and fnmatch.fnmatchcase(f, pattern)]
+
+    def folders(self, rel: str = "") -> list[str]:
+        """The names of the folders directly under `rel`."""
+        selector = pafs.FileSelector(self.path(rel), allow_not_found=True)
+        return sorted(i.base_name for i in self.fs.get_file_info(selector) if i.type == pafs.FileType.Directory)
+
+    # ------------------------------------------------------------------ bytes, text, tables
+    def read_bytes(self, rel: str) -> bytes:
+        with self.fs.open_input_stream(self.path(rel)) as f:
+            return f.read()
+
+    def read_text(self, rel: str) -> str:
+        return self.read_bytes(rel).decode()
+
+    def read_json(self, rel: str):
+        return json.loads(self.read_bytes(rel))
+
+    def write_bytes(self, rel: str, data) -> str:
+        """`rel`, written whole or not at all (module docstring); returns its filesystem path."""
+        target = self.path(rel)
+        if not self.local:
+            with self.fs.open_output_stream(target) as f:  # the object appears when the upload completes
+                f.write(data)
+            return target
+        Path(target).parent.mkdir(parents=True, exist_ok=True)
+        tmp = f"{target}.{uuid.uuid4().hex[:8]}.tmp"
+        Path(tmp).write_bytes(data)
+        os.replace(tmp, target)
+        return target
+
+    def write_text(self, rel: str, text: str) -> str:
+        return self.write_bytes(rel, text.encode())
+
+    def write_json(self, rel: str, obj, indent: int | None = None) -> str:
+        return self.write_text(rel, json.dumps(obj, indent=indent))
+
+    def write_table(self, table: pa.Table, rel: str) -> str:
+        """A Parquet file, written whole or not at all."""
+        sink = pa.BufferOutputStream()
+        pq.write_table(table, sink)
+        return self.write_bytes(rel, sink.getvalue())  # a pyarrow Buffer: no copy into Python bytes
+
+    def read_table(self, rel: str, columns: list[str] | None = None) -> pa.Table:
+        return pq.read_table(self.path(rel), columns=columns, filesystem=self.fs)
+
+    def num_rows(self, rel: str) -> int:
+        with self.fs.open_input_file(self.path(rel)) as f:
+            return pq.read_metadata(f).num_rows
+
+    def delete(self, rel: str) -> None:
+        self.fs.delete_file(self.path(rel))
+
+    def make_dirs(self, rel: str = "") -> None:
+        if self.local:
+            self.fs.create_dir(self.path(rel), recursive=True)
+
+    def local_path(self, rel: str = "") -> Path:
+        """`rel` as a local path; for what only reads local files (an MLflow artifact, say)."""
+        if not self.local:
+            raise ValueError(f"{self.uri} is not on the local filesystem")
+        return Path(self.path(rel))
+
+
+def without_options(location: str) -> str:
+    """A location without its URI options (`?endpoint_override=...`): what names the file."""
+    return location.split("?")[0] if is_uri(location) else location
+
+
+def _file(location: str):
+    fs, path = pafs.FileSystem.from_uri(location if is_uri(location) else str(Path(location).resolve()))
+    return fs, path
+
+
+def read_table(location: str, columns: list[str] | None = None) -> pa.Table:
+    """A Parquet file at a local path or a file URI (`Store.file_uri`)."""
+    fs, path = _file(location)
+    return pq.read_table(path, columns=columns, filesystem=fs)
+
+
+def parquet_file(location: str) -> pq.ParquetFile:
+    """A Parquet file at a local path or a file URI, to read in batches."""
+    fs, path = _file(location)
+    return pq.ParquetFile(fs.open_input_file(path))
+
+
+def num_rows(location: str) -> int:
+    """A Parquet file's row count, from its footer."""
+    fs, path = _file(location)
+    with fs.open_input_file(path) as f:
+        return pq.read_metadata(f).num_rows
+
+
+def run_folder(store: Store) -> Path:
+    """A local folder for what a job keeps beside its output and that only reads local files
+    (MLflow's default SQLite database, the files it uploads as artifacts): the output folder
+    itself when local, else ~/.cache/empire/runs/<the URI as a name>."""
+    if store.local:
+        return store.local_path()
+    name = "".join(c if c.isalnum() or c in "-_." else "_" for c in store.uri.split("?")[0])
+    folder = Path(os.environ.get("EMPIRE_RUN_CACHE", Path.home() / ".cache" / "empire" / "runs")) / name
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder
