@@ -25,11 +25,11 @@ from empire.data.egodex import fov_from_intrinsics, read_recording
 from empire.data.parts import part_id, write_summary
 from empire.storage import Store, as_store
 from empire.data.windows import windows_from_recording
-from empire.depth import DepthFeatureEncoder
-from empire.hands.fit import HandFitter, window_fit_inputs
-from empire.hands.mano import load_mano
-from empire.hands.state import hand_state, sample_states, state_to_joints
 from empire.images import decode_jpeg, encode_jpeg
+
+# The models (torch, the MANO fit, the depth encoder) are imported inside FitStage and
+# DepthStage: the read tasks and the part writer then never load torch, which costs each of
+# their worker processes seconds of start-up on a small machine (benchmarks/bench_build.py).
 
 
 ROW_KEYS = ("window_id", "source", "reason", "payload", "total")
@@ -116,6 +116,9 @@ class FitStage:
     def __init__(self, mano_dir: str, hands_cfg: HandsConfig, threads: int = 0):
         import torch
 
+        from empire.hands.fit import HandFitter
+        from empire.hands.mano import load_mano
+
         if threads:
             torch.set_num_threads(threads)
         self.cfg = hands_cfg
@@ -123,6 +126,9 @@ class FitStage:
 
     def __call__(self, batch: dict) -> dict:
         import torch
+
+        from empire.hands.fit import window_fit_inputs
+        from empire.hands.state import hand_state, sample_states, state_to_joints
 
         batch = _as_lists(batch)
         keep, windows = _split_batch(batch)
@@ -158,6 +164,8 @@ class DepthStage:
         if threads:
             torch.set_num_threads(threads)
         device = "cuda" if use_gpu and torch.cuda.is_available() else "cpu"
+        from empire.depth import DepthFeatureEncoder
+
         self.encoder = DepthFeatureEncoder(encoder_path, grid=grid, layer=layer, device=device)
 
     def __call__(self, batch: dict) -> dict:
