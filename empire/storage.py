@@ -61,17 +61,7 @@ class Store:
         base, _, query = self.uri.partition("?")
         return f"{base.rstrip('/')}/{rel}" + (f"?{query}" if query else "")
 
-    def child(self, rel: str) -> Store:
-        """The folder `rel` under this one, as a Store of its own."""
-        if not is_uri(self.uri):
-            return Store(Path(self.uri) / rel)
-        base, _, query = self.uri.partition("?")
-        return Store(f"{base.rstrip('/')}/{rel}" + (f"?{query}" if query else ""))
-
     # ------------------------------------------------------------------ questions
-    def exists(self, rel: str = "") -> bool:
-        return self.fs.get_file_info(self.path(rel)).type != pafs.FileType.NotFound
-
     def is_file(self, rel: str) -> bool:
         return self.fs.get_file_info(self.path(rel)).type == pafs.FileType.File
 
@@ -104,9 +94,6 @@ class Store:
         with self.fs.open_input_stream(self.path(rel)) as f:
             return f.read()
 
-    def read_text(self, rel: str) -> str:
-        return self.read_bytes(rel).decode()
-
     def read_json(self, rel: str):
         return json.loads(self.read_bytes(rel))
 
@@ -137,10 +124,6 @@ class Store:
 
     def read_table(self, rel: str, columns: list[str] | None = None) -> pa.Table:
         return pq.read_table(self.path(rel), columns=columns, filesystem=self.fs)
-
-    def num_rows(self, rel: str) -> int:
-        with self.fs.open_input_file(self.path(rel)) as f:
-            return pq.read_metadata(f).num_rows
 
     def delete(self, rel: str) -> None:
         self.fs.delete_file(self.path(rel))
