@@ -300,8 +300,17 @@ def kill_after_first_part(cmd: list[str], out: Path, finished: str, timeout: flo
         time.sleep(0.02)
     os.killpg(started.pid, signal.SIGKILL)
     started.wait()
+    # Ray's worker processes are not in that process group: they exit once they see their raylet
+    # gone, and a writer may finish the part it was writing first. The parts left are those
+    # present once no more appear.
+    parts: dict[Path, int] = {}
+    for _ in range(30):
+        time.sleep(2)
+        now = {p: p.stat().st_mtime_ns for p in (out / "parts").glob("*.json")}
+        if now == parts:
+            break
+        parts = now
     assert not (out / finished).exists()  # killed mid-run
-    parts = {p: p.stat().st_mtime_ns for p in (out / "parts").glob("*.json")}
     assert parts
     return parts
 
