@@ -12,7 +12,6 @@ from typing import Any, Iterator
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 SCHEMA_VERSION = 1
 K = 61  # sampled frames per window: the current one and 60 future ones
@@ -106,11 +105,10 @@ def predict_or_quarantine(raw: list[dict], predict, quarantined) -> list[dict]:
 
 
 def write_table(table: pa.Table, path: Path) -> None:
-    """Atomic write: a file under its final name is always complete."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".parquet.tmp")
-    pq.write_table(table, tmp)
-    tmp.replace(path)
+    """A local Parquet file, written whole or not at all (`empire.storage.Store.write_table`)."""
+    from empire.storage import Store
+
+    Store(Path(path).parent).write_table(table, Path(path).name)
 
 
 def load_windows(path, split: str | None = None, columns: list[str] | None = None) -> Iterator[dict]:
