@@ -39,7 +39,8 @@ class Demand:
 
 # What each job asks Ray for at once, from its config: the one place the jobs (and the
 # cluster-config test, tests/test_cluster.py) read it from. The training stages' data stream
-# tasks: Stage I reads Parquet (1 CPU), Stage II joins windows and plans (0.25 CPU).
+# tasks: Stage I reads Parquet (1 CPU), Stage II joins windows and plans (0.25 CPU); none with
+# `cache_shard`, where each worker reads the train set itself.
 DATA_STREAM_CPUS = {"stage1": 1.0, "stage2": 0.25}
 # The batch jobs' shard-reading tasks (empire.data.parts.shard_stream).
 READ_CPUS = 1.0
@@ -67,8 +68,9 @@ def job_demands(job: str, cfg) -> list[Demand]:
                 Demand("the depth pool", d.depth_workers, d.cpus_per_actor, d.depth_gpus,
                        ("data.depth_workers", "data.cpus_per_actor", "data.depth_gpus"))]
     if job in DATA_STREAM_CPUS:
-        return [Demand.of(getattr(cfg, job).resources, f"{job}.resources"),
-                Demand(f"{job}'s data stream", 1, DATA_STREAM_CPUS[job])]
+        stage = getattr(cfg, job)
+        stream = [] if stage.cache_shard else [Demand(f"{job}'s data stream", 1, DATA_STREAM_CPUS[job])]
+        return [Demand.of(stage.resources, f"{job}.resources"), *stream]
     if job in ("plan_cache", "evaluate", "annotate"):
         section = "eval" if job == "evaluate" else job
         return [Demand.of(getattr(cfg, section).resources, f"{section}.resources"),

@@ -32,6 +32,7 @@ import pyarrow.parquet as pq
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
 from empire.cli import job_config, job_parser, local_path, start_ray  # noqa: E402
+from empire.cluster import job_demands, require  # noqa: E402
 from empire.config import save_config  # noqa: E402
 from empire.errors import UserError, user_errors  # noqa: E402
 from empire.storage import Store, as_store  # noqa: E402
@@ -53,7 +54,6 @@ def stage1(cfg, dataset: Store | Path | str, out: Path, base: str | None = None)
     out.mkdir(parents=True, exist_ok=True)
     provenance = dataset_provenance(dataset)
     cfg = config_with_assets(cfg, provenance)  # the depth features are the dataset's encoder's
-    save_config(cfg, out / "config.yaml")
     files = split_files(dataset, cfg.data.train_splits)
     if not files:
         found = dataset.folders("windows")
@@ -71,6 +71,9 @@ def stage1(cfg, dataset: Store | Path | str, out: Path, base: str | None = None)
     if task.check_finished_run():
         logger.info("Stage I already finished in %s", out)
         return json.loads((out / "eval.json").read_text())
+    start_ray(log_to_driver=True)
+    require(job_demands("stage1", cfg), "jobs/stage1.py")  # resources the cluster lacks: refused before any work
+    save_config(cfg, out / "config.yaml")  # once the run is known to train: a refused rerun keeps the file
     targets_file = out / "targets.json"  # written once: a resumed run trains on the same windows
     if targets_file.exists():
         targets = json.loads(targets_file.read_text())
@@ -80,7 +83,6 @@ def stage1(cfg, dataset: Store | Path | str, out: Path, base: str | None = None)
     logger.info("%d training plans, %.1f tokens on average, %d longer than the %d-token generation limit (trained "
                 "on in full)", targets["plans"], targets["mean_tokens"], targets["over_limit"], targets["generation_limit"])
 
-    start_ray(log_to_driver=True)
     train = ray.data.read_parquet(files, filesystem=dataset.fs).select_columns(TRAIN_COLUMNS)
     run_id = fit(task, {"train": train}, {"base": base, "dataset": dataset.uri, "train_files": len(files)})
     evaluation = json.loads((out / "eval.json").read_text()) if (out / "eval.json").exists() else {}

@@ -137,7 +137,6 @@ def stage2(cfg, dataset: Store | Path | str, planner: Path | None, out: Path, pl
                            "come from another hand model", mano_dir, provenance["mano"]["path"])
         provenance = {**provenance, "mano": used}
     cfg = config_with_assets(cfg, provenance)
-    save_config(cfg, out / "config.yaml")
     if source is not None:
         coverage = plan_coverage(pairs)
         (out / "coverage.json").write_text(json.dumps(coverage, indent=2))
@@ -156,9 +155,9 @@ def stage2(cfg, dataset: Store | Path | str, planner: Path | None, out: Path, pl
     rep = representation(cfg.actor.representation)
     stats_file = out / "statistics.json"
     statistics = json.loads(stats_file.read_text()) if stats_file.exists() else None
-    if statistics is None or statistics.get("representation") != rep.name:
+    fresh_statistics = statistics is None or statistics.get("representation") != rep.name
+    if fresh_statistics:
         statistics = rep.statistics(statistics_batches(pairs))
-        stats_file.write_text(json.dumps(statistics, indent=2))
 
     test_splits = [s for s in cfg.data.test_splits if dataset.is_dir(f"windows/{s}")]
     held_out = [p for p in shard_pairs(dataset, source, test_splits) if source is None or p["plans"]]
@@ -168,10 +167,14 @@ def stage2(cfg, dataset: Store | Path | str, planner: Path | None, out: Path, pl
         logger.warning("no held-out windows with a plan (splits %s): no held-out flow loss, empty eval.json; "
                        "cache the test split's plans too (plan_cache.splits)", cfg.data.test_splits)
     task = Stage2Task(cfg, out, str(planner or ""), fingerprint, statistics, cached_hidden, held_out, mano_dir, plan_dim,
-                      base, provenance)
+                      base, provenance, pairs)
     if task.check_finished_run():
         logger.info("Stage II already finished in %s", out)
         return json.loads((out / "eval.json").read_text())
+    # Written once the run is known to train: a finished run rerun with other settings keeps its files.
+    save_config(cfg, out / "config.yaml")
+    if fresh_statistics:
+        stats_file.write_text(json.dumps(statistics, indent=2))
 
     start_ray(log_to_driver=True)
     train_ds = ray.data.from_items(pairs, override_num_blocks=len(pairs)).map_batches(

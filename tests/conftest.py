@@ -166,6 +166,25 @@ def planner_bundle(tmp_path_factory, tiny_base, tiny_config, annotated_dataset) 
     return planner.save_pretrained(tmp_path_factory.mktemp("bundle") / "planner", processor, statistics)
 
 
+STAGE1_ARGS = ["--config", "tiny", "stage1.max_steps=4", "stage1.checkpoint_every_steps=4", "stage1.eval_every_steps=0",
+               "stage1.final_eval_windows=2", "data.test_splits=[part1]", "stage1.resources.cpus=1"]
+
+
+@pytest.fixture(scope="session")
+def stage1_run(tmp_path_factory, annotated_dataset) -> Path:
+    """A finished Stage I (jobs/stage1.py with STAGE1_ARGS, its own local Ray: one node, both
+    1-CPU workers) on the annotated dataset. Session scope: made before a module's cluster starts."""
+    import subprocess
+    import sys
+
+    out = tmp_path_factory.mktemp("stage1_run")
+    done = subprocess.run([sys.executable, str(REPO / "jobs" / "stage1.py"), "--dataset", str(annotated_dataset),
+                           "--out", str(out), *STAGE1_ARGS], capture_output=True, text=True, timeout=900, cwd=REPO,
+                          check=False)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    return out
+
+
 @pytest.fixture(scope="session")
 def plan_cache(tmp_path_factory, annotated_dataset, planner_bundle) -> Path:
     """jobs/plan_cache.py (tiny preset: H_plan kept) on the annotated dataset (a subprocess, local Ray)."""

@@ -3,7 +3,8 @@ processes with one CPU each. The dataset build is submitted with `ray job submit
 fit one node, so its tasks and actors run on several. Once its first part is written, the third
 node's raylet is killed (the node is lost with its workers): the build must finish on the two
 nodes left, and its windows must equal the single-node build's (the session's `built_dataset`,
-same recordings and preset). Stage I then runs on the two nodes left, on both."""
+same recordings and preset). Stage I then runs on the two nodes left, on both, and ends with the
+weights of the same run on one node."""
 
 import json
 import os
@@ -17,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import REPO, _free_port, job_status, ray_cluster
+from conftest import REPO, STAGE1_ARGS, _free_port, job_status, ray_cluster
 from empire.data.schema import load_windows
 
 
@@ -41,6 +42,13 @@ def three_nodes():
         nodes = _list(ray_cli, address, env, "nodes")
         assert len([n for n in nodes if n["state"] == "ALIVE"]) == 3, nodes
         yield ray_cli, address, env, port
+
+
+def _weights(bundle: Path) -> dict:
+    from safetensors.numpy import load_file
+
+    return {f"{f.relative_to(bundle)}:{k}": v for f in sorted(bundle.rglob("*.safetensors"))
+            for k, v in load_file(f).items()}
 
 
 def _submit(ray_cli, address, env, script, *args, wait: bool = True):
@@ -80,7 +88,7 @@ def _raylet_pid(node_manager_port: int) -> int:
 
 
 def test_a_build_that_loses_a_node_finishes_and_stage1_runs_on_the_nodes_left(
-        tmp_path, three_nodes, synthetic_root, mano_dir, depth_model, built_dataset):
+        tmp_path, stage1_run, three_nodes, synthetic_root, mano_dir, depth_model, built_dataset):
     ray_cli, address, env, port = three_nodes
     nodes = _list(ray_cli, address, env, "nodes")
     doomed = next(n["node_id"] for n in nodes if "doomed" in (n.get("resources_total") or {}))
@@ -131,17 +139,26 @@ def test_a_build_that_loses_a_node_finishes_and_stage1_runs_on_the_nodes_left(
     counts = json.loads((out / "manifest.json").read_text())["counts"]
     assert counts == json.loads((built_dataset / "manifest.json").read_text())["counts"]
 
-    # Stage I: 2 workers x 0.5 CPU and the 1-CPU Parquet stream: the two nodes left, both.
+    # Stage I: 2 workers x 1 CPU (STAGE1_ARGS): one on each of the two nodes left.
     annotated = tmp_path / "annotated"
     done = subprocess.run([sys.executable, str(REPO / "jobs" / "annotate.py"), "--dataset", str(out), "--out",
                            str(annotated), f"annotate.sidecar_path={synthetic_root}"], capture_output=True, text=True,
                           timeout=600, cwd=REPO, check=False)
     assert done.returncode == 0, done.stderr[-3000:]
     stage1 = tmp_path / "stage1"
-    submission = _submit(ray_cli, address, env, "jobs/stage1.py", "--config", "tiny", "--dataset", str(annotated),
-                         "--out", str(stage1), "stage1.max_steps=4", "stage1.checkpoint_every_steps=4",
-                         "stage1.eval_every_steps=0", "stage1.final_eval_windows=2")
+    submission = _submit(ray_cli, address, env, "jobs/stage1.py", "--dataset", str(annotated), "--out", str(stage1),
+                         *STAGE1_ARGS)
     assert _nodes_used(ray_cli, address, env, _job_id(ray_cli, address, env, submission)) == left
     snapshot = json.loads((stage1 / "ray" / "stage1" / "checkpoint_manager_snapshot.json").read_text())
     assert snapshot["latest_checkpoint_result"]["metrics"]["step"] == 4
-    assert (stage1 / "planner" / "planner.json").exists()
+
+    # The single-node run's result: the same weights, bit for bit (each worker's windows follow
+    # from the window ids, not from the placement), the same loss and held-out plans.
+    single = json.loads((stage1_run / "ray" / "stage1" / "checkpoint_manager_snapshot.json").read_text())
+    assert snapshot["latest_checkpoint_result"]["metrics"] == single["latest_checkpoint_result"]["metrics"]
+    here, there = _weights(stage1 / "planner"), _weights(stage1_run / "planner")
+    assert set(here) == set(there) and len(here) > 10
+    for name, value in here.items():
+        np.testing.assert_array_equal(value, there[name], err_msg=name)
+    assert json.loads((stage1 / "eval.json").read_text())["planner"] == \
+        json.loads((stage1_run / "eval.json").read_text())["planner"]

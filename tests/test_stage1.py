@@ -28,13 +28,35 @@ def test_deepspeed_config_follows_the_train_config():
         gradient_accumulation(64, 3, 8)
 
 
+def test_each_rank_trains_on_windows_fixed_by_their_ids():
+    """cache_shard: every worker reads the whole train set; its share does not depend on the
+    order in which the rows arrive (the placement, the part layout), and ranks get equal counts."""
+    import random
+
+    import pyarrow as pa
+
+    from empire.train.engine import windows_of_rank
+
+    ids = [f"task/{i:03d}:{j}" for i in range(11) for j in range(2)]  # 22 windows: 7 each on 3 ranks, 1 left out
+
+    def batches(seed):
+        shuffled = random.Random(seed).sample(ids, len(ids))
+        return [pa.table({"window_id": shuffled[i:i + 5]}) for i in range(0, len(shuffled), 5)]
+
+    shares = [[r["window_id"] for r in windows_of_rank(batches(rank), rank, 3)] for rank in range(3)]
+    assert [len(s) for s in shares] == [7, 7, 7] and len(set().union(*shares)) == 21
+    assert shares == [[r["window_id"] for r in windows_of_rank(batches(9), rank, 3)] for rank in range(3)]
+    assert shares[0] == sorted(ids)[0:21:3]
+    assert windows_of_rank([], 0, 2) == []
+
+
 def _submit(ray_cli, address, out, dataset, *extra, wait=True):
     cmd = [ray_cli, "job", "submit", "--address", address, "--working-dir", str(REPO)]
     cmd += [] if wait else ["--no-wait"]
     cmd += ["--", "python", "jobs/stage1.py", "--config", "tiny", "--dataset", str(dataset), "--out", str(out),
             "train.zero_stage=3", "train.max_failures=1", "stage1.max_steps=16", "stage1.checkpoint_every_steps=4",
-            "stage1.eval_every_steps=4",
-            "stage1.log_every_steps=2", "data.test_splits=[part1]", *extra]
+            "stage1.eval_every_steps=8",
+            "stage1.final_eval_windows=4", "stage1.log_every_steps=2", "data.test_splits=[part1]", *extra]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
 
 

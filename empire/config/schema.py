@@ -247,8 +247,9 @@ class StageConfig:
     # Every eval_every_steps, a held-out measure on eval_windows windows (the stage says which).
     eval_every_steps: int = 500
     eval_windows: int = 4
-    # Small datasets (tiny): each worker reads its shard once and runs later epochs from memory,
-    # instead of one Ray Data execution (seconds of start-up) per epoch.
+    # Small datasets (tiny): each worker reads the train set once, keeps its share by window id
+    # (the same on any placement) and runs later epochs from memory, instead of one Ray Data
+    # execution (seconds of start-up) per epoch.
     cache_shard: bool = False
     resources: Resources = field(default_factory=Resources)
 

@@ -82,6 +82,10 @@ class Task:
     def setup(self, ctx: WorkerContext, engine) -> None:
         """After deepspeed.initialize and resume: anything else the worker needs."""
 
+    def train_tables(self):
+        """The whole train set as Arrow tables, read by each worker itself (`stage.cache_shard`)."""
+        raise NotImplementedError
+
     def batch(self, rows: list[dict], ctx: WorkerContext, train: bool = True) -> dict:
         """Decoded window rows -> the loss's inputs on ctx.device."""
         raise NotImplementedError
@@ -148,6 +152,24 @@ def arrow_rows(batch) -> list[dict]:
     return [decode_row(r) for r in batch.to_pylist()]
 
 
+def windows_of_rank(batches, rank: int, world: int) -> list[dict]:
+    """The whole train set (every worker reads it once, `stage.cache_shard`: a few hundred
+    windows, for which a Ray Data execution per worker costs more than the read) -> this rank's share:
+    sorted by window id, every world-th window, cut to the same count on every rank (ranks must
+    take the same number of steps). Which worker trains on which windows then follows from the
+    data alone, not from the placement or Ray Data's dynamic split: with the same config a run
+    gives the same weights on one node or several (tests/test_multinode.py)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    batches = list(batches)
+    if not batches:
+        return []
+    table = pa.concat_tables(batches)
+    order = pc.sort_indices(table, sort_keys=[("window_id", "ascending")]).to_numpy()
+    return arrow_rows(table.take(order[rank::world][:len(order) // world]))
+
+
 def _epoch_from_memory(rows: list[dict], micro_batch: int, seed: int):
     import numpy as np
 
@@ -212,7 +234,7 @@ def train_loop_per_worker(loop: dict) -> None:
 
     accumulation = ds_config["gradient_accumulation_steps"]
     max_steps = stage.max_steps or None
-    shard = ray.train.get_dataset_shard("train")
+    shard = None if stage.cache_shard else ray.train.get_dataset_shard("train")
     losses: list[float] = []
     parts: dict[str, list[float]] = {}
     t0, windows0 = time.time(), state["windows_seen"]
@@ -245,7 +267,7 @@ def train_loop_per_worker(loop: dict) -> None:
         skip = state["micro_batches_in_epoch"]  # a resumed epoch skips what it already trained on
         if stage.cache_shard:
             if cached is None:  # one pass of Ray Data, then epochs from memory (small datasets)
-                cached = [r for b in shard.iter_batches(batch_size=256, batch_format="pyarrow") for r in arrow_rows(b)]
+                cached = windows_of_rank(task.train_tables(), rank, ctx.world)
             batches = _epoch_from_memory(cached, stage.micro_batch, train.seed + state["epoch"])
         else:
             batches = (arrow_rows(b) for b in shard.iter_batches(
@@ -374,6 +396,10 @@ def fit(task: Task, datasets: dict, params: dict) -> str:
     from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
     from ray.train.torch import TorchTrainer
 
+    if not ray.is_initialized():
+        ray.init(log_to_driver=True)
+    # Before any work (an MLflow run included): workers that can never be placed would wait forever.
+    require(job_demands(task.name, task.cfg), f"jobs/{task.name}.py")
     run_id = mlflow_run_id(task, params)
     storage = storage_path(task)
     resume = latest_checkpoint(storage, task.name)
@@ -382,13 +408,10 @@ def fit(task: Task, datasets: dict, params: dict) -> str:
     loop = {"task": task, "tracking_uri": tracking_uri(task.cfg, task.out), "mlflow_run_id": run_id,
             "resume_from": str(resume) if resume else None}
     resources = task.stage.resources
-    if not ray.is_initialized():
-        ray.init(log_to_driver=True)
-    # Before any work: workers that can never be placed would wait forever.
-
-    require(job_demands(task.name, task.cfg), f"jobs/{task.name}.py")
     trainer = TorchTrainer(
-        train_loop_per_worker, train_loop_config=loop, datasets=datasets,
+        # cache_shard: every worker reads the train set itself and keeps its share (windows_of_rank);
+        # otherwise Ray Data streams `datasets` to the workers, split as they consume it.
+        train_loop_per_worker, train_loop_config=loop, datasets=None if task.stage.cache_shard else datasets,
         scaling_config=ScalingConfig(num_workers=resources.workers, use_gpu=resources.use_gpu,
                                      resources_per_worker={"CPU": resources.cpus,
                                                            **({"GPU": resources.gpus} if resources.use_gpu else {})}),

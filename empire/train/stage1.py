@@ -28,9 +28,16 @@ def split_files(dataset: Store, splits) -> list[str]:
 
 
 def held_out_rows(dataset: Store, cfg, limit: int | None = None) -> list[dict]:
-    rows = [r for s in cfg.data.test_splits if dataset.is_dir(f"windows/{s}")
-            for r in load_windows(dataset, split=s, columns=TRAIN_COLUMNS)]
-    return rows[:limit] if limit else rows
+    """The held-out windows (`data.test_splits`) in window-id order, the first `limit` of them:
+    the same windows whatever the dataset's part layout. Only the rows kept are held decoded."""
+    splits = [s for s in cfg.data.test_splits if dataset.is_dir(f"windows/{s}")]
+    keep = None
+    if limit:
+        ids = sorted(r["window_id"] for s in splits for r in load_windows(dataset, split=s, columns=["window_id"]))
+        keep = set(ids[:limit])
+    rows = [r for s in splits for r in load_windows(dataset, split=s, columns=TRAIN_COLUMNS)
+            if keep is None or r["window_id"] in keep]
+    return sorted(rows, key=lambda r: r["window_id"])
 
 
 def target_lengths(files: list[str], base: str, limit: int, fs=None) -> dict:
@@ -93,6 +100,12 @@ class Stage1Task(Task):
 
     def finished(self) -> bool:
         return (self.bundle_path() / "planner.json").exists() and (self.out / "eval.json").exists()
+
+    def train_tables(self):
+        import pyarrow.parquet as pq
+
+        for file in split_files(self.dataset, self.cfg.data.train_splits):
+            yield pq.read_table(file, columns=TRAIN_COLUMNS, filesystem=self.dataset.fs)
 
     def build(self, ctx: WorkerContext):
         planner, self.processor = Planner.from_base(self.base, self.cfg.planner, dtype=ctx.dtype)

@@ -214,8 +214,9 @@ class Stage2Task(Task):
 
     def __init__(self, cfg, out: Path, planner_bundle: str, fingerprint: str | None, statistics: dict,
                  cached_hidden: bool, held_out: list[dict], mano_dir: str | None, plan_dim: int, base: str = "",
-                 provenance: dict | None = None):
+                 provenance: dict | None = None, train_pairs: list[dict] | None = None):
         super().__init__(cfg, out)
+        self.train_pairs = train_pairs or []  # the training shard pairs (stage2.cache_shard: read on the workers)
         self.provenance = provenance or {}  # the dataset's assets (empire.provenance), kept in the bundles
         self.planner_bundle, self.fingerprint, self.statistics = planner_bundle, fingerprint, statistics
         self.cached_hidden, self.held_out = cached_hidden, held_out  # held-out shard pairs, read on the workers
@@ -234,6 +235,10 @@ class Stage2Task(Task):
         return (self.bundle_path() / "actor.json").exists() and (self.out / "eval.json").exists()
 
     # ---- worker side
+    def train_tables(self):
+        for pair in self.train_pairs:
+            yield join_shard(pair["windows"], pair["plans"], WINDOW_COLUMNS, self.cached_hidden)
+
     def new_actor(self):
         return Actor(self.cfg.actor, plan_dim=self.plan_dim, depth_dim=self.cfg.planner.depth_feature_dim)
 
