@@ -1,4 +1,4 @@
-"""The dataset build through Ray Data: locally, resumed, and by `ray job submit` to a real head."""
+"""The dataset build through Ray Data: by `ray job submit` to a real head, locally, resumed."""
 
 import json
 import shutil
@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import REPO, SAMPLE_RECORDINGS, kill_after_first_part
+from conftest import REPO, SAMPLE_RECORDINGS, kill_after_first_part, ray_cluster
 from empire.config import SyntheticConfig, load_config
 from empire.data.schema import COLUMNS, load_windows
 from empire.data.synthetic import generate, load_annotations
@@ -46,9 +46,15 @@ def _build(data_root, out, mano_dir, depth_model, *extra, runner=None):
 
 
 def test_build_counts_schema_statistics_and_resume(tmp_path, data_root, mano_dir, depth_model):
+    """Submitted with `ray job submit` to a real `ray start --head`, then rerun locally (each
+    rerun its own local Ray, once the head is stopped)."""
     root, annotations = data_root
     out = tmp_path / "dataset"
-    done = _build(root, out, mano_dir, depth_model)
+    with ray_cluster([2]) as (ray_cli, address, _):
+        runner = [ray_cli, "job", "submit", "--address", address, "--working-dir", str(REPO), "--",
+                  "python", "jobs/build_dataset.py"]
+        done = _build(root, out, mano_dir, depth_model, runner=runner)
+    assert "succeeded" in (done.stdout + done.stderr).lower()
     manifest = json.loads((out / "manifest.json").read_text())
     counts = manifest["counts"]
     assert counts["recordings_seen"] == 9  # 6 sample + 2 synthetic + 1 broken
@@ -158,15 +164,3 @@ def test_fit_error_statistics_merge_exactly():
     assert merged["joints"] == whole.size and merged == error_stats([error_summary(errors)])
     assert abs(merged["mean"] - whole.mean()) < 1e-9
     assert abs(merged["p95"] - np.percentile(whole, 95)) <= ERROR_BIN_MM
-
-
-def test_ray_job_submit(tmp_path, data_root, mano_dir, depth_model, ray_head):
-    ray_cli, address = ray_head
-    root, annotations = data_root
-    out = tmp_path / "submitted"
-    runner = [ray_cli, "job", "submit", "--address", address, "--working-dir", str(REPO), "--",
-              "python", "jobs/build_dataset.py"]
-    done = _build(root, out, mano_dir, depth_model, runner=runner)
-    assert "succeeded" in (done.stdout + done.stderr).lower()
-    counts = json.loads((out / "manifest.json").read_text())["counts"]
-    assert counts["windows_by_split"] == {"part1": len(annotations), "sample": 2}

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from conftest import REPO
+from conftest import REPO, STAGE1_ARGS
 
 
 def _job(script: str, *args: str, timeout: float = 180) -> subprocess.CompletedProcess:
@@ -81,16 +81,15 @@ def test_a_config_mistake_is_one_line(tmp_path, script):
     _refused(_job(script, *args, "stage1.lr=fast"), script, "stage1.lr", "expected a number")
 
 
-def test_a_finished_run_rerun_with_other_settings_says_so(tmp_path, annotated_dataset):
+def test_a_finished_run_rerun_with_other_settings_says_so(annotated_dataset, stage1_run):
     """A finished Stage I is not trained again; asked for more steps it says so instead of
-    "already finished" and exit 0."""
-    args = ["--dataset", str(annotated_dataset), "--out", str(tmp_path), "stage1.max_steps=2",
-            "stage1.checkpoint_every_steps=2", "stage1.eval_every_steps=0", "data.test_splits=[]"]
-    first = _job("stage1.py", *args, timeout=600)
-    assert first.returncode == 0, first.stderr[-3000:]
+    "already finished" and exit 0, and leaves the run's files as they were."""
+    args = ["--dataset", str(annotated_dataset), "--out", str(stage1_run), *STAGE1_ARGS]
+    files = {p: p.stat().st_mtime_ns for p in stage1_run.rglob("*") if p.is_file()}
     again = _job("stage1.py", *args, timeout=300)
     assert again.returncode == 0 and "Stage I already finished" in again.stderr
-    _refused(_job("stage1.py", *args, "stage1.max_steps=5"), "stage1.py", "stage1.max_steps=2 -> 5", "use a new --out")
+    _refused(_job("stage1.py", *args, "stage1.max_steps=5"), "stage1.py", "stage1.max_steps=4 -> 5", "use a new --out")
+    assert {p: p.stat().st_mtime_ns for p in stage1_run.rglob("*") if p.is_file()} == files
 
 
 def test_missing_model_paths_are_named_before_any_work(tmp_path, synthetic_root, mano_dir, depth_model):

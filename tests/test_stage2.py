@@ -8,7 +8,6 @@ import json
 import shutil
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -196,8 +195,4 @@ def test_stage2_survives_a_killed_worker_and_a_stopped_job(tmp_path, annotated_d
     assert run.data.params["planner_fingerprint"] == planner_fingerprint(planner_bundle)
     assert "eval.motion.plan.deployable.mpjpe" in run.data.metrics and "windows_per_s" in run.data.metrics
     assert {f"loss.{side}_{part}" for side in ("left", "right") for part in ("wrist", "fingers")} <= set(run.data.metrics)
-
-    # A rerun of the finished job trains nothing.
-    again = _submit(ray_cli, address, out, *args)
-    assert again.returncode == 0 and "Stage II already finished" in again.stdout + again.stderr
-    assert Path(out / "actor" / "actor.safetensors").exists()
+    # (A rerun of a finished Stage II trains nothing: the demo's rerun, tests/test_demo.py.)
