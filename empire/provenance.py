@@ -59,9 +59,12 @@ def mano_asset(mano_dir: os.PathLike | str) -> dict:
     return {"path": str(Path(mano_dir).expanduser().resolve()), "fingerprint": digest}
 
 
-def data_source(data_root: os.PathLike | str) -> str:
-    """`synthetic` (empire.data.synthetic wrote it) or `egodex` (recordings from anywhere else)."""
-    return "synthetic" if (Path(data_root) / "synthetic.json").exists() else "egodex"
+def data_source(data_root) -> str:
+    """`synthetic` (empire.data.synthetic wrote it) or `egodex` (recordings from anywhere else);
+    `data_root` a folder, a filesystem URI or a Store."""
+    from empire.storage import as_store
+
+    return "synthetic" if as_store(data_root).is_file("synthetic.json") else "egodex"
 
 
 def dataset_provenance(dataset: os.PathLike | str) -> dict:

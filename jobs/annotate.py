@@ -36,7 +36,7 @@ from empire.annotate.stage import (  # noqa: E402
     AnnotationWriter,
     write_annotation_part,
 )
-from empire.cli import job_config, job_parser, local_path, start_ray  # noqa: E402
+from empire.cli import job_config, job_parser, start_ray  # noqa: E402
 from empire.cluster import READ_CPUS, actor_pool, job_demands, require  # noqa: E402
 from empire.config import config_to_dict, config_yaml  # noqa: E402
 from empire.data.parts import read_parts, read_shards, shard_stream, shards_to_do, source_of  # noqa: E402
@@ -79,7 +79,7 @@ def _part_by_part(shards: list[str], skip: set[str], cfg, out: Store, data_root:
                    "rejected": status.get("rejected", 0)}
 
 
-def annotate(cfg, dataset: Store | Path | str, out: Store | Path | str, data_root: Path | None = None) -> dict:
+def annotate(cfg, dataset: Store | Path | str, out: Store | Path | str, data_root: Path | str | None = None) -> dict:
     """Annotate (or resume) DATASET into OUT, each a folder or a filesystem URI (empire.storage)."""
     dataset, out = as_store(dataset), as_store(out)
     # The older version's files were annotations/part-<5 digits>.parquet; this one's are named by
@@ -94,7 +94,7 @@ def annotate(cfg, dataset: Store | Path | str, out: Store | Path | str, data_roo
     out.make_dirs()
     out.write_text("config.yaml", config_yaml(cfg))
     if data_root is None and cfg.annotate.backend != "sidecar":  # the others read the windows' frames
-        data_root = Path(dataset.read_json("manifest.json")["data_root"])
+        data_root = dataset.read_json("manifest.json")["data_root"]  # a folder or a filesystem URI
     parts = read_parts(out, ANNOTATION_FILES, WINDOW_FILES)
     todo, skip, windows_in = shards_to_do(shards, parts)
     remaining = sum(windows_in[s] for s in map(source_of, todo)) - len(skip)
@@ -158,7 +158,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser = job_parser(__doc__)
     parser.add_argument("--dataset", required=True, help="output of jobs/build_dataset.py (a folder or a URI)")
     parser.add_argument("--out", required=True, help="a folder, or a filesystem URI (s3://bucket/prefix)")
-    parser.add_argument("--data-root", type=local_path, help="EgoDex root for the videos (default: the dataset manifest's)")
+    parser.add_argument("--data-root", help="EgoDex root for the videos, a folder or a filesystem URI (default: the "
+                                            "dataset manifest's)")
     args = parser.parse_args(argv)
     cfg = config_with_assets(job_config(args), dataset_provenance(args.dataset))
     out = as_store(args.out)

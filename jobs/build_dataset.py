@@ -24,9 +24,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-from empire.cli import job_config, job_parser, local_path, start_ray  # noqa: E402
+from empire.cli import job_config, job_parser, start_ray  # noqa: E402
 from empire.config import config_to_dict, config_yaml  # noqa: E402
-from empire.data import list_recordings  # noqa: E402
+from empire.data import recording_names  # noqa: E402
 from empire.data.build import (  # noqa: E402
     LAYOUT_VERSION,
     DepthStage,
@@ -37,7 +37,7 @@ from empire.data.build import (  # noqa: E402
     error_stats,
     normalisation_statistics,
     source_files,
-    window_rows,
+    recording_rows,
 )
 from empire.data.parts import read_parts  # noqa: E402
 from empire.data.schema import SCHEMA_VERSION  # noqa: E402
@@ -51,15 +51,15 @@ from empire.provenance import asset, config_with_assets, data_source, mano_asset
 logger = logging.getLogger("empire.build_dataset")
 
 
-def _stream(todo: list[tuple[Path, frozenset]], root: Path, cfg, out: Store, mano_dir: str, depth_model: str):
+def _stream(todo: list[tuple[str, frozenset]], root: Store, cfg, out: Store, mano_dir: str, depth_model: str):
     """The whole build as one streaming Ray Data execution: actor pools that live for the run
     (each loads its model once), parts written by the workers; yields one small row per part."""
     import ray
 
     data = cfg.data
-    items = [{"path": str(p), "done": sorted(done)} for p, done in todo]
+    items = [{"path": name, "done": sorted(done)} for name, done in todo]
     ds = ray.data.from_items(items, override_num_blocks=len(items))
-    ds = ds.flat_map(lambda item: window_rows(item["path"], str(root), data, frozenset(item["done"])),
+    ds = ds.flat_map(lambda item: recording_rows(root.uri, item["path"], data, frozenset(item["done"])),
                      num_cpus=data.cpus_per_actor)
     ds = ds.map_batches(FitStage, fn_constructor_kwargs={"mano_dir": mano_dir, "hands_cfg": cfg.hands, "threads": 1},
                         batch_size=data.fit_batch_windows, compute=actor_pool(data.fit_workers, data.fit_workers_max),
@@ -74,10 +74,10 @@ def _stream(todo: list[tuple[Path, frozenset]], root: Path, cfg, out: Store, man
     yield from ds.iter_rows()
 
 
-def build(cfg, data_root: Path, out: Store | Path | str, mano_dir: str, depth_model: str) -> dict:
-    """Build (or resume) the dataset into OUT (a local folder or a filesystem URI: empire.storage);
-    returns the manifest."""
-    out = as_store(out)
+def build(cfg, data_root: Store | Path | str, out: Store | Path | str, mano_dir: str, depth_model: str) -> dict:
+    """Build (or resume) the dataset from the recordings under DATA_ROOT into OUT (each a local
+    folder or a filesystem URI: empire.storage); returns the manifest."""
+    out, data_root = as_store(out), as_store(data_root)
     out.make_dirs()
     if out.is_dir("shards"):
         raise UserError(f"{out} was built by an older version (shards/, one Ray Data execution per shard); "
@@ -89,8 +89,7 @@ def build(cfg, data_root: Path, out: Store | Path | str, mano_dir: str, depth_mo
     start_ray(progress_bars=True)  # the read tasks, the fit pool and the depth pool run at once
     require(job_demands("build_dataset", cfg), "jobs/build_dataset.py")
     complete, written = completion(read_parts(out, WINDOW_FILES))
-    todo = [(p, frozenset(written.get(str(p.relative_to(data_root)), ()))) for p in paths
-            if str(p.relative_to(data_root)) not in complete]
+    todo = [(name, frozenset(written.get(name, ()))) for name in paths if name not in complete]
     logger.info("%d recordings: %d already built; skipped, %d to build", len(paths), len(paths) - len(todo), len(todo))
     started, windows, parts = time.time(), 0, 0
     if todo:
@@ -101,11 +100,13 @@ def build(cfg, data_root: Path, out: Store | Path | str, mano_dir: str, depth_mo
     return _write_manifest(cfg, data_root, out, paths, provenance)
 
 
-def recordings(data_root: Path) -> list[Path]:
-    """The recordings under a data root; none (or no such folder) is the user's mistake."""
-    if not Path(data_root).exists():
+def recordings(data_root: Store | Path | str) -> list[str]:
+    """The recordings under a data root (a folder or a filesystem URI), as paths relative to it;
+    none (or no such folder) is the user's mistake."""
+    store = as_store(data_root)
+    if not store.is_dir():
         raise UserError(f"--data-root {data_root} does not exist")
-    paths = list_recordings(data_root)
+    paths = recording_names(store)
     if not paths:
         raise UserError(f"--data-root {data_root} holds no recordings: EgoDex's layout is "
                         f"<root>/<split>/<task>/<index>.hdf5 beside <index>.mp4 (the split is the first folder name)")
@@ -118,7 +119,7 @@ def quarantine_line(counts: dict) -> str:
             f"{counts['spans_left_out']} frame spans in no episode")
 
 
-def _write_manifest(cfg, data_root: Path, out: Store, paths: list[Path], provenance: dict) -> dict:
+def _write_manifest(cfg, data_root: Store, out: Store, paths: list[str], provenance: dict) -> dict:
     """manifest.json and statistics.json from the parts on disk (this run's and earlier ones')."""
     parts = read_parts(out, WINDOW_FILES)
     windows_by_split: dict[str, int] = {}
@@ -136,7 +137,7 @@ def _write_manifest(cfg, data_root: Path, out: Store, paths: list[Path], provena
         "schema_version": SCHEMA_VERSION,
         "layout_version": LAYOUT_VERSION,
         "config": config_to_dict(cfg),
-        "data_root": str(data_root.resolve()),  # absolute: read from other working directories
+        "data_root": data_root.uri,  # absolute (or a URI): read from other working directories
         "provenance": provenance,
         "source_files": source_files(paths, data_root),
         "parts": len(parts),
@@ -168,7 +169,7 @@ def _write_manifest(cfg, data_root: Path, out: Store, paths: list[Path], provena
 @user_errors("jobs/build_dataset.py")
 def main(argv: list[str] | None = None) -> dict:
     parser = job_parser(__doc__)
-    parser.add_argument("--data-root", type=local_path, required=True)
+    parser.add_argument("--data-root", required=True, help="the EgoDex recordings: a folder or a filesystem URI")
     parser.add_argument("--out", required=True, help="a folder, or a filesystem URI (s3://bucket/prefix)")
     parser.add_argument("--mano-dir", help="folder with MANO_RIGHT.pkl and MANO_LEFT.pkl (default: hands.mano_dir)")
     parser.add_argument("--depth-model", help="depth encoder checkpoint (default: planner.depth_encoder)")

@@ -146,7 +146,7 @@ def main(argv: list[str] | None = None) -> dict:
         os.environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{args.out.resolve() / 'mlflow.db'}"
 
     root = args.data_root or synthetic_data(cfg, args.out)
-    paths = recordings(root)
+    paths = [Path(root) / name for name in recordings(root)]
     logger.info("windowing %d recordings under %s", len(paths), root)
     results = list(iter_windows(paths, cfg.data, root=root))
     summary = {"data_root": str(root), **summarize(results)}

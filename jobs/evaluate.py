@@ -340,13 +340,13 @@ def renders(rows: list[dict], dataset: Store, folder: Path) -> None:
         strip = render_window(image, window["intrinsics"], row["deployable_joints"], row["gt_joints"], row["valid"],
                               label=window["caption"])
         panels = [strip]
-        recording = (data_root / window["split"] / window["recording"]) if data_root else None
-        if recording is not None and not recording.exists():
-            recording = data_root / window["recording"]
-        if recording is not None and recording.exists() and recording.with_suffix(".mp4").exists():
-            from empire.data.egodex import read_recording
+        name = next((n for n in (f"{window['split']}/{window['recording']}", window["recording"])
+                     if data_root and data_root.is_file(n) and data_root.is_file(str(Path(n).with_suffix(".mp4")))),
+                    None)
+        if name is not None:
+            from empire.data.egodex import read_recording, staged_recording
 
-            with read_recording(recording) as rec:
+            with staged_recording(data_root, name) as (_, recording), read_recording(recording) as rec:
                 cameras = rec.camera_to_world
                 later = []
                 for f in (29, 59):
@@ -365,14 +365,14 @@ def renders(rows: list[dict], dataset: Store, folder: Path) -> None:
             cv2.imwrite(str(folder / f"{name}{suffix}.png"), cv2.cvtColor(panel, cv2.COLOR_RGB2BGR))
 
 
-def source_root(dataset: Store) -> Path | None:
+def source_root(dataset: Store) -> Store | None:
     """The EgoDex data root the windows were built from (through an annotated dataset's manifest)."""
     if not dataset.is_file("manifest.json"):
         return None
     meta = dataset.read_json("manifest.json")
     if "data_root" not in meta and meta.get("dataset"):
         return source_root(Store(meta["dataset"]))
-    return Path(meta["data_root"]) if meta.get("data_root") else None
+    return Store(meta["data_root"]) if meta.get("data_root") else None
 
 
 def summary_line(metrics: dict) -> str:

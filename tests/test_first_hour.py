@@ -60,7 +60,7 @@ def test_training_refuses_gpus_the_cluster_lacks(tmp_path, annotated_dataset):
     _refused(done, "stage1.py", "stage1.resources asks 1 GPU per worker", "stage1.resources.gpus=0")
     done = _job("stage1.py", "--dataset", str(annotated_dataset), "--out", str(tmp_path / "b"),
                 "stage1.resources.workers=4", "stage1.resources.cpus=1")
-    _refused(done, "stage1.py", "4 x (1 CPU)", "stage1.resources.workers=1")
+    _refused(done, "stage1.py", "4 x (1 CPU)", "stage1.resources.workers=2")  # tiny: no data stream (cache_shard)
 
 
 def test_stage1_names_an_unannotated_dataset_and_the_splits_it_found(tmp_path, built_dataset, annotated_dataset):

@@ -1,11 +1,12 @@
 """A cluster's storage and tracking, on loopback: an S3-compatible object store (a real moto
 server, reached through pyarrow's S3 filesystem as Ray Data and Ray Train reach it) and a real
-`mlflow server` that MLFLOW_TRACKING_URI names. The dataset build writes its windows to the
-bucket (equal to the local build's), the annotation reads them from it and writes the annotated
-dataset there, the plan cache reads that and writes its plans there (equal to the local
-cache's), and Stage I trains on the dataset with its checkpoints in the bucket, is killed after
-the first, and a rerun resumes from the checkpoint in the bucket. Every job's run (params,
-metrics, artifacts) is on the tracking server, none in a local SQLite file."""
+`mlflow server` that MLFLOW_TRACKING_URI names. The dataset build reads the recordings from the
+bucket and writes its windows there (equal to the local build's), the annotation reads them
+from it and writes the annotated dataset there, the plan cache reads that and writes its plans
+there (equal to the local cache's), and Stage I trains on the dataset with its checkpoints in
+the bucket, is killed after the first, and a rerun resumes from the checkpoint in the bucket.
+Every job's run (params, metrics, artifacts) is on the tracking server, none in a local SQLite
+file."""
 
 import json
 import os
@@ -97,9 +98,12 @@ def test_the_jobs_use_the_bucket_and_the_tracking_server(tmp_path, monkeypatch, 
     endpoint, fs = s3
     url, server_folder = mlflow_server
     env = {**os.environ, **CREDENTIALS, "EMPIRE_RUN_CACHE": str(tmp_path / "runs"), "MLFLOW_TRACKING_URI": url}
-    dataset, annotated = _uri(endpoint, "dataset"), _uri(endpoint, "annotated")
+    # The recordings too: the read tasks copy each (HDF5 and MP4) to local scratch to decode it.
+    pafs.copy_files(str(synthetic_root), f"{BUCKET}/egodex", source_filesystem=pafs.LocalFileSystem(),
+                    destination_filesystem=fs)
+    egodex, dataset, annotated = _uri(endpoint, "egodex"), _uri(endpoint, "dataset"), _uri(endpoint, "annotated")
     _run([sys.executable, str(REPO / "jobs" / "build_dataset.py"), "--config", "tiny", "--data-root",
-          str(synthetic_root), "--out", dataset, "--mano-dir", str(mano_dir), "--depth-model", str(depth_model)], env)
+          egodex, "--out", dataset, "--mano-dir", str(mano_dir), "--depth-model", str(depth_model)], env)
     assert fs.get_file_info(f"{BUCKET}/dataset/manifest.json").type == pafs.FileType.File
     for key, value in CREDENTIALS.items():  # for this process's reads of the bucket
         monkeypatch.setenv(key, value)
@@ -108,8 +112,10 @@ def test_the_jobs_use_the_bucket_and_the_tracking_server(tmp_path, monkeypatch, 
     assert remote.keys() == local_windows.keys() and remote
     for window_id, w in local_windows.items():  # the same windows, to the bit, wherever they were written
         np.testing.assert_array_equal(remote[window_id]["states"], w["states"])
-    assert Store(dataset).read_json("manifest.json")["counts"] == json.loads((built_dataset / "manifest.json")
-                                                                             .read_text())["counts"]
+    built = Store(dataset).read_json("manifest.json")
+    local_manifest = json.loads((built_dataset / "manifest.json").read_text())
+    assert built["counts"] == local_manifest["counts"] and built["data_root"] == egodex
+    assert built["provenance"]["source"] == "synthetic" and built["source_files"] == local_manifest["source_files"]
 
     _run([sys.executable, str(REPO / "jobs" / "annotate.py"), "--config", "tiny", "--dataset", dataset, "--out",
           annotated, f"annotate.sidecar_path={synthetic_root}"], env)

@@ -21,7 +21,7 @@ import pyarrow.compute as pc
 from empire.annotate.backends import Clip, make_backend
 from empire.annotate.pipeline import annotate_clips
 from empire.annotate.table import ANNOTATION_SCHEMA
-from empire.data import read_recording
+from empire.data import read_recording, staged_recording
 from empire.data.parts import part_id, source_of, write_summary
 from empire.data.schema import ARROW_SCHEMA
 from empire.storage import Store, as_store
@@ -32,13 +32,14 @@ WINDOW_FILES = "windows/*/*.parquet"
 CLIP_COLUMNS = ["window_id", "recording", "start_frame"]
 
 
-def clip_frames(data_root: Path, window: dict, cfg) -> list:
+def clip_frames(data_root: Path | str, window: dict, cfg) -> list:
     """The window's frames at annotate.frames_fps (5 s from the observation), resized."""
     import cv2
 
     step = cfg.data.source_fps // cfg.annotate.frames_fps
     frames = []
-    with read_recording(Path(data_root) / window["recording"]) as rec:
+    # A recording on an object store is read from a local copy (staged_recording).
+    with staged_recording(data_root, window["recording"]) as (_, path), read_recording(path) as rec:
         for t in range(window["start_frame"], window["start_frame"] + cfg.data.window_frames, step):
             image = rec.frame(min(t, rec.num_frames - 1))
             height = int(round(image.shape[0] * cfg.annotate.frame_width / image.shape[1]))

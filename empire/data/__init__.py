@@ -10,6 +10,8 @@ from empire.data.egodex import (
     hand_joint_names,
     list_recordings,
     read_recording,
+    recording_names,
+    staged_recording,
 )
 from empire.data.schema import load_windows
 from empire.data.windows import RecordingWindows, Skipped, Window, make_window_id, windows_from_recording
@@ -17,5 +19,5 @@ from empire.data.windows import RecordingWindows, Skipped, Window, make_window_i
 __all__ = [
     "HAND_JOINT_SUFFIXES", "SIDES", "TRANSFORM_NAMES", "Recording", "RecordingError", "RecordingWindows",
     "Skipped", "Window", "fov_from_intrinsics", "hand_joint_names", "list_recordings", "load_windows", "make_window_id",
-    "read_recording", "windows_from_recording",
+    "read_recording", "recording_names", "staged_recording", "windows_from_recording",
 ]

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from empire.config import DataConfig, HandsConfig
-from empire.data.egodex import fov_from_intrinsics, read_recording
+from empire.data.egodex import fov_from_intrinsics, read_recording, staged_recording
 from empire.data.parts import part_id, write_summary
 from empire.storage import Store, as_store
 from empire.data.windows import windows_from_recording
@@ -59,6 +59,13 @@ def window_rows(path: str, root: str, cfg: DataConfig, done: frozenset[str] | se
     for row in rows:
         row["total"] = total
     return rows
+
+
+def recording_rows(root: str, name: str, cfg: DataConfig, done: frozenset[str] | set[str] = frozenset()) -> list[dict]:
+    """Stage 1 for recording `name` under `root`, a folder or a filesystem URI (a recording on
+    an object store is read from a local copy: `staged_recording`)."""
+    with staged_recording(root, name) as (local_root, path):
+        return window_rows(str(path), str(local_root), cfg, done)
 
 
 def _observation_rows(path: str, source: str, windows: list, cfg: DataConfig) -> list[dict]:
@@ -304,11 +311,12 @@ def completion(parts: list[dict]) -> tuple[set[str], dict[str, set[str]]]:
     return {s for s, keys in written.items() if len(keys) >= totals[s]}, written
 
 
-def source_files(paths: list[Path], root: Path) -> list[dict]:
-    out = []
-    for p in paths:
-        entry = {"path": str(p.relative_to(root)), "bytes": p.stat().st_size}
-        video = p.with_suffix(".mp4")
-        entry["video_bytes"] = video.stat().st_size if video.exists() else None
-        out.append(entry)
-    return out
+def source_files(names: list[str], root) -> list[dict]:
+    """The recordings (paths relative to `root`, a folder, URI or Store) with their sizes and their videos'."""
+    import pyarrow.fs as pafs
+
+    store = as_store(root)
+    infos = store.fs.get_file_info([store.path(n) for n in names] +
+                                   [store.path(str(Path(n).with_suffix(".mp4"))) for n in names])
+    found = [i.size if i.type == pafs.FileType.File else None for i in infos]
+    return [{"path": n, "bytes": found[i], "video_bytes": found[len(names) + i]} for i, n in enumerate(names)]

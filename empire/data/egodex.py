@@ -13,6 +13,7 @@ import logging
 import math
 import os
 from collections.abc import Iterator
+from contextlib import contextmanager
 from functools import cached_property
 from pathlib import Path
 from typing import Any
@@ -302,6 +303,44 @@ def list_recordings(root: os.PathLike | str) -> list[Path]:
     if not root.is_dir():
         raise FileNotFoundError(f"EgoDex root {root} does not exist")
     return sorted(root.rglob("*.hdf5"), key=lambda p: (str(p.parent), _index_key(p.stem)))
+
+
+def recording_names(root) -> list[str]:
+    """Every `.hdf5` under `root` (a folder, a filesystem URI or a Store: empire.storage) as
+    paths relative to it, in `list_recordings`' order."""
+    from empire.storage import as_store
+
+    store = as_store(root)
+    if store.local:
+        base = Path(store.root)
+        return [str(p.relative_to(base)) for p in list_recordings(base)] if base.is_dir() else []
+    names = store.list("", ".hdf5", recursive=True)
+    return sorted(names, key=lambda n: (os.path.dirname(n), _index_key(Path(n).stem)))
+
+
+@contextmanager
+def staged_recording(root, name: str) -> Iterator[tuple[Path, Path]]:
+    """(root, recording) as local paths for recording `name` (<split>/<task>/<i>.hdf5) under
+    `root` (a folder, a filesystem URI or a Store). HDF5 and video decoding read local files:
+    a recording on an object store is copied, with its video, into a temporary folder under the
+    same relative path (so its window ids are the same), removed on exit."""
+    import tempfile
+
+    import pyarrow.fs as pafs
+
+    from empire.storage import as_store
+
+    store = as_store(root)
+    if store.local:
+        yield Path(store.root), Path(store.root) / name
+        return
+    with tempfile.TemporaryDirectory(prefix="empire-recording-") as tmp:
+        for rel in (name, str(Path(name).with_suffix(".mp4"))):
+            if store.is_file(rel):
+                (Path(tmp) / rel).parent.mkdir(parents=True, exist_ok=True)
+                pafs.copy_files(store.path(rel), str(Path(tmp) / rel), source_filesystem=store.fs,
+                                destination_filesystem=pafs.LocalFileSystem())
+        yield Path(tmp), Path(tmp) / name
 
 
 def _index_key(stem: str) -> tuple[int, str]:

@@ -62,7 +62,7 @@ def is_synthetic(dataset: Store) -> bool:
     if "data_root" not in meta and meta.get("dataset"):  # an annotated dataset: look at its source
         return is_synthetic(Store(meta["dataset"]))
     root = meta.get("data_root")
-    return bool(root) and (Path(root) / "synthetic.json").exists()
+    return bool(root) and Store(root).is_file("synthetic.json")
 
 
 def score_plans(predicted: list[str], rows: list[dict], dataset: Store, cfg) -> dict:
