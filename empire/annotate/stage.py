@@ -32,18 +32,17 @@ WINDOW_FILES = "windows/*/*.parquet"
 CLIP_COLUMNS = ["window_id", "recording", "start_frame"]
 
 
-def clip_frames(data_root: Path | str, window: dict, cfg) -> list:
-    """The window's frames at annotate.frames_fps (5 s from the observation), resized."""
+def clip_frames(rec, window: dict, cfg) -> list:
+    """The window's frames at annotate.frames_fps (5 s from the observation), resized, from its
+    open recording."""
     import cv2
 
     step = cfg.data.source_fps // cfg.annotate.frames_fps
     frames = []
-    # A recording on an object store is read from a local copy (staged_recording).
-    with staged_recording(data_root, window["recording"]) as (_, path), read_recording(path) as rec:
-        for t in range(window["start_frame"], window["start_frame"] + cfg.data.window_frames, step):
-            image = rec.frame(min(t, rec.num_frames - 1))
-            height = int(round(image.shape[0] * cfg.annotate.frame_width / image.shape[1]))
-            frames.append(cv2.resize(image, (cfg.annotate.frame_width, height), interpolation=cv2.INTER_AREA))
+    for t in range(window["start_frame"], window["start_frame"] + cfg.data.window_frames, step):
+        image = rec.frame(min(t, rec.num_frames - 1))
+        height = int(round(image.shape[0] * cfg.annotate.frame_width / image.shape[1]))
+        frames.append(cv2.resize(image, (cfg.annotate.frame_width, height), interpolation=cv2.INTER_AREA))
     return frames
 
 
@@ -58,15 +57,25 @@ class AnnotateStage:
         self.backend = backend if backend is not None else make_backend(cfg)
 
     def __call__(self, table: pa.Table) -> pa.Table:
-        clips, unreadable = [], {}
-        for w in table.select(CLIP_COLUMNS).to_pylist():
-            frames = []
-            if self.backend.needs_frames:
+        windows = table.select(CLIP_COLUMNS).to_pylist()
+        frames: dict[str, list] = {w["window_id"]: [] for w in windows}
+        unreadable: dict[str, str] = {}
+        if self.backend.needs_frames:
+            by_recording: dict[str, list[dict]] = {}
+            for w in windows:
+                by_recording.setdefault(w["recording"], []).append(w)
+            for recording, group in by_recording.items():  # each recording opened (and staged) once
                 try:
-                    frames = clip_frames(self.data_root, w, self.cfg)
-                except Exception as e:  # noqa: BLE001 - the window is rejected with its reason
-                    unreadable[w["window_id"]] = f"{type(e).__name__}: {e}"
-            clips.append(Clip(w["window_id"], frames))
+                    with staged_recording(self.data_root, recording) as (_, path), read_recording(path) as rec:
+                        for w in group:
+                            try:
+                                frames[w["window_id"]] = clip_frames(rec, w, self.cfg)
+                            except Exception as e:  # noqa: BLE001 - the window is rejected with its reason
+                                unreadable[w["window_id"]] = f"{type(e).__name__}: {e}"
+                except Exception as e:  # noqa: BLE001 - the recording's windows are rejected with the reason
+                    unreadable.update({w["window_id"]: f"{type(e).__name__}: {e}" for w in group
+                                       if w["window_id"] not in unreadable})
+        clips = [Clip(w["window_id"], frames[w["window_id"]]) for w in windows]
         records = annotate_clips(self.backend, clips, self.cfg.annotate.max_retries, self.cfg.annotate.prompt_version,
                                  unreadable)
         annotations = pa.Table.from_pylist(records, schema=ANNOTATION_SCHEMA)
