@@ -33,19 +33,6 @@ def job_parser(doc: str | None, config: bool = True) -> argparse.ArgumentParser:
     return add_config_arguments(parser) if config else parser
 
 
-def local_path(value: str):
-    """argparse type for a path this job reads or writes as local files (a local disk or a
-    mounted share such as NFS): a filesystem URI is refused by name."""
-    from pathlib import Path
-
-    if "://" in value:
-        raise argparse.ArgumentTypeError(
-            f"{value} is a URI; this path must be a local or mounted folder (an NFS share, say): models and "
-            f"training outputs are read and written as local files; datasets and plan caches may be URIs "
-            f"(docs/STORAGE.md)")
-    return Path(value)
-
-
 def job_config(args: argparse.Namespace, extra: list[str] | None = None) -> EmpireConfig:
     """Logging set up, then the resolved config of `--config` with the overrides (and `extra`)."""
     logging.basicConfig(level=logging.INFO, format=LOG_FORMAT)

@@ -46,6 +46,7 @@ from empire.images import as_rgb
 from empire.models.actor import load_actor, pad_spans
 from empire.models.bundle import planner_fingerprint
 from empire.models.planner import Planner, PlanOutput
+from empire.storage import local_copy
 
 
 class BundleMismatch(ValueError):
@@ -251,11 +252,12 @@ def load_planning(planner_bundle: str | Path, actor_bundle: str | Path, depth_mo
                   device: str | torch.device | None = None, bf16: bool = True) -> tuple[Planning, dict]:
     """The planner half for an actor bundle: refused when the actor was trained against another
     planner; the condition kind (plan or prefix) is the actor's."""
-    planner_bundle, actor_bundle = Path(planner_bundle), Path(actor_bundle)
+    named = actor_bundle
+    planner_bundle, actor_bundle = local_copy(planner_bundle), local_copy(actor_bundle)  # URIs: copied once
     meta = json.loads((actor_bundle / "actor.json").read_text()) if (actor_bundle / "actor.json").exists() else {}
     fingerprint = planner_fingerprint(planner_bundle)
     if meta.get("planner_fingerprint") not in (None, fingerprint):
-        raise BundleMismatch(f"actor {actor_bundle} was trained against planner {meta['planner_fingerprint']} "
+        raise BundleMismatch(f"actor {named} was trained against planner {meta['planner_fingerprint']} "
                              f"({meta.get('planner')}), not {planner_bundle} ({fingerprint}); pass that planner")
     decoder = PlanDecoder.load(planner_bundle, device, bf16)
     encoder = None
@@ -268,8 +270,9 @@ def load_planning(planner_bundle: str | Path, actor_bundle: str | Path, depth_mo
 def load_acting(actor_bundle: str | Path, mano_dir: str | Path, device: torch.device | str = "cpu") -> Acting:
     """The actor half: the actor bundle, the two-hand MANO and a fitter for joint-given states."""
 
+    actor_bundle = local_copy(actor_bundle)
     actor, normaliser = load_actor(actor_bundle, device)
-    meta = json.loads((Path(actor_bundle) / "actor.json").read_text())
+    meta = json.loads((actor_bundle / "actor.json").read_text())
     hands_cfg = build_dataclass(HandsConfig, meta.get("config", {}).get("hands", {}), "hands")
     fitter = HandFitter({s: load_mano(str(mano_dir), s) for s in ("left", "right")}, hands_cfg)
     return Acting(actor, normaliser, load_two_hands(str(mano_dir), hands_cfg.num_pca_comps), torch.device(device),

@@ -43,7 +43,11 @@ def _hub_snapshot(repo_id: str) -> Path | None:
 
 def asset(path_or_id: os.PathLike | str, pattern: str = "*") -> dict:
     """`{"path", "fingerprint"}` of a local folder or file, or of a hub id (its cached snapshot)."""
+    from empire.storage import is_uri, local_copy
+
     text = str(path_or_id)
+    if is_uri(text):
+        return {"path": text, "fingerprint": fingerprint(local_copy(text), pattern)}
     local = Path(text).expanduser()
     if local.exists():
         return {"path": str(local.resolve()), "fingerprint": fingerprint(local, pattern)}
@@ -56,7 +60,9 @@ def mano_asset(mano_dir: os.PathLike | str) -> dict:
 
     files = {side: find_mano_file(mano_dir, side) for side in SIDE_FILES}
     digest = hashlib.sha256("".join(fingerprint(files[s]) for s in sorted(files)).encode()).hexdigest()[:16]
-    return {"path": str(Path(mano_dir).expanduser().resolve()), "fingerprint": digest}
+    from empire.storage import location
+
+    return {"path": location(mano_dir), "fingerprint": digest}
 
 
 def data_source(data_root) -> str:

@@ -29,6 +29,12 @@ def is_uri(where: str | os.PathLike) -> bool:
     return "://" in str(where)
 
 
+def location(where: str | os.PathLike) -> str:
+    """What a job records and hands to Ray workers for a path the user typed: a URI as it is,
+    a local path made absolute (workers run in other working directories)."""
+    return str(where) if is_uri(where) else str(Path(where).expanduser().resolve())
+
+
 def as_store(where: Store | str | os.PathLike) -> Store:
     return where if isinstance(where, Store) else Store(where)
 
@@ -168,13 +174,128 @@ def num_rows(location: str) -> int:
         return pq.read_metadata(f).num_rows
 
 
+def _cache_name(uri: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in without_options(uri))
+
+
+def _remote_files(fs, path: str) -> dict[str, tuple[int, int]]:
+    """{path relative to `path`: (size, mtime in ns)} of the file or every file under the folder."""
+    info = fs.get_file_info(path)
+    if info.type == pafs.FileType.File:
+        return {info.base_name: (info.size, info.mtime_ns or 0)}
+    if info.type != pafs.FileType.Directory:
+        return {}
+    found = fs.get_file_info(pafs.FileSelector(path, recursive=True))
+    return {i.path[len(path.rstrip("/")) + 1:]: (i.size, i.mtime_ns or 0) for i in found if i.type == pafs.FileType.File}
+
+
+def local_copy(location: str | os.PathLike) -> Path:
+    """A model or asset (a file or a folder: a bundle, the MANO folder, a depth encoder, a base
+    checkpoint) as a local path, for what loads local files only (safetensors, transformers'
+    `from_pretrained`, a pickle). A local path is returned as it is. One under a filesystem URI
+    is copied once per node, and again only when its files (names, sizes, times) change, into
+    EMPIRE_MODEL_CACHE (default ~/.cache/empire/models)/<the URI as a name>; the copy is made
+    under a temporary name and renamed, under a lock, so actors loading it side by side on a
+    node copy it once and never see half of it."""
+    import fcntl
+    import shutil
+
+    text = str(location)
+    if not is_uri(text):
+        return Path(location)
+    fs, path = pafs.FileSystem.from_uri(text)
+    files = _remote_files(fs, path)
+    if not files:
+        raise FileNotFoundError(f"{without_options(text)} does not exist (or is an empty folder)")
+    single = fs.get_file_info(path).type == pafs.FileType.File
+    cache = Path(os.environ.get("EMPIRE_MODEL_CACHE", Path.home() / ".cache" / "empire" / "models"))
+    cache.mkdir(parents=True, exist_ok=True)
+    folder, listing = cache / _cache_name(text), cache / f"{_cache_name(text)}.files.json"
+    wanted = {name: list(v) for name, v in sorted(files.items())}
+    with open(cache / f"{_cache_name(text)}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (folder.is_dir() and listing.is_file() and json.loads(listing.read_text()) == wanted):
+            tmp = cache / f"{_cache_name(text)}.{uuid.uuid4().hex[:8]}.tmp"
+            target = tmp / next(iter(files)) if single else tmp
+            tmp.mkdir()
+            pafs.copy_files(path, str(target.resolve()), source_filesystem=fs,
+                            destination_filesystem=pafs.LocalFileSystem())
+            shutil.rmtree(folder, ignore_errors=True)
+            os.replace(tmp, folder)
+            listing.write_text(json.dumps(wanted))
+    return folder / next(iter(files)) if single else folder
+
+
+SMALL = 1 << 20  # files below this are copied on every pull and push: equal size says nothing of a config
+
+
+def pull(store: Store, folder: Path, exclude: tuple[str, ...] = ()) -> None:
+    """Bring `folder` up to date with what `store` holds, except under the top-level names
+    `exclude`: what a run elsewhere left there (a finished bundle, the run's config). A large
+    file (weights) is copied when missing or of another size; it is written once, by an export.
+    Nothing to do when the store is the folder itself."""
+    import shutil
+
+    if store.local and Path(store.path()) == Path(folder).resolve():
+        return
+    for rel, (size, _) in _remote_files(store.fs, store.path()).items():
+        local = Path(folder) / rel
+        if rel.split("/")[0] in exclude or (size >= SMALL and local.is_file() and local.stat().st_size == size):
+            continue
+        local.parent.mkdir(parents=True, exist_ok=True)
+        tmp = local.with_name(f"{local.name}.{uuid.uuid4().hex[:8]}.tmp")
+        with store.fs.open_input_stream(store.path(rel)) as src, open(tmp, "wb") as dst:
+            shutil.copyfileobj(src, dst, 1 << 24)
+        os.replace(tmp, local)
+
+
+def push(folder: Path, store: Store, exclude: tuple[str, ...] = ()) -> None:
+    """Upload what `folder` holds (each file whole or not at all, streamed), except under the
+    top-level names `exclude`; a large file only when the store lacks it or holds another size."""
+    import shutil
+
+    if store.local and Path(store.path()) == Path(folder).resolve():
+        return
+    folder = Path(folder)
+    there = {rel: size for rel, (size, _) in _remote_files(store.fs, store.path()).items()}
+    for local in sorted(p for p in folder.rglob("*") if p.is_file() and not p.name.endswith(".tmp")):
+        rel, size = local.relative_to(folder).as_posix(), local.stat().st_size
+        if rel.split("/")[0] in exclude or (size >= SMALL and there.get(rel) == size):
+            continue
+        if store.local:
+            store.write_bytes(rel, local.read_bytes())
+            continue
+        with open(local, "rb") as src, store.fs.open_output_stream(store.path(rel)) as dst:
+            shutil.copyfileobj(src, dst, 1 << 24)  # the object appears when the upload completes
+
+
 def run_folder(store: Store) -> Path:
     """A local folder for what a job keeps beside its output and that only reads local files
     (MLflow's default SQLite database, the files it uploads as artifacts): the output folder
     itself when local, else ~/.cache/empire/runs/<the URI as a name>."""
     if store.local:
         return store.local_path()
-    name = "".join(c if c.isalnum() or c in "-_." else "_" for c in store.uri.split("?")[0])
-    folder = Path(os.environ.get("EMPIRE_RUN_CACHE", Path.home() / ".cache" / "empire" / "runs")) / name
+    folder = Path(os.environ.get("EMPIRE_RUN_CACHE", Path.home() / ".cache" / "empire" / "runs")) / _cache_name(store.uri)
     folder.mkdir(parents=True, exist_ok=True)
     return folder
+
+
+class RunFolder:
+    """A training or evaluation job's `--out`, named by the user: a local or mounted folder is
+    used in place; under a URI the job works in a local copy (`run_folder`) that `pull` brings
+    up to date at the start (a finished or half-done run left there by a job on another node)
+    and `push` uploads when it has something to keep. Ray Train's checkpoints do not pass
+    through it: they go to OUT/ray on the store itself (empire.train.engine.storage_path)."""
+
+    KEPT_APART = ("ray", "mlflow.db")  # the checkpoints (on the store already); MLflow's local database
+
+    def __init__(self, where: str | os.PathLike):
+        self.store = as_store(where)
+        self.path = run_folder(self.store)
+        self.remote = None if self.store.local else self.store.uri
+
+    def pull(self) -> None:
+        pull(self.store, self.path, self.KEPT_APART)
+
+    def push(self) -> None:
+        push(self.path, self.store, self.KEPT_APART)

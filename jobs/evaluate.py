@@ -30,14 +30,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from empire.cli import job_config, job_parser, local_path, start_ray  # noqa: E402
+from empire.cli import job_config, job_parser, start_ray  # noqa: E402
 from empire.config import save_config  # noqa: E402
 from empire.cluster import READ_CPUS, actor_pool, job_demands, require  # noqa: E402
 from empire.data.parts import read_parts, shard_stream, shards_to_do, write_summary  # noqa: E402
 from empire.errors import UserError, user_errors  # noqa: E402
-from empire.storage import Store, as_store  # noqa: E402
+from empire.storage import RunFolder, Store, as_store, local_copy, location  # noqa: E402
 from empire.models.bundle import planner_fingerprint  # noqa: E402
-from empire.data.schema import write_table  # noqa: E402
 from empire.eval.analysis import difficulty, seen_unseen  # noqa: E402
 from empire.eval.motion import medoid  # noqa: E402
 from empire.eval.predictions import (  # noqa: E402
@@ -61,8 +60,9 @@ class Refused(UserError):
     """The inputs do not fit together; the message names them and the fix."""
 
 
-def protocol(cfg, planner: Path, actor: Path) -> dict:
+def protocol(cfg, planner: str, actor: str) -> dict:
     """What makes two evaluations comparable: the models and the sampling protocol."""
+    actor = local_copy(actor)
     weights = actor / "actor.safetensors"
     digest = hashlib.sha256((actor / "actor.json").read_bytes())
     with open(weights, "rb") as f:
@@ -72,22 +72,31 @@ def protocol(cfg, planner: Path, actor: Path) -> dict:
             "seed": cfg.eval.seed}
 
 
-def trained_planner(actor: Path) -> Path:
+def trained_planner(actor: Path | str) -> str:
     """The planner bundle an actor bundle names (Stage II writes it into actor.json)."""
-    meta = actor / "actor.json"
+    meta = _local_bundle(actor, "--actor") / "actor.json"
     named = json.loads(meta.read_text()).get("planner") if meta.exists() else None
     if not named:
         raise Refused(f"--actor {actor} names no planner bundle{'' if meta.exists() else ' (no actor.json)'}; "
                       f"pass --planner")
-    return Path(named)
+    return named
 
 
-def check_inputs(cfg, dataset: Store, planner: Path, actor: Path, mano_dir: str) -> list[str]:
-    if not (planner / "planner.json").exists():
+def _local_bundle(where: str, flag: str) -> Path:
+    """A bundle on this node (a URI copied once), or the refusal naming the argument."""
+    try:
+        return local_copy(where)
+    except FileNotFoundError as e:
+        raise Refused(f"{flag}: {e}") from None
+
+
+def check_inputs(cfg, dataset: Store, planner: str, actor: str, mano_dir: str) -> list[str]:
+    local_planner, local_actor = _local_bundle(planner, "--planner"), _local_bundle(actor, "--actor")
+    if not (local_planner / "planner.json").exists():
         raise Refused(f"--planner {planner} is not a planner bundle (no planner.json); jobs/stage1.py writes OUT/planner")
-    if not (actor / "actor.json").exists():
+    if not (local_actor / "actor.json").exists():
         raise Refused(f"--actor {actor} is not an actor bundle (no actor.json); jobs/stage2.py writes OUT/actor")
-    trained = json.loads((actor / "actor.json").read_text()).get("planner_fingerprint")
+    trained = json.loads((local_actor / "actor.json").read_text()).get("planner_fingerprint")
     if trained and trained != planner_fingerprint(planner):
         raise Refused(f"--actor {actor} was trained against planner {trained}, not --planner {planner} "
                       f"({planner_fingerprint(planner)}); pass the planner it was trained with")
@@ -107,7 +116,7 @@ def check_inputs(cfg, dataset: Store, planner: Path, actor: Path, mano_dir: str)
     return shards
 
 
-def _stream(shards: list[str], skip: set[str], cfg, stage: dict, wanted: dict, out: Path):
+def _stream(shards: list[str], skip: set[str], cfg, stage: dict, wanted: dict, out: Store):
     """The evaluation as one streaming Ray Data execution; yields one small row per part."""
     import ray
 
@@ -116,31 +125,32 @@ def _stream(shards: list[str], skip: set[str], cfg, stage: dict, wanted: dict, o
     ds = ds.map_batches(EvaluateStage, fn_constructor_kwargs={**stage, "carry": ("path",)},
                         batch_size=cfg.eval.batch_size, compute=actor_pool(resources.workers, resources.max_workers),
                         num_cpus=resources.cpus, num_gpus=resources.gpus, batch_format="pyarrow")
-    ds = ds.map_batches(PredictionWriter, fn_constructor_kwargs={"out": str(out), "protocol": wanted},
+    ds = ds.map_batches(PredictionWriter, fn_constructor_kwargs={"out": out, "protocol": wanted},
                         batch_size=cfg.eval.part_windows, compute=ray.data.ActorPoolStrategy(size=1), num_cpus=0,
                         batch_format="pyarrow")
     yield from ds.iter_rows()
 
 
-def evaluate(cfg, dataset: Store | Path | str, planner: Path, actor: Path, mano_dir: str, out: Path,
-             depth_model: str | None = None, reference: Path | None = None) -> dict:
-    """Evaluate the planner and actor on DATASET (a folder or a filesystem URI) into OUT."""
-    dataset, planner, actor, out = as_store(dataset), planner.resolve(), actor.resolve(), out.resolve()
-    mano_dir = str(Path(mano_dir).resolve())
+def evaluate(cfg, dataset: Store | Path | str, planner: Path | str, actor: Path | str, mano_dir: str,
+             out: Path | str, depth_model: str | None = None, reference: Path | str | None = None) -> dict:
+    """Evaluate the planner and actor on DATASET into OUT; each of them, the bundles and the MANO
+    folder a folder or a filesystem URI. The parts go to OUT itself; the report's files are
+    written in OUT's local copy and uploaded at the end (empire.storage.RunFolder)."""
+    dataset, planner, actor, mano_dir = as_store(dataset), location(planner), location(actor), location(mano_dir)
+    folder = RunFolder(out)
     shards = check_inputs(cfg, dataset, planner, actor, mano_dir)
     wanted = protocol(cfg, planner, actor)
-    if (out / "shards").is_dir():
-        raise Refused(f"{out} was written by an older version (shards/, one Ray Data execution per shard); "
+    if folder.store.is_dir("shards"):
+        raise Refused(f"{folder.store} was written by an older version (shards/, one Ray Data execution per shard); "
                       f"evaluate into a new --out")
-    parts = read_parts(out, PREDICTION_FILES)
+    parts = read_parts(folder.store, PREDICTION_FILES)
     for p in parts:  # before any work: never mix two evaluations
         if p["protocol"] != wanted:
-            raise Refused(f"{out} holds predictions of another evaluation (parts/{p['part']}.json: {p['protocol']}); "
-                          f"this one is {wanted}: use a new --out")
-    out.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, out / "config.yaml")
+            raise Refused(f"{folder.store} holds predictions of another evaluation (parts/{p['part']}.json: "
+                          f"{p['protocol']}); this one is {wanted}: use a new --out")
+    save_config(cfg, folder.path / "config.yaml")
     resources = cfg.eval.resources
-    stage = {"planner": str(planner), "actor": str(actor), "mano_dir": mano_dir, "depth_model": depth_model,
+    stage = {"planner": planner, "actor": actor, "mano_dir": mano_dir, "depth_model": depth_model,
              "k": cfg.eval.num_samples, "steps": cfg.eval.euler_steps, "cfg_scale": cfg.eval.cfg_scale,
              "seed": cfg.eval.seed, "use_gpu": resources.use_gpu, "bf16": cfg.eval.bf16,
              "threads": 0 if resources.use_gpu else max(1, int(resources.cpus))}
@@ -151,21 +161,23 @@ def evaluate(cfg, dataset: Store | Path | str, planner: Path, actor: Path, mano_
         start_ray(progress_bars=True)
         require(job_demands("evaluate", cfg), "jobs/evaluate.py")
         started, scored = time.time(), 0
-        for part in _stream(todo, skip, cfg, stage, wanted, out):
+        for part in _stream(todo, skip, cfg, stage, wanted, folder.store):
             scored += int(part["scored"])
             logger.info("part %s written: %d windows scored, %d quarantined (%d so far, %.1f s)", part["part"],
                         part["scored"], part["quarantined"], scored, time.time() - started)
-    metrics = report(cfg, dataset, out, sum(windows_in.values()), wanted, reference)
-    track(cfg, out, metrics)
+    metrics = report(cfg, dataset, folder, sum(windows_in.values()), wanted, reference)
+    track(cfg, folder, metrics)
     return metrics
 
 
-def track(cfg, out: Path, metrics: dict) -> None:
-    """The evaluation's MLflow run (one per OUT: a rerun updates it): numbers and files."""
+def track(cfg, folder: RunFolder, metrics: dict) -> None:
+    """The evaluation's MLflow run (one per OUT: a rerun updates it): numbers and files; then
+    the report's files go up to OUT when it is a URI."""
     import mlflow
 
-    run_file = out / "mlflow_run.json"
-    run_id = json.loads(run_file.read_text())["run_id"] if run_file.exists() else None
+    out, run_file = folder.path, folder.path / "mlflow_run.json"
+    saved = folder.store.read_json("mlflow_run.json") if folder.store.is_file("mlflow_run.json") else {}
+    run_id = saved.get("run_id")
     with mlflow_run(cfg, out, run_name="evaluate", run_id=run_id) as run:
         numbers = {k: v for k, v in flatten({k: v for k, v in metrics.items() if k != "per_task"}).items()
                    if isinstance(v, (int, float)) and not isinstance(v, bool)}
@@ -174,17 +186,22 @@ def track(cfg, out: Path, metrics: dict) -> None:
                      *sorted((out / "renders").glob("*.png"))]:
             mlflow.log_artifact(str(path), artifact_path=path.parent.name if path.suffix == ".png" else None)
         run_file.write_text(json.dumps({"run_id": run.info.run_id}))
+    folder.push()
 
 
-def score_external(cfg, dataset: Store | Path | str, predictions: Path, out: Path, reference: Path | None = None
-                   ) -> dict:
+def score_external(cfg, dataset: Store | Path | str, predictions: Path | str, out: Path | str,
+                   reference: Path | str | None = None) -> dict:
     """Another method's predictions, scored with the same code (docs/EVALUATION.md: an .npz with
     `window_ids` (n,) and `joints` (n, K, 60, 2, 21, 3), metres, camera frame of the observation)."""
     from empire.data.schema import load_windows
 
-    dataset, out = as_store(dataset), out.resolve()
+    dataset, folder, named = as_store(dataset), RunFolder(out), location(predictions)
+    try:
+        predictions = local_copy(predictions)
+    except FileNotFoundError:
+        predictions = Path(named)
     if not predictions.exists():
-        raise Refused(f"--predictions {predictions} does not exist")
+        raise Refused(f"--predictions {named} does not exist")
     data = np.load(predictions, allow_pickle=False)
     if "window_ids" not in data or "joints" not in data:
         raise Refused(f"--predictions {predictions} needs arrays window_ids (n,) and joints (n, K, 60, 2, 21, 3); "
@@ -214,16 +231,15 @@ def score_external(cfg, dataset: Store | Path | str, predictions: Path, out: Pat
         if cfg.eval.anchor_wrist:
             samples = anchor_wrists(samples, row["joints"][1:], row["valid"][1:])
         records.append(window_record(row, "", False, samples, medoid(samples), [0.0] * len(STAGES)))
-    out.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, out / "config.yaml")
+    save_config(cfg, folder.path / "config.yaml")
     files = {"predictions": "predictions.parquet/external.parquet"}
-    write_table(records_to_table(records), out / files["predictions"])
-    wanted = {"predictions": str(predictions.resolve()), "k": int(joints.shape[1]), "anchor_wrist": cfg.eval.anchor_wrist,
+    folder.store.write_table(records_to_table(records), files["predictions"])
+    wanted = {"predictions": named, "k": int(joints.shape[1]), "anchor_wrist": cfg.eval.anchor_wrist,
               "joint_order": list(order)}
-    write_summary(out, {"part": "external", "protocol": wanted, "files": files, "windows": {"external": ids},
+    write_summary(folder.store, {"part": "external", "protocol": wanted, "files": files, "windows": {"external": ids},
                         "quarantined": [], "not_predicted": sorted(set(windows) - set(ids))})
-    metrics = report(cfg, dataset, out, len(ids), {**wanted, "euler_steps": None, "cfg_scale": None}, reference)
-    track(cfg, out, metrics)
+    metrics = report(cfg, dataset, folder, len(ids), {**wanted, "euler_steps": None, "cfg_scale": None}, reference)
+    track(cfg, folder, metrics)
     return metrics
 
 
@@ -233,7 +249,7 @@ def training_tasks(dataset: Store, cfg) -> set[str]:
     return {t for f in files for t in dataset.read_table(f, columns=["task"]).column("task").to_pylist()}
 
 
-def analyses(rows: list[dict], per_task: dict, dataset: Store, cfg, reference: Path | None) -> dict:
+def analyses(rows: list[dict], per_task: dict, dataset: Store, cfg, reference: Path | str | None) -> dict:
     """Seen/unseen tasks, error against the horizon and, given a reference evaluation's
     metrics.json, the difficulty buckets of the paper's Table 3."""
     scores, tasks = [per_window(r) for r in rows], [r["task"] for r in rows]
@@ -242,7 +258,7 @@ def analyses(rows: list[dict], per_task: dict, dataset: Store, cfg, reference: P
            "horizon_mpjpe_mm": {"oracle": horizon_errors(rows, "pred_joints").tolist(),
                                 "deployable": horizon_errors(rows, "deployable_joints").tolist()}}
     if reference is not None:
-        theirs = json.loads(Path(reference).read_text())["per_task"]
+        theirs = json.loads(local_copy(reference).read_text())["per_task"]
         out["difficulty"] = {"reference": str(reference), **{
             c: difficulty({t: m[c]["mpjpe_mm"] if c != "oracle" else m["mpjpe_mm"] for t, m in per_task.items()},
                           {t: m[c]["mpjpe_mm"] if c != "oracle" else m["mpjpe_mm"] for t, m in theirs.items()})
@@ -250,17 +266,19 @@ def analyses(rows: list[dict], per_task: dict, dataset: Store, cfg, reference: P
     return out
 
 
-def report(cfg, dataset: Store, out: Path, windows_in: int, wanted: dict, reference: Path | None = None) -> dict:
-    """metrics.json, per_task.csv, plots and renders, from the predictions alone (reconciled
-    with the part summaries: windows in = scored + quarantined, by id)."""
-    parts = read_parts(out, PREDICTION_FILES)
+def report(cfg, dataset: Store, folder: RunFolder, windows_in: int, wanted: dict,
+           reference: Path | str | None = None) -> dict:
+    """metrics.json, per_task.csv, plots and renders (in OUT's local copy), from the predictions
+    alone (reconciled with the part summaries: windows in = scored + quarantined, by id)."""
+    out = folder.path
+    parts = read_parts(folder.store, PREDICTION_FILES)
     scored = [w for p in parts for ids in p["windows"].values() for w in ids]
     quarantined = sorted((q for p in parts for q in p["quarantined"]), key=lambda q: q["window_id"])
     ids = scored + [q["window_id"] for q in quarantined]
     if len(ids) != len(set(ids)) or len(ids) != windows_in:
-        raise RuntimeError(f"{out}: {windows_in} windows in, {len(scored)} scored + {len(quarantined)} quarantined "
+        raise RuntimeError(f"{folder.store}: {windows_in} windows in, {len(scored)} scored + {len(quarantined)} quarantined "
                            f"out ({len(ids) - len(set(ids))} ids twice)")
-    rows = list(load_predictions(out / "predictions.parquet")) if scored else []
+    rows = list(load_predictions(folder.store.file_uri("predictions.parquet"))) if scored else []
     metrics = {**score_predictions(rows), **wanted, "windows_in": windows_in,
                "quarantined": [{"window_id": q["window_id"], "reason": q["reason"]} for q in quarantined],
                "windows_not_predicted": sum(len(p.get("not_predicted", [])) for p in parts),
@@ -391,13 +409,14 @@ def summary_line(metrics: dict) -> str:
 def main(argv: list[str] | None = None) -> dict:
     parser = job_parser(__doc__)
     parser.add_argument("--dataset", required=True, help="annotated dataset (jobs/annotate.py's output; a folder or a URI)")
-    parser.add_argument("--planner", type=local_path, help="planner bundle (default: the one the actor was trained with)")
-    parser.add_argument("--actor", type=local_path, help="Stage II actor bundle")
-    parser.add_argument("--predictions", type=local_path, help="score another method's predictions (.npz) instead")
-    parser.add_argument("--reference", type=local_path, help="a reference evaluation's metrics.json (difficulty buckets)")
+    # Every path: a folder or file, or a filesystem URI (models are copied to each node once).
+    parser.add_argument("--planner", help="planner bundle (default: the one the actor was trained with)")
+    parser.add_argument("--actor", help="Stage II actor bundle")
+    parser.add_argument("--predictions", help="score another method's predictions (.npz) instead")
+    parser.add_argument("--reference", help="a reference evaluation's metrics.json (difficulty buckets)")
     parser.add_argument("--mano-dir", help="MANO folder (default: hands.mano_dir)")
     parser.add_argument("--depth-model", help="depth encoder, for windows without depth features")
-    parser.add_argument("--out", type=local_path, required=True)
+    parser.add_argument("--out", required=True, help="a folder, or a filesystem URI")
     args = parser.parse_args(argv)
     cfg = job_config(args)
     if args.predictions:
@@ -412,7 +431,7 @@ def main(argv: list[str] | None = None) -> dict:
         metrics = evaluate(cfg, args.dataset, planner, args.actor, mano_dir, args.out, args.depth_model,
                            args.reference)
     print(summary_line(metrics))
-    print(f"metrics: {args.out / 'metrics.json'}")
+    print(f"metrics: {as_store(args.out).file_uri('metrics.json')}")
     return metrics
 
 

@@ -26,7 +26,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-from empire.cli import job_config, job_parser, local_path, start_ray  # noqa: E402
+from empire.cli import job_config, job_parser, start_ray  # noqa: E402
 from empire.config import config_to_dict, config_yaml  # noqa: E402
 from empire.data.parts import read_parts, shard_stream, shards_to_do  # noqa: E402
 from empire.data.plan_cache import (  # noqa: E402
@@ -42,7 +42,7 @@ from empire.tracking import mlflow_run  # noqa: E402
 
 from empire.cluster import READ_CPUS, actor_pool, job_demands, require  # noqa: E402
 from empire.errors import UserError, user_errors  # noqa: E402
-from empire.storage import Store, as_store, run_folder  # noqa: E402
+from empire.storage import Store, as_store, location, run_folder, without_options  # noqa: E402
 
 logger = logging.getLogger("empire.plan_cache")
 
@@ -73,17 +73,21 @@ def _stream(shards: list[str], skip: set[str], cfg, bundle: str, fingerprint: st
     yield from ds.iter_rows()
 
 
-def plan_cache(cfg, dataset: Store | Path | str, bundle: Path, out: Store | Path | str) -> dict:
+def plan_cache(cfg, dataset: Store | Path | str, bundle: Path | str, out: Store | Path | str) -> dict:
     """Cache (or resume caching) the plans of DATASET into OUT (each a folder or a filesystem
     URI: empire.storage); returns the manifest."""
     dataset, out = as_store(dataset), as_store(out)
     if out.is_dir("shards"):
         raise UserError(f"{out} was written by an older version (shards/, one Ray Data execution per shard); "
                         f"cache into a new --out")
+    bundle = location(bundle)  # the actors may run in another working directory (or node: a URI is copied there)
+    try:
+        fingerprint = planner_fingerprint(bundle)
+    except FileNotFoundError as e:
+        raise UserError(f"--planner {without_options(bundle)} is not a planner bundle ({e}); jobs/stage1.py writes "
+                        f"OUT/planner") from None
     out.make_dirs()
     out.write_text("config.yaml", config_yaml(cfg))
-    bundle = Path(bundle).resolve()  # the actors may run in another working directory
-    fingerprint = planner_fingerprint(bundle)
     splits = cfg.plan_cache.splits or cfg.data.train_splits
     splits = [s for s in splits if dataset.is_dir(f"windows/{s}")]
     shards = input_shards(dataset, splits)
@@ -108,7 +112,7 @@ def plan_cache(cfg, dataset: Store | Path | str, bundle: Path, out: Store | Path
     return _write_manifest(cfg, dataset, bundle, fingerprint, out, windows_in)
 
 
-def _write_manifest(cfg, dataset: Store, bundle: Path, fingerprint: str, out: Store, windows_in: dict[str, int]
+def _write_manifest(cfg, dataset: Store, bundle: str, fingerprint: str, out: Store, windows_in: dict[str, int]
                     ) -> dict:
     """manifest.json from the parts on disk, reconciled by window id."""
     parts = read_parts(out, PLAN_FILES)
@@ -149,7 +153,7 @@ def _write_manifest(cfg, dataset: Store, bundle: Path, fingerprint: str, out: St
 def main(argv: list[str] | None = None) -> dict:
     parser = job_parser(__doc__)
     parser.add_argument("--dataset", required=True, help="annotated dataset (jobs/annotate.py's output; a folder or a URI)")
-    parser.add_argument("--planner", type=local_path, required=True, help="Stage I planner bundle (jobs/stage1.py: OUT/planner)")
+    parser.add_argument("--planner", required=True, help="Stage I planner bundle, a folder or a URI (jobs/stage1.py: OUT/planner)")
     parser.add_argument("--out", required=True, help="a folder, or a filesystem URI (s3://bucket/prefix)")
     args = parser.parse_args(argv)
     cfg = job_config(args)

@@ -31,11 +31,11 @@ import pyarrow.parquet as pq
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
-from empire.cli import job_config, job_parser, local_path, start_ray  # noqa: E402
+from empire.cli import job_config, job_parser, start_ray  # noqa: E402
 from empire.cluster import job_demands, require  # noqa: E402
 from empire.config import save_config  # noqa: E402
 from empire.errors import UserError, user_errors  # noqa: E402
-from empire.storage import Store, as_store  # noqa: E402
+from empire.storage import RunFolder, Store, as_store  # noqa: E402
 from empire.standins.planner import base_checkpoint  # noqa: E402
 from empire.provenance import config_with_assets, dataset_provenance  # noqa: E402
 from empire.tracking import mlflow_run  # noqa: E402
@@ -45,13 +45,14 @@ from empire.train.stage1 import TRAIN_COLUMNS, Stage1Task, held_out_rows, split_
 logger = logging.getLogger("empire.stage1")
 
 
-def stage1(cfg, dataset: Store | Path | str, out: Path, base: str | None = None) -> dict:
-    """Train (or resume) Stage I on DATASET (a folder or a filesystem URI) into OUT."""
+def stage1(cfg, dataset: Store | Path | str, out: Path | str, base: str | None = None) -> dict:
+    """Train (or resume) Stage I on DATASET into OUT (each a folder or a filesystem URI)."""
     import mlflow
     import ray
 
-    out, dataset = out.resolve(), as_store(dataset)
-    out.mkdir(parents=True, exist_ok=True)
+    folder, dataset = RunFolder(out), as_store(dataset)
+    folder.pull()  # OUT a URI: what a run on any node left there (a finished bundle, the targets)
+    out = folder.path
     provenance = dataset_provenance(dataset)
     cfg = config_with_assets(cfg, provenance)  # the depth features are the dataset's encoder's
     files = split_files(dataset, cfg.data.train_splits)
@@ -65,9 +66,13 @@ def stage1(cfg, dataset: Store | Path | str, out: Path, base: str | None = None)
         raise UserError(f"the windows under {dataset} have no plans (not annotated): run jobs/annotate.py "
                         f"--dataset {dataset} --out ANNOTATED and train on ANNOTATED")
     base = base_checkpoint(cfg, out, base)
+    if folder.remote and Path(base) == out / "base":  # the tiny preset's random base, for workers on any node
+        folder.push()
+        base = folder.store.file_uri("base")
     statistics = dataset.read_json("statistics.json") if dataset.is_file("statistics.json") else {}
     task = Stage1Task(cfg, out, dataset, base, statistics, held_out_rows(dataset, cfg, cfg.stage1.eval_windows),
                       provenance)
+    task.remote = folder.remote
     if task.check_finished_run():
         logger.info("Stage I already finished in %s", out)
         return json.loads((out / "eval.json").read_text())
@@ -92,6 +97,7 @@ def stage1(cfg, dataset: Store | Path | str, out: Path, base: str | None = None)
             for who in ("planner", "chance"):
                 mlflow.log_metrics({f"eval.{who}.{k}": v for k, v in evaluation[who].items()})
             mlflow.log_artifact(str(out / "eval.json"))
+    folder.push()
     return evaluation
 
 
@@ -99,8 +105,9 @@ def stage1(cfg, dataset: Store | Path | str, out: Path, base: str | None = None)
 def main(argv: list[str] | None = None) -> dict:
     parser = job_parser(__doc__)
     parser.add_argument("--dataset", required=True, help="jobs/annotate.py output (a folder or a filesystem URI)")
-    parser.add_argument("--out", type=local_path, required=True)
-    parser.add_argument("--base", help="PaliGemma checkpoint to start from (default: planner.pretrained)")
+    parser.add_argument("--out", required=True, help="a folder, or a filesystem URI (the bundle is uploaded there)")
+    parser.add_argument("--base", help="PaliGemma checkpoint to start from: a folder, a URI or a hub id "
+                                       "(default: planner.pretrained)")
     args = parser.parse_args(argv)
     cfg = job_config(args)
     result = stage1(cfg, args.dataset, args.out, args.base)
@@ -108,7 +115,7 @@ def main(argv: list[str] | None = None) -> dict:
         p, c = result["planner"], result["chance"]
         print(f"Stage I held-out plans ({p['windows']} windows): planner " + ", ".join(f"{k} {v:.3f}" for k, v in p.items()
               if k != "windows") + "; chance " + ", ".join(f"{k} {v:.3f}" for k, v in c.items() if k != "windows"))
-    print(f"planner: {args.out / 'planner'}")
+    print(f"planner: {as_store(args.out).file_uri('planner')}")
     return result
 
 

@@ -35,11 +35,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
-from empire.cli import job_config, job_parser, local_path, start_ray  # noqa: E402
+from empire.cli import job_config, job_parser, start_ray  # noqa: E402
 from empire.cluster import DATA_STREAM_CPUS  # noqa: E402
 from empire.config import save_config  # noqa: E402
 from empire.errors import UserError, user_errors  # noqa: E402
-from empire.storage import Store, as_store, num_rows  # noqa: E402
+from empire.storage import RunFolder, Store, as_store, local_copy, location, num_rows  # noqa: E402
 from empire.models.bundle import planner_fingerprint  # noqa: E402
 from empire.hands.representation import representation  # noqa: E402
 from empire.models.planner import text_width  # noqa: E402
@@ -63,7 +63,7 @@ class Refused(UserError):
     """The inputs do not fit together; the message names them and the fix."""
 
 
-def plan_cache_manifest(plans: Store, fingerprint: str, planner: Path) -> dict:
+def plan_cache_manifest(plans: Store, fingerprint: str, planner: str) -> dict:
     if not plans.is_file("manifest.json"):
         raise Refused(f"{plans} is not a plan cache (no manifest.json); run jobs/plan_cache.py with --planner {planner}")
     meta = plans.read_json("manifest.json")
@@ -74,20 +74,23 @@ def plan_cache_manifest(plans: Store, fingerprint: str, planner: Path) -> dict:
     return meta
 
 
-def stage2(cfg, dataset: Store | Path | str, planner: Path | None, out: Path, plans: Store | Path | str | None = None,
-           mano_dir: str | None = None, base_vlm: str | None = None) -> dict:
-    """Train (or resume) Stage II into OUT; DATASET and PLANS are folders or filesystem URIs."""
+def stage2(cfg, dataset: Store | Path | str, planner: Path | str | None, out: Path | str,
+           plans: Store | Path | str | None = None, mano_dir: str | None = None, base_vlm: str | None = None) -> dict:
+    """Train (or resume) Stage II into OUT; DATASET, PLANS, OUT, the planner and the MANO folder
+    are folders or filesystem URIs."""
     import mlflow
     import ray
 
-    out, dataset = out.resolve(), as_store(dataset)
-    planner = planner.resolve() if planner else None
+    folder, dataset = RunFolder(out), as_store(dataset)
+    folder.pull()  # OUT a URI: what a run on any node left there
+    out = folder.path
+    planner = location(planner) if planner else None
     plans = as_store(plans) if plans else None
     stage = cfg.stage2
     if mano_dir:  # checked here, before any work; the workers read it from another directory
         from empire.hands.mano import SIDE_FILES, find_mano_file
 
-        mano_dir = str(Path(mano_dir).resolve())
+        mano_dir = location(mano_dir)
         try:
             for side in SIDE_FILES:
                 find_mano_file(mano_dir, side)
@@ -100,15 +103,22 @@ def stage2(cfg, dataset: Store | Path | str, planner: Path | None, out: Path, pl
                           f"trains the VLM from its base (--base or planner.pretrained), not from --planner {planner}; "
                           f"drop --planner, or set stage2.planner=frozen to condition on that planner's prefix")
         base = base_checkpoint(cfg, out, base_vlm)
+        if folder.remote and Path(base) == out / "base":  # the tiny preset's random base, for workers on any node
+            folder.push()
+            base = folder.store.file_uri("base")
         fingerprint, plan_dim = None, text_width(base, cfg.planner)
     else:
         if planner is None:
             raise Refused("--planner (jobs/stage1.py's OUT/planner) is needed unless this is the single-stage "
                           "baseline (stage2.condition=prefix stage2.planner=trainable)")
-        if not (planner / "planner.json").exists():
+        try:
+            local = local_copy(planner)  # a URI: copied to this node once
+        except FileNotFoundError as e:
+            raise Refused(f"--planner: {e}") from None
+        if not (local / "planner.json").exists():
             raise Refused(f"--planner {planner} is not a planner bundle (no planner.json); jobs/stage1.py writes OUT/planner")
-        fingerprint = planner_fingerprint(planner)
-        plan_dim = json.loads((planner / "planner.json").read_text())["planner"]["text_hidden_size"]
+        fingerprint = planner_fingerprint(local)
+        plan_dim = json.loads((local / "planner.json").read_text())["planner"]["text_hidden_size"]
     cached_hidden = False
     with_plans = stage.condition != "prefix"
     if with_plans and stage.plan_source == "predicted":
@@ -168,6 +178,7 @@ def stage2(cfg, dataset: Store | Path | str, planner: Path | None, out: Path, pl
                        "cache the test split's plans too (plan_cache.splits)", cfg.data.test_splits)
     task = Stage2Task(cfg, out, str(planner or ""), fingerprint, statistics, cached_hidden, held_out, mano_dir, plan_dim,
                       base, provenance, pairs)
+    task.remote = folder.remote
     if task.check_finished_run():
         logger.info("Stage II already finished in %s", out)
         return json.loads((out / "eval.json").read_text())
@@ -193,6 +204,7 @@ def stage2(cfg, dataset: Store | Path | str, planner: Path | None, out: Path, pl
             mlflow.log_artifact(str(out / "eval.json"))
         if (out / "coverage.json").exists():
             mlflow.log_artifact(str(out / "coverage.json"))
+    folder.push()
     return evaluation
 
 
@@ -228,16 +240,18 @@ def main(argv: list[str] | None = None) -> dict:
     parser = job_parser(__doc__)
     parser.add_argument("--dataset", required=True, help="jobs/annotate.py output (a folder or a URI)")
     parser.add_argument("--plans", help="jobs/plan_cache.py output (stage2.plan_source=predicted; a folder or a URI)")
-    parser.add_argument("--planner", type=local_path, help="the Stage I planner bundle (all but the single-stage baseline)")
-    parser.add_argument("--base", help="single-stage baseline: the VLM to start from (default: planner.pretrained)")
-    parser.add_argument("--out", type=local_path, required=True)
-    parser.add_argument("--mano-dir", help="MANO folder for eval.json's MPJPE (default: hands.mano_dir)")
+    parser.add_argument("--planner", help="the Stage I planner bundle, a folder or a URI (all but the single-stage "
+                                          "baseline)")
+    parser.add_argument("--base", help="single-stage baseline: the VLM to start from, a folder, a URI or a hub id "
+                                       "(default: planner.pretrained)")
+    parser.add_argument("--out", required=True, help="a folder, or a filesystem URI (the bundle is uploaded there)")
+    parser.add_argument("--mano-dir", help="MANO folder (or URI) for eval.json's MPJPE (default: hands.mano_dir)")
     args = parser.parse_args(argv)
     cfg = job_config(args)
     result = stage2(cfg, args.dataset, args.planner, args.out, args.plans, args.mano_dir or cfg.hands.mano_dir or None,
                     args.base)
     print(summary_line(result))
-    print(f"actor: {args.out / 'actor'}")
+    print(f"actor: {as_store(args.out).file_uri('actor')}")
     return result
 
 

@@ -33,9 +33,9 @@ class Limits:
 
 def observation_width(planner_bundle) -> int:
     """The observation width the planner was trained on (its run's data.observation_width)."""
-    from pathlib import Path
+    from empire.storage import local_copy
 
-    meta = json.loads((Path(planner_bundle) / "planner.json").read_text())
+    meta = json.loads((local_copy(planner_bundle) / "planner.json").read_text())
     return int(meta.get("config", {}).get("data", {}).get("observation_width", Limits.observation_width))
 
 

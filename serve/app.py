@@ -29,6 +29,7 @@ from fastapi import FastAPI, Request
 from fastapi.responses import HTMLResponse, JSONResponse, Response
 from ray import serve
 
+from empire.storage import is_uri, local_copy
 from serve.api import ApiError, Limits, forecast_answer, observation_width, parse_forecast
 
 PAGE = Path(__file__).with_name("page.html")
@@ -224,9 +225,12 @@ class Forecaster:
 
 
 def _resolve(path: str | None) -> str | None:
-    """A local path, made absolute (the replicas run elsewhere); a hub id is left as it is."""
+    """A local path, made absolute (the replicas run elsewhere); a hub id or a filesystem URI (each
+    replica copies it to its node once: empire.storage.local_copy) is left as it is."""
     if not path:
         return None
+    if is_uri(path):
+        return path
     local = Path(path).expanduser()
     return str(local.resolve()) if local.exists() or local.is_absolute() or path.startswith(".") else path
 
@@ -242,7 +246,11 @@ def build_app(args: dict) -> serve.Application:
     planner_bundle, actor_bundle = _resolve(args["planner"]), _resolve(args["actor"])
     mano_dir, depth_model = _resolve(args["mano_dir"]), _resolve(args.get("depth_model"))
     for name, path in (("planner", planner_bundle), ("actor", actor_bundle), ("mano_dir", mano_dir)):
-        if not Path(path).exists():
+        try:
+            found = local_copy(path).exists()
+        except FileNotFoundError:
+            found = False
+        if not found:
             raise ValueError(f"serve config: args.{name} {path} does not exist")
     limits = {"observation_width": observation_width(planner_bundle), **args.get("limits", {})}
 

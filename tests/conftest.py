@@ -249,14 +249,11 @@ def _snapshot_step(snapshot: Path) -> int:
     raise AssertionError(f"{snapshot} did not parse")
 
 
-def kill_a_worker_then_stop(ray_cli: str, address: str, started, snapshot: Path, timeout: float = 600
-                            ) -> tuple[int, int]:
-    """Both kinds of interruption in one training run. Once a --no-wait training job
-    (train.max_failures >= 1) registered its first checkpoint, one of its training worker
-    processes is killed (SIGKILL): Ray Train must restart the worker group from a checkpoint at
-    or after that one, within the job (its log says "resumed from ... at step N"). Then the job
-    is stopped with `ray job stop`, for the caller to resubmit. Returns (the step of the
-    checkpoint before the kill, the step of the newest checkpoint once the job is stopped)."""
+def kill_a_worker(ray_cli: str, address: str, started, snapshot: Path, timeout: float = 600) -> tuple[str, int, int]:
+    """Once a --no-wait training job (train.max_failures >= 1) registered its first checkpoint,
+    one of its training worker processes is killed (SIGKILL): Ray Train must restart the worker
+    group from a checkpoint at or after that one, within the job (its log says "resumed from ...
+    at step N"). Returns (the job id, the step of the checkpoint before the kill, N)."""
     import json
     import re
     import signal
@@ -270,19 +267,32 @@ def kill_a_worker_then_stop(ray_cli: str, address: str, started, snapshot: Path,
     workers = [a for a in actors if a.get("class_name") == "RayTrainWorker" and a.get("pid")]
     assert len(workers) >= 2, [a.get("class_name") for a in actors]
     os.kill(int(workers[-1]["pid"]), signal.SIGKILL)
-
-    def logs() -> str:
-        return subprocess.run([ray_cli, "job", "logs", "--address", address, job_id], capture_output=True, text=True,
-                              timeout=120).stdout
-
     deadline, resumed = time.time() + timeout, []
     while not resumed and time.time() < deadline:  # the restarted group has loaded a checkpoint
         time.sleep(2)
-        resumed = [int(s) for s in re.findall(r"resumed from \S+ at step (\d+)", logs())]
-    assert resumed and resumed[0] >= killed_after, logs()[-4000:]
+        resumed = [int(s) for s in re.findall(r"resumed from \S+ at step (\d+)", job_logs(ray_cli, address, job_id))]
+    assert resumed and resumed[0] >= killed_after, job_logs(ray_cli, address, job_id)[-4000:]
+    return job_id, killed_after, resumed[0]
+
+
+def job_logs(ray_cli: str, address: str, job_id: str) -> str:
+    import subprocess
+
+    return subprocess.run([ray_cli, "job", "logs", "--address", address, job_id], capture_output=True, text=True,
+                          timeout=120).stdout
+
+
+def kill_a_worker_then_stop(ray_cli: str, address: str, started, snapshot: Path, timeout: float = 600
+                            ) -> tuple[int, int]:
+    """Both kinds of interruption in one training run: `kill_a_worker`, then the job stopped with
+    `ray job stop`, for the caller to resubmit. Returns (the step of the checkpoint before the
+    kill, the step of the newest checkpoint once the job is stopped)."""
+    import subprocess
+
+    job_id, killed_after, _ = kill_a_worker(ray_cli, address, started, snapshot, timeout)
     subprocess.run([ray_cli, "job", "stop", "--address", address, job_id], capture_output=True, timeout=120)
     status = job_status(ray_cli, address, job_id, 120)
-    assert status == "STOPPED", (status, logs()[-4000:])  # stopped before it finished: a resubmission resumes
+    assert status == "STOPPED", (status, job_logs(ray_cli, address, job_id)[-4000:])  # a resubmission resumes
     return killed_after, _snapshot_step(snapshot)
 
 

@@ -8,7 +8,7 @@ import subprocess
 
 import pytest
 
-from conftest import REPO, kill_a_worker_then_stop
+from conftest import REPO, job_logs, job_status, kill_a_worker
 from empire.config import load_config
 from empire.train.deepspeed import deepspeed_config, gradient_accumulation
 
@@ -60,19 +60,19 @@ def _submit(ray_cli, address, out, dataset, *extra, wait=True):
     return subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
 
 
-def test_stage1_survives_a_killed_worker_and_a_stopped_job(tmp_path, annotated_dataset, ray_head):
+def test_stage1_survives_a_killed_worker(tmp_path, annotated_dataset, ray_head):
+    """A training worker killed after the first checkpoint: Ray Train restarts the group from it
+    within the job, which ends at the uninterrupted run's step count. (A stopped or killed job
+    resubmitted resumes from its checkpoint: test_storage does it for Stage I, test_stage2 for
+    Stage II, through the same engine.)"""
     ray_cli, address = ray_head
     out = tmp_path / "stage1"
     started = _submit(ray_cli, address, out, annotated_dataset, wait=False)
     snapshot = out / "ray" / "stage1" / "checkpoint_manager_snapshot.json"
-    killed_after, interrupted = kill_a_worker_then_stop(ray_cli, address, started, snapshot)
-    assert 4 <= killed_after <= interrupted < 16
-    assert not (out / "planner").exists()
-
-    done = _submit(ray_cli, address, out, annotated_dataset)
-    log = done.stdout + done.stderr
-    assert done.returncode == 0 and "succeeded" in log.lower(), log[-4000:]
-    assert f"at step {interrupted}" in log  # the workers loaded the checkpoint, not step 0
+    job_id, killed_after, resumed_at = kill_a_worker(ray_cli, address, started, snapshot)
+    assert 4 <= killed_after <= resumed_at < 16
+    status = job_status(ray_cli, address, job_id)
+    assert status == "SUCCEEDED", (status, job_logs(ray_cli, address, job_id)[-4000:])
     final = json.loads(snapshot.read_text())["latest_checkpoint_result"]["metrics"]
     assert final["step"] == 16 and final["final"]  # the uninterrupted run's step count
 
@@ -94,7 +94,7 @@ def test_stage1_survives_a_killed_worker_and_a_stopped_job(tmp_path, annotated_d
     assert targets["plans"] > 0 and targets["generation_limit"] == 96 and 0 <= targets["over_limit"] <= targets["plans"]
     assert targets["max_tokens"] >= targets["mean_tokens"] > 0
 
-    # One MLflow run across both submissions: losses from both sides of the interruption.
+    # One MLflow run across the restart: losses from both sides of the interruption.
     import mlflow
 
     tracking = json.loads((out / "mlflow_run.json").read_text())
@@ -102,9 +102,9 @@ def test_stage1_survives_a_killed_worker_and_a_stopped_job(tmp_path, annotated_d
     run_id = tracking["run_id"]
     client = mlflow.MlflowClient(tracking_uri=tracking["tracking_uri"])
     steps = [m.step for m in client.get_metric_history(run_id, "loss")]
-    assert min(steps) < interrupted < max(steps) == 16
+    assert min(steps) < resumed_at < max(steps) == 16
     resumed = [m.value for m in client.get_metric_history(run_id, "resumed_at_step")]
-    assert resumed[0] == 0 and resumed[-1] == interrupted and killed_after <= resumed[1] <= interrupted
+    assert resumed == [0, resumed_at]
     run = client.get_run(run_id)
     assert run.data.params["train.zero_stage"] == "3" and "eval.planner.template" in run.data.metrics
     assert any(a.path.startswith("plans") for a in client.list_artifacts(run_id))

@@ -1,12 +1,14 @@
 """A cluster's storage and tracking, on loopback: an S3-compatible object store (a real moto
 server, reached through pyarrow's S3 filesystem as Ray Data and Ray Train reach it) and a real
-`mlflow server` that MLFLOW_TRACKING_URI names. The dataset build reads the recordings from the
-bucket and writes its windows there (equal to the local build's), the annotation reads them
-from it and writes the annotated dataset there, the plan cache reads that and writes its plans
-there (equal to the local cache's), and Stage I trains on the dataset with its checkpoints in
-the bucket, is killed after the first, and a rerun resumes from the checkpoint in the bucket.
-Every job's run (params, metrics, artifacts) is on the tracking server, none in a local SQLite
-file."""
+`mlflow server` that MLFLOW_TRACKING_URI names. Every path of every job below is in the bucket:
+the dataset build reads the recordings, the MANO folder and the depth encoder from it and writes
+its windows there (equal to the local build's), the annotation reads them from it and writes the
+annotated dataset there, the plan cache loads the planner bundle from it and writes its plans
+there (equal to the local cache's), Stage I trains into an --out in the bucket (its checkpoints
+under it), is killed after the first, and a rerun with no local trace of the first (another
+node) resumes from the bucket and leaves its bundle there; the evaluation loads that planner,
+an actor and the MANO folder from the bucket and writes its report there. Every job's run
+(params, metrics, artifacts) is on the tracking server, none in a local SQLite file."""
 
 import json
 import os
@@ -82,9 +84,57 @@ def mlflow_server(tmp_path_factory):
     server.wait(timeout=30)
 
 
+def test_models_are_copied_to_a_node_once_and_folders_sync(tmp_path, monkeypatch, s3):
+    import pyarrow.fs as pafs
+
+    from empire.storage import RunFolder, local_copy
+
+    endpoint, fs = s3
+    for key, value in CREDENTIALS.items():
+        monkeypatch.setenv(key, value)
+    monkeypatch.setenv("EMPIRE_MODEL_CACHE", str(tmp_path / "models"))
+    monkeypatch.setenv("EMPIRE_RUN_CACHE", str(tmp_path / "runs"))
+    with fs.open_output_stream(f"{BUCKET}/unit/bundle/weights.bin") as f:
+        f.write(b"\1" * 10)
+    with fs.open_output_stream(f"{BUCKET}/unit/bundle/sub/meta.json") as f:
+        f.write(b"{}")
+    copy = local_copy(_uri(endpoint, "unit/bundle"))
+    assert (copy / "weights.bin").read_bytes() == b"\1" * 10 and (copy / "sub" / "meta.json").read_text() == "{}"
+    stamp = (copy / "weights.bin").stat().st_mtime_ns
+    assert local_copy(_uri(endpoint, "unit/bundle")) == copy and (copy / "weights.bin").stat().st_mtime_ns == stamp
+    with fs.open_output_stream(f"{BUCKET}/unit/bundle/weights.bin") as f:  # a new bundle at the same URI
+        f.write(b"\2" * 11)
+    assert (local_copy(_uri(endpoint, "unit/bundle")) / "weights.bin").read_bytes() == b"\2" * 11
+    single = local_copy(_uri(endpoint, "unit/bundle/sub/meta.json"))
+    assert single.name == "meta.json" and single.read_text() == "{}"
+    with pytest.raises(FileNotFoundError, match="s3://empire/unit/nothing does not exist"):
+        local_copy(_uri(endpoint, "unit/nothing"))
+    assert local_copy(tmp_path) == tmp_path  # a local path is used in place
+
+    out = RunFolder(_uri(endpoint, "unit/run"))  # an --out in the bucket: a local copy, pushed and pulled
+    (out.path / "ray").mkdir()
+    (out.path / "ray" / "checkpoint").write_text("kept on the store by Ray Train itself")
+    (out.path / "planner").mkdir()
+    (out.path / "planner" / "planner.json").write_text('{"a": 1}')
+    (out.path / "config.yaml").write_text("x: 1")
+    out.push()
+    assert fs.get_file_info(f"{BUCKET}/unit/run/planner/planner.json").type == pafs.FileType.File
+    assert fs.get_file_info(f"{BUCKET}/unit/run/ray").type == pafs.FileType.NotFound
+    (out.path / "config.yaml").write_text("x: 2")  # the same size: small files are copied every time
+    out.push()
+    monkeypatch.setenv("EMPIRE_RUN_CACHE", str(tmp_path / "another_node"))
+    elsewhere = RunFolder(_uri(endpoint, "unit/run"))
+    assert elsewhere.path != out.path and not list(elsewhere.path.iterdir())
+    elsewhere.pull()
+    assert (elsewhere.path / "config.yaml").read_text() == "x: 2"
+    assert (elsewhere.path / "planner" / "planner.json").read_text() == '{"a": 1}'
+    assert not (elsewhere.path / "ray").exists()
+
+
 def test_the_jobs_use_the_bucket_and_the_tracking_server(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root,
                                                          mano_dir, depth_model, built_dataset, planner_bundle,
-                                                         plan_cache):
+                                                         plan_cache, actor_bundle):
+    import shutil
     import signal
     import time
 
@@ -97,13 +147,18 @@ def test_the_jobs_use_the_bucket_and_the_tracking_server(tmp_path, monkeypatch, 
 
     endpoint, fs = s3
     url, server_folder = mlflow_server
-    env = {**os.environ, **CREDENTIALS, "EMPIRE_RUN_CACHE": str(tmp_path / "runs"), "MLFLOW_TRACKING_URI": url}
-    # The recordings too: the read tasks copy each (HDF5 and MP4) to local scratch to decode it.
-    pafs.copy_files(str(synthetic_root), f"{BUCKET}/egodex", source_filesystem=pafs.LocalFileSystem(),
-                    destination_filesystem=fs)
+    env = {**os.environ, **CREDENTIALS, "EMPIRE_RUN_CACHE": str(tmp_path / "runs"), "MLFLOW_TRACKING_URI": url,
+           "EMPIRE_MODEL_CACHE": str(tmp_path / "models")}
+    # The recordings (the read tasks copy each, HDF5 and MP4, to local scratch to decode it) and the
+    # models (each process that loads one copies it to its node once: empire.storage.local_copy).
+    for local, key in ((synthetic_root, "egodex"), (mano_dir, "models/mano"), (depth_model, "models/depth"),
+                       (planner_bundle, "models/planner"), (actor_bundle, "models/actor")):
+        pafs.copy_files(str(local), f"{BUCKET}/{key}", source_filesystem=pafs.LocalFileSystem(),
+                        destination_filesystem=fs)
     egodex, dataset, annotated = _uri(endpoint, "egodex"), _uri(endpoint, "dataset"), _uri(endpoint, "annotated")
+    mano, actor = _uri(endpoint, "models/mano"), _uri(endpoint, "models/actor")
     _run([sys.executable, str(REPO / "jobs" / "build_dataset.py"), "--config", "tiny", "--data-root",
-          egodex, "--out", dataset, "--mano-dir", str(mano_dir), "--depth-model", str(depth_model)], env)
+          egodex, "--out", dataset, "--mano-dir", mano, "--depth-model", _uri(endpoint, "models/depth")], env)
     assert fs.get_file_info(f"{BUCKET}/dataset/manifest.json").type == pafs.FileType.File
     for key, value in CREDENTIALS.items():  # for this process's reads of the bucket
         monkeypatch.setenv(key, value)
@@ -116,6 +171,9 @@ def test_the_jobs_use_the_bucket_and_the_tracking_server(tmp_path, monkeypatch, 
     local_manifest = json.loads((built_dataset / "manifest.json").read_text())
     assert built["counts"] == local_manifest["counts"] and built["data_root"] == egodex
     assert built["provenance"]["source"] == "synthetic" and built["source_files"] == local_manifest["source_files"]
+    for name in ("mano", "depth_encoder"):  # named by their URIs, fingerprinted by their content
+        assert built["provenance"][name]["path"].startswith(f"s3://{BUCKET}/models/")
+        assert built["provenance"][name]["fingerprint"] == local_manifest["provenance"][name]["fingerprint"]
 
     _run([sys.executable, str(REPO / "jobs" / "annotate.py"), "--config", "tiny", "--dataset", dataset, "--out",
           annotated, f"annotate.sidecar_path={synthetic_root}"], env)
@@ -125,20 +183,21 @@ def test_the_jobs_use_the_bucket_and_the_tracking_server(tmp_path, monkeypatch, 
 
     plans = _uri(endpoint, "plans")
     _run([sys.executable, str(REPO / "jobs" / "plan_cache.py"), "--config", "tiny", "--dataset", annotated,
-          "--planner", str(planner_bundle), "--out", plans], env)
+          "--planner", _uri(endpoint, "models/planner"), "--out", plans], env)
     remote = {p["window_id"]: p for p in load_plans(Store(plans))}
     local = {p["window_id"]: p for p in load_plans(plan_cache)}
     assert remote.keys() == local.keys() and remote
     assert all(remote[w]["plan"] == p["plan"] for w, p in local.items())
     assert Store(plans).read_json("manifest.json")["counts"]["plans_written"] == len(local)
+    assert Store(plans).read_json("manifest.json")["planner_fingerprint"] == \
+        json.loads((plan_cache / "manifest.json").read_text())["planner_fingerprint"]
 
-    storage = _uri(endpoint, "runs")
-    out = tmp_path / "stage1"
+    stage1_out = _uri(endpoint, "stage1")
     cmd = [sys.executable, str(REPO / "jobs" / "stage1.py"), "--config", "tiny", "--dataset", annotated,
-           "--out", str(out), f"train.storage_path={storage}", "stage1.max_steps=8", "stage1.checkpoint_every_steps=2",
+           "--out", stage1_out, "stage1.max_steps=8", "stage1.checkpoint_every_steps=2",
            "stage1.eval_every_steps=0", "stage1.log_every_steps=2", "stage1.final_eval_windows=2",
            "data.test_splits=[part1]"]
-    snapshot = f"{BUCKET}/runs/stage1/checkpoint_manager_snapshot.json"
+    snapshot = f"{BUCKET}/stage1/ray/stage1/checkpoint_manager_snapshot.json"  # the checkpoints under OUT
     started = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                start_new_session=True)
     deadline = time.monotonic() + 600
@@ -149,19 +208,38 @@ def test_the_jobs_use_the_bucket_and_the_tracking_server(tmp_path, monkeypatch, 
     started.wait()
     with fs.open_input_stream(snapshot) as f:
         interrupted = json.loads(f.read())["latest_checkpoint_result"]["metrics"]["step"]
-    assert 2 <= interrupted < 8 and not (out / "planner").exists()
-    assert not (out / "ray").exists()  # nothing of Ray Train's on the local disk
+    assert 2 <= interrupted < 8 and fs.get_file_info(f"{BUCKET}/stage1/planner").type == pafs.FileType.NotFound
+    assert fs.get_file_info(f"{BUCKET}/stage1/config.yaml").type == pafs.FileType.File  # pushed before training
+    working = next((tmp_path / "runs").iterdir())  # OUT's working copy on this node
+    assert not (working / "ray").exists()  # nothing of Ray Train's on the local disk
 
+    shutil.rmtree(tmp_path / "runs")  # the rerun as on another node: only the bucket knows the first run
     log = _run(cmd, env)
     resumed = re.findall(r"resumed from \S+ at step (\d+)", log)
     assert resumed and int(resumed[0]) >= interrupted, log[-4000:]
     with fs.open_input_stream(snapshot) as f:
         final = json.loads(f.read())["latest_checkpoint_result"]
     assert final["metrics"]["step"] == 8 and final["metrics"]["final"]
-    files = fs.get_file_info(pafs.FileSelector(f"{BUCKET}/runs/stage1/{final['checkpoint_dir_name']}", recursive=True))
+    files = fs.get_file_info(pafs.FileSelector(f"{BUCKET}/stage1/ray/stage1/{final['checkpoint_dir_name']}",
+                                               recursive=True))
     assert any(f.path.endswith("trainer_state.json") for f in files) and any(f.path.endswith(".pt") for f in files)
-    assert (out / "planner" / "planner.json").exists() and not (out / "ray").exists()
-    assert json.loads((out / "planner" / "planner.json").read_text())["dataset"] == annotated
+    trained = Store(stage1_out)
+    assert trained.read_json("planner/planner.json")["dataset"] == annotated and trained.is_file("eval.json")
+    assert trained.is_file("planner/vlm/model.safetensors") and trained.is_file("targets.json")
+    assert f"planner: {trained.file_uri('planner')}" in log
+
+    # The evaluation: the bundles and the MANO folder from the bucket, the report into it.
+    evaluation = _uri(endpoint, "evaluation")
+    log = _run([sys.executable, str(REPO / "jobs" / "evaluate.py"), "--config", "tiny", "--dataset", annotated,
+                "--planner", _uri(endpoint, "models/planner"), "--actor", actor, "--mano-dir", mano, "--out",
+                evaluation, "eval.splits=[part1]", "eval.num_samples=2", "eval.renders=1"], env)
+    report = Store(evaluation)
+    metrics = report.read_json("metrics.json")
+    assert metrics["num_windows"] > 0 and metrics["windows_in"] == metrics["num_windows"] + len(metrics["quarantined"])
+    assert report.list("predictions.parquet", ".parquet") and report.list("parts", ".json")
+    assert report.is_file("per_task.csv") and report.is_file("plots/per_task.png") and report.list("renders", ".png")
+    copies = sorted(p.name for p in (tmp_path / "models").iterdir() if p.is_dir())
+    assert len(copies) == 5, copies  # mano, depth, the planner, the actor, the tiny base: each copied once
 
     # Every job's run is on the tracking server, with its metrics and artifacts.
     import mlflow
@@ -169,7 +247,9 @@ def test_the_jobs_use_the_bucket_and_the_tracking_server(tmp_path, monkeypatch, 
     client = mlflow.MlflowClient(tracking_uri=url)
     experiment = client.get_experiment_by_name("empire")
     found = {r.info.run_name: r for r in client.search_runs([experiment.experiment_id])}
-    assert {"build_dataset", "annotate", "plan_cache", "stage1"} <= set(found)
+    assert {"build_dataset", "annotate", "plan_cache", "stage1", "evaluate"} <= set(found)
+    runs = client.search_runs([experiment.experiment_id])
+    assert sum(r.info.run_name == "stage1" for r in runs) == 1  # the rerun elsewhere continued the same run
     assert found["build_dataset"].data.metrics["windows_written"] == len(local_windows)
     assert found["annotate"].data.metrics["consistent"] > 0 and found["annotate"].data.params["preset"] == "tiny"
     assert found["plan_cache"].data.metrics["plans_written"] == len(local)
@@ -180,8 +260,11 @@ def test_the_jobs_use_the_bucket_and_the_tracking_server(tmp_path, monkeypatch, 
     assert not list(tmp_path.rglob("mlflow.db"))  # nothing went to a local store
 
 
-def test_a_uri_where_a_job_needs_a_folder_is_refused_by_name(tmp_path):
-    done = subprocess.run([sys.executable, str(REPO / "jobs" / "stage2.py"), "--dataset", str(tmp_path), "--out",
-                           "s3://bucket/runs"], capture_output=True, text=True, timeout=120, cwd=REPO, check=False)
-    assert done.returncode == 2 and "Traceback" not in done.stderr
-    assert "argument --out: s3://bucket/runs is a URI; this path must be a local or mounted folder" in done.stderr
+def test_a_model_missing_from_the_bucket_is_named(tmp_path, s3, annotated_dataset):
+    endpoint, _ = s3
+    env = {**os.environ, **CREDENTIALS, "EMPIRE_MODEL_CACHE": str(tmp_path / "models")}
+    done = subprocess.run([sys.executable, str(REPO / "jobs" / "plan_cache.py"), "--dataset", str(annotated_dataset),
+                           "--planner", _uri(endpoint, "no/planner"), "--out", str(tmp_path / "plans")], env=env,
+                          capture_output=True, text=True, timeout=120, cwd=REPO, check=False)
+    assert done.returncode != 0 and "Traceback" not in done.stderr
+    assert "--planner s3://empire/no/planner" in done.stderr and "does not exist" in done.stderr

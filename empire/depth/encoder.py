@@ -31,6 +31,10 @@ PATCH_SIZE = 14  # both backends: DINOv2 /14
 
 
 def _local(path_or_id: str) -> Path:
+    from empire.storage import is_uri, local_copy
+
+    if is_uri(path_or_id):  # copied to this node once
+        return local_copy(path_or_id)
     path = Path(path_or_id)
     if path.exists():
         return path
@@ -41,7 +45,16 @@ def _local(path_or_id: str) -> Path:
 
 def check_depth_model(path_or_id: str, flag: str = "--depth-model") -> None:
     """Before any work: a local path that does not exist is the user's mistake; a hub id that is
-    not in the local Hugging Face cache gets a warning (loading it needs the network)."""
+    not in the local Hugging Face cache gets a warning (loading it needs the network); a URI
+    must name files (empire.storage.local_copy)."""
+    from empire.storage import is_uri, local_copy
+
+    if is_uri(path_or_id):
+        try:
+            local_copy(path_or_id)
+        except FileNotFoundError as e:
+            raise UserError(f"{flag}: {e}") from None
+        return
 
     path = Path(path_or_id).expanduser()
     if path.exists():

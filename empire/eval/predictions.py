@@ -13,7 +13,6 @@ from typing import Iterator
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from empire.eval.motion import METRICS, constant_pose_baseline, sample_errors
 
@@ -67,17 +66,24 @@ def records_to_table(records: list[dict]) -> pa.Table:
     return pa.table(columns, schema=SCHEMA)
 
 
-def load_predictions(path: Path | str) -> Iterator[dict]:
-    """Rows of a predictions.parquet folder (or one of its files) with arrays in their shapes."""
-    path = Path(path)
-    files = [path] if path.is_file() else sorted(path.glob("*.parquet"))
+def load_predictions(path) -> Iterator[dict]:
+    """Rows of a predictions.parquet folder (a path, a filesystem URI or a Store) or of one of
+    its files, with arrays in their shapes."""
+    from empire.storage import Store, as_store, is_uri
+
+    if not isinstance(path, Store) and not is_uri(path) and Path(path).is_file():
+        store, files = as_store(Path(path).parent), [Path(path).name]
+    else:
+        store = as_store(path)
+        files = store.list("", ".parquet")
     if not files:
-        raise FileNotFoundError(f"no prediction files in {path} (expected {path}/*.parquet)")
+        raise FileNotFoundError(f"no prediction files in {store} (expected {store}/*.parquet)")
     for file in files:
-        version = (pq.read_schema(file).metadata or {}).get(b"empire_predictions_version", b"?").decode()
+        table = store.read_table(file)
+        version = (table.schema.metadata or {}).get(b"empire_predictions_version", b"?").decode()
         if version != str(PREDICTIONS_VERSION):
-            raise ValueError(f"{file} has predictions version {version}; this code reads {PREDICTIONS_VERSION}")
-        for row in pq.read_table(file).to_pylist():
+            raise ValueError(f"{store}/{file} has predictions version {version}; this code reads {PREDICTIONS_VERSION}")
+        for row in table.to_pylist():
             for name, shape in ARRAYS.items():
                 row[name] = np.asarray(row[name], bool if "valid" in name else np.float32).reshape(shape)
             for m in METRICS:

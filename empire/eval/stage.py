@@ -9,16 +9,15 @@ are still scored.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pyarrow as pa
 
 from empire.data.parts import outcomes, write_summary
-from empire.data.schema import predict_or_quarantine, write_table
+from empire.data.schema import predict_or_quarantine
 from empire.eval.motion import METRICS
 from empire.eval.predictions import ARRAYS, SCHEMA, STAGES, records_to_table, window_record
 from empire.inference import PlanThenAct, window_seed
+from empire.storage import as_store
 
 STAGE_SCHEMA = SCHEMA.append(pa.field("error", pa.string()))
 INPUT_COLUMNS = ["window_id", "split", "task", "image_jpeg", "fov", "depth_features", "depth_shape", "caption",
@@ -64,8 +63,8 @@ class PredictionWriter:
     with the protocol, the window ids scored per shard and the quarantine. Returns one small
     row per part."""
 
-    def __init__(self, out: str, protocol: dict):
-        self.out, self.protocol = Path(out), protocol
+    def __init__(self, out, protocol: dict):
+        self.out, self.protocol = as_store(out), protocol  # a folder or a filesystem URI
 
     def __call__(self, table: pa.Table) -> pa.Table:
         done = outcomes(table)
@@ -73,7 +72,7 @@ class PredictionWriter:
         if done.ok:
             files["predictions"] = f"predictions.parquet/part-{done.part}.parquet"
             scored = table.take(pa.array(done.ok, pa.int64())).select(SCHEMA.names).cast(SCHEMA)
-            write_table(scored, self.out / files["predictions"])
+            self.out.write_table(scored, files["predictions"])
         write_summary(self.out, {"part": done.part, "protocol": self.protocol, "files": files, "windows": done.windows,
                                  "quarantined": done.quarantined})
         return pa.table({"part": [done.part], "scored": [len(done.ok)], "quarantined": [len(done.quarantined)]})

@@ -111,12 +111,18 @@ class ManoModel:
 
 
 def find_mano_file(mano_dir: os.PathLike | str, side: str) -> Path:
-    """`MANO_<SIDE>.pkl` in `mano_dir` or its `mano/` subfolder (the smplx layout)."""
-    mano_dir = Path(mano_dir)
-    for candidate in (mano_dir / SIDE_FILES[side], mano_dir / "mano" / SIDE_FILES[side]):
+    """`MANO_<SIDE>.pkl` in `mano_dir` (a folder, or a filesystem URI copied to this node once:
+    empire.storage.local_copy) or its `mano/` subfolder (the smplx layout)."""
+    from empire.storage import local_copy
+
+    try:
+        folder = local_copy(mano_dir)
+    except FileNotFoundError:
+        folder = None
+    for candidate in ((folder / SIDE_FILES[side], folder / "mano" / SIDE_FILES[side]) if folder else ()):
         if candidate.exists():
             return candidate
-    raise ManoFileError(f"no {SIDE_FILES[side]} in {mano_dir} or {mano_dir / 'mano'}; pass the MANO model "
+    raise ManoFileError(f"no {SIDE_FILES[side]} in {mano_dir} or its mano/ folder; pass the MANO model "
                         f"folder as --mano-dir (or generate a stand-in: python -m empire.standins.mano)")
 
 

@@ -340,10 +340,13 @@ def save_actor(actor: Actor, out: Path | str, statistics: dict, config: dict | N
 
 
 def load_actor(path: Path | str, device: str | torch.device = "cpu") -> tuple[Actor, Normaliser]:
-    """An actor bundle -> (actor in eval mode, its normaliser). Needs nothing else."""
+    """An actor bundle (a folder or a filesystem URI) -> (actor in eval mode, its normaliser).
+    Needs nothing else."""
     from safetensors.torch import load_file
 
-    path = Path(path)
+    from empire.storage import local_copy
+
+    path = local_copy(path)
     meta = read_bundle_meta(path, "actor", BUNDLE_FORMAT, BUNDLE_VERSION)
     actor = Actor(build_dataclass(ActorConfig, meta["actor"], "actor"), meta["plan_dim"], meta["horizon"],
                   meta["action_dim"], meta.get("depth_dim", 0))

@@ -25,7 +25,9 @@ def planner_fingerprint(bundle: Path | str) -> str:
 
     A cache is only ever extended with plans of the same planner (the job refuses to mix).
     """
-    bundle = Path(bundle)
+    from empire.storage import local_copy
+
+    bundle = local_copy(bundle)
     digest = hashlib.sha256((bundle / "planner.json").read_bytes())
     for path in sorted(bundle.rglob("*.safetensors")):
         with open(path, "rb") as f:

@@ -127,8 +127,11 @@ class Planner(nn.Module):
         """Stage I's starting point: a PaliGemma checkpoint (hub id or folder) and new adapters."""
         from transformers import AutoTokenizer, PaliGemmaForConditionalGeneration
 
-        vlm = PaliGemmaForConditionalGeneration.from_pretrained(path_or_id, dtype=dtype)
-        tokenizer = AutoTokenizer.from_pretrained(path_or_id)
+        from empire.storage import is_uri, local_copy
+
+        local = local_copy(path_or_id) if is_uri(path_or_id) else path_or_id  # else a folder or a hub id
+        vlm = PaliGemmaForConditionalGeneration.from_pretrained(local, dtype=dtype)
+        tokenizer = AutoTokenizer.from_pretrained(local)
         if vlm.config.vision_config.image_size != cfg.image_size:
             raise ValueError(f"{path_or_id} takes {vlm.config.vision_config.image_size} px images; "
                              f"planner.image_size is {cfg.image_size}")
@@ -345,11 +348,14 @@ class Planner(nn.Module):
     @classmethod
     def from_pretrained(cls, path: Path | str, dtype: torch.dtype | None = None,
                         device: str | torch.device = "cpu") -> tuple[Planner, PlannerProcessor, dict]:
-        """A saved planner bundle -> (planner, processor, statistics). Needs nothing else."""
+        """A saved planner bundle (a folder or a filesystem URI) -> (planner, processor,
+        statistics). Needs nothing else."""
         from safetensors.torch import load_file
         from transformers import PaliGemmaForConditionalGeneration
 
-        path = Path(path)
+        from empire.storage import local_copy
+
+        path = local_copy(path)
         meta = read_bundle_meta(path, "planner", BUNDLE_FORMAT, BUNDLE_VERSION,
                                 "a PaliGemma base checkpoint loads with Planner.from_base")
         cfg = build_dataclass(PlannerConfig, meta["planner"], "planner")

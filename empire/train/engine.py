@@ -33,6 +33,7 @@ from empire.config import config_to_dict
 from empire.data.schema import decode_row
 from empire.device import device_and_dtype
 from empire.errors import UserError
+from empire.storage import RunFolder, pull, push
 from empire.tracking import mlflow_run, tracking_uri
 from empire.train.deepspeed import deepspeed_config
 
@@ -58,6 +59,7 @@ class Task:
     """What a stage supplies to the engine. Methods run on every worker unless they say not."""
 
     name = "task"  # also the Ray Train run name: OUT/ray/<name>/
+    remote: str | None = None  # a URI `--out` that OUT (the local copy) mirrors: empire.storage.RunFolder
 
     def __init__(self, cfg, out: Path):
         self.cfg, self.out = cfg, Path(out)
@@ -318,6 +320,9 @@ def train_loop_per_worker(loop: dict) -> None:
     engine.module.eval()
     with torch.no_grad():
         task.finish(engine, ctx)
+    if rank == 0 and task.remote:  # the bundle and eval.json, from whichever node rank 0 is on
+        folder = RunFolder(task.remote)
+        push(task.out, folder.store, folder.KEPT_APART)
     if tracking is not None:
         mlflow.end_run()
 
@@ -344,8 +349,11 @@ def export(task: Task, engine, rank: int, zero_stage: int) -> None:
 # --------------------------------------------------------------------------- the driver
 def storage_path(task: Task) -> str:
     """Where Ray Train keeps the run's checkpoints: `train.storage_path` (a shared folder or a
-    pyarrow filesystem URI such as `s3://bucket/prefix`, which every worker reaches), else OUT/ray."""
-    return task.cfg.train.storage_path or str(task.out / "ray")
+    pyarrow filesystem URI such as `s3://bucket/prefix`, which every worker reaches), else OUT/ray
+    (on the store itself when OUT is a URI)."""
+    if task.cfg.train.storage_path:
+        return task.cfg.train.storage_path
+    return RunFolder(task.remote).store.file_uri("ray") if task.remote else str(task.out / "ray")
 
 
 def latest_checkpoint(storage: str, name: str) -> str | None:
@@ -401,6 +409,9 @@ def fit(task: Task, datasets: dict, params: dict) -> str:
     # Before any work (an MLflow run included): workers that can never be placed would wait forever.
     require(job_demands(task.name, task.cfg), f"jobs/{task.name}.py")
     run_id = mlflow_run_id(task, params)
+    folder = RunFolder(task.remote) if task.remote else None
+    if folder:  # what the driver wrote (config, statistics, the MLflow run id), for a rerun on any node
+        push(task.out, folder.store, folder.KEPT_APART)
     storage = storage_path(task)
     resume = latest_checkpoint(storage, task.name)
     if resume:
@@ -421,4 +432,6 @@ def fit(task: Task, datasets: dict, params: dict) -> str:
     result = trainer.fit()
     if result.error:
         raise result.error
+    if folder:  # what rank 0 exported, wherever it ran
+        pull(folder.store, task.out, folder.KEPT_APART)
     return run_id

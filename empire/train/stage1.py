@@ -47,7 +47,9 @@ def target_lengths(files: list[str], base: str, limit: int, fs=None) -> dict:
     import pyarrow.parquet as pq
     from transformers import AutoTokenizer
 
-    tokenizer = AutoTokenizer.from_pretrained(base)
+    from empire.storage import is_uri, local_copy
+
+    tokenizer = AutoTokenizer.from_pretrained(local_copy(base) if is_uri(base) else base)
     plans = [p for f in files for p in pq.read_table(f, columns=["plan"], filesystem=fs).column("plan").to_pylist() if p]
     n = np.array([len(ids) for ids in tokenizer(plans, add_special_tokens=False)["input_ids"]]) if plans else np.zeros(0)
     return {"plans": len(plans), "generation_limit": limit, "over_limit": int((n > limit).sum()),
