@@ -216,14 +216,16 @@ def train_loop_per_worker(loop: dict) -> None:
 
     state = {"epoch": 0, "micro_batches_in_epoch": 0, "global_step": 0, "windows_seen": 0}
     checkpoint = ray.train.get_checkpoint()
-    resume = checkpoint.to_directory() if checkpoint else loop.get("resume_from")
-    if resume and "://" in resume:  # under a train.storage_path URI: fetched to this worker first
-        resume = ray.train.Checkpoint(resume).to_directory()
-    if resume:
-        engine.load_checkpoint(resume, tag=DS_TAG)
-        state = json.loads((Path(resume) / STATE_FILE).read_text())
+    if checkpoint is None and loop.get("resume_from"):
+        checkpoint = ray.train.Checkpoint(loop["resume_from"])  # a local path or a storage URI
+    if checkpoint:
+        # In place when local; under a URI fetched to a temporary folder that is removed after
+        # (to_directory() would leave a copy of every rank's ZeRO state in /tmp on each resume).
+        with checkpoint.as_directory() as resume:
+            engine.load_checkpoint(resume, tag=DS_TAG)
+            state = json.loads((Path(resume) / STATE_FILE).read_text())
         if rank == 0:
-            logger.info("resumed from %s at step %d", resume, state["global_step"])
+            logger.info("resumed from %s at step %d", checkpoint.path, state["global_step"])
     # Draws (noise, dropout, masking) differ between ranks and between resumptions.
     torch.manual_seed(train.seed + 1 + rank + 7919 * state["global_step"])
     task.setup(ctx, engine)
