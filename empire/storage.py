@@ -287,7 +287,8 @@ class RunFolder:
     and `push` uploads when it has something to keep. Ray Train's checkpoints do not pass
     through it: they go to OUT/ray on the store itself (empire.train.engine.storage_path)."""
 
-    KEPT_APART = ("ray", "mlflow.db")  # the checkpoints (on the store already); MLflow's local database
+    # The checkpoints (on the store already); MLflow's local database and artifact store.
+    KEPT_APART = ("ray", "mlflow.db", "mlartifacts")
 
     def __init__(self, where: str | os.PathLike):
         self.store = as_store(where)

@@ -36,7 +36,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
 from empire.cli import job_config, job_parser, start_ray  # noqa: E402
-from empire.cluster import DATA_STREAM_CPUS  # noqa: E402
+from empire.cluster import DATA_STREAM_CPUS, job_demands, require  # noqa: E402
 from empire.config import save_config  # noqa: E402
 from empire.errors import UserError, user_errors  # noqa: E402
 from empire.storage import RunFolder, Store, as_store, local_copy, location, num_rows  # noqa: E402
@@ -182,12 +182,13 @@ def stage2(cfg, dataset: Store | Path | str, planner: Path | str | None, out: Pa
     if task.check_finished_run():
         logger.info("Stage II already finished in %s", out)
         return json.loads((out / "eval.json").read_text())
-    # Written once the run is known to train: a finished run rerun with other settings keeps its files.
+    start_ray(log_to_driver=True)
+    require(job_demands("stage2", cfg), "jobs/stage2.py")  # resources the cluster lacks: refused before any work
+    # Written once the run is known to train: a finished or refused rerun keeps its files.
     save_config(cfg, out / "config.yaml")
     if fresh_statistics:
         stats_file.write_text(json.dumps(statistics, indent=2))
 
-    start_ray(log_to_driver=True)
     train_ds = ray.data.from_items(pairs, override_num_blocks=len(pairs)).map_batches(
         join_batch, fn_kwargs={"columns": WINDOW_COLUMNS, "with_hidden": cached_hidden}, batch_size=1,
         batch_format="numpy", num_cpus=DATA_STREAM_CPUS["stage2"])

@@ -6,8 +6,9 @@ its windows there (equal to the local build's), the annotation reads them from i
 annotated dataset there, the plan cache loads the planner bundle from it and writes its plans
 there (equal to the local cache's), Stage I trains into an --out in the bucket (its checkpoints
 under it), is killed after the first, and a rerun with no local trace of the first (another
-node) resumes from the bucket and leaves its bundle there; the evaluation loads that planner,
-an actor and the MANO folder from the bucket and writes its report there. Every job's run
+node) resumes from the bucket and leaves its bundle there; Stage II trains on the planner and
+plans in the bucket into an --out there; the evaluation loads that actor, the planner it names
+and the MANO folder from the bucket and writes its report there. Every job's run
 (params, metrics, artifacts) is on the tracking server, none in a local SQLite file."""
 
 import json
@@ -133,7 +134,7 @@ def test_models_are_copied_to_a_node_once_and_folders_sync(tmp_path, monkeypatch
 
 def test_the_jobs_use_the_bucket_and_the_tracking_server(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root,
                                                          mano_dir, depth_model, built_dataset, planner_bundle,
-                                                         plan_cache, actor_bundle):
+                                                         plan_cache):
     import shutil
     import signal
     import time
@@ -152,11 +153,11 @@ def test_the_jobs_use_the_bucket_and_the_tracking_server(tmp_path, monkeypatch, 
     # The recordings (the read tasks copy each, HDF5 and MP4, to local scratch to decode it) and the
     # models (each process that loads one copies it to its node once: empire.storage.local_copy).
     for local, key in ((synthetic_root, "egodex"), (mano_dir, "models/mano"), (depth_model, "models/depth"),
-                       (planner_bundle, "models/planner"), (actor_bundle, "models/actor")):
+                       (planner_bundle, "models/planner")):
         pafs.copy_files(str(local), f"{BUCKET}/{key}", source_filesystem=pafs.LocalFileSystem(),
                         destination_filesystem=fs)
     egodex, dataset, annotated = _uri(endpoint, "egodex"), _uri(endpoint, "dataset"), _uri(endpoint, "annotated")
-    mano, actor = _uri(endpoint, "models/mano"), _uri(endpoint, "models/actor")
+    mano, planner = _uri(endpoint, "models/mano"), _uri(endpoint, "models/planner")
     _run([sys.executable, str(REPO / "jobs" / "build_dataset.py"), "--config", "tiny", "--data-root",
           egodex, "--out", dataset, "--mano-dir", mano, "--depth-model", _uri(endpoint, "models/depth")], env)
     assert fs.get_file_info(f"{BUCKET}/dataset/manifest.json").type == pafs.FileType.File
@@ -183,7 +184,7 @@ def test_the_jobs_use_the_bucket_and_the_tracking_server(tmp_path, monkeypatch, 
 
     plans = _uri(endpoint, "plans")
     _run([sys.executable, str(REPO / "jobs" / "plan_cache.py"), "--config", "tiny", "--dataset", annotated,
-          "--planner", _uri(endpoint, "models/planner"), "--out", plans], env)
+          "--planner", planner, "--out", plans], env)
     remote = {p["window_id"]: p for p in load_plans(Store(plans))}
     local = {p["window_id"]: p for p in load_plans(plan_cache)}
     assert remote.keys() == local.keys() and remote
@@ -228,18 +229,29 @@ def test_the_jobs_use_the_bucket_and_the_tracking_server(tmp_path, monkeypatch, 
     assert trained.is_file("planner/vlm/model.safetensors") and trained.is_file("targets.json")
     assert f"planner: {trained.file_uri('planner')}" in log
 
-    # The evaluation: the bundles and the MANO folder from the bucket, the report into it.
+    # Stage II into the bucket, on the planner, its plan cache and MANO there.
+    stage2_out = _uri(endpoint, "stage2")
+    _run([sys.executable, str(REPO / "jobs" / "stage2.py"), "--config", "tiny", "--dataset", annotated, "--plans", plans,
+          "--planner", planner, "--mano-dir", mano, "--out", stage2_out, "stage2.max_steps=4",
+          "stage2.checkpoint_every_steps=2", "stage2.eval_every_steps=0", "stage2.log_every_steps=2",
+          "data.test_splits=[part1]"], env)
+    acted = Store(stage2_out)
+    assert acted.read_json("actor/actor.json")["planner"] == planner and acted.is_file("actor/actor.safetensors")
+    assert all(acted.is_file(f) for f in ("eval.json", "statistics.json", "coverage.json", "config.yaml"))
+    assert acted.is_file("ray/stage2/checkpoint_manager_snapshot.json")  # its checkpoints under OUT
+
+    # The evaluation of that actor (and of the planner its bundle names) from the bucket, the report into it.
     evaluation = _uri(endpoint, "evaluation")
     log = _run([sys.executable, str(REPO / "jobs" / "evaluate.py"), "--config", "tiny", "--dataset", annotated,
-                "--planner", _uri(endpoint, "models/planner"), "--actor", actor, "--mano-dir", mano, "--out",
-                evaluation, "eval.splits=[part1]", "eval.num_samples=2", "eval.renders=1"], env)
+                "--actor", _uri(endpoint, "stage2/actor"), "--mano-dir", mano, "--out", evaluation,
+                "eval.splits=[part1]", "eval.num_samples=2", "eval.renders=1"], env)
     report = Store(evaluation)
     metrics = report.read_json("metrics.json")
     assert metrics["num_windows"] > 0 and metrics["windows_in"] == metrics["num_windows"] + len(metrics["quarantined"])
     assert report.list("predictions.parquet", ".parquet") and report.list("parts", ".json")
     assert report.is_file("per_task.csv") and report.is_file("plots/per_task.png") and report.list("renders", ".png")
     copies = sorted(p.name for p in (tmp_path / "models").iterdir() if p.is_dir())
-    assert len(copies) == 5, copies  # mano, depth, the planner, the actor, the tiny base: each copied once
+    assert len(copies) == 5, copies  # mano, depth, the planner, the tiny base, the actor: each copied once
 
     # Every job's run is on the tracking server, with its metrics and artifacts.
     import mlflow
@@ -247,7 +259,7 @@ def test_the_jobs_use_the_bucket_and_the_tracking_server(tmp_path, monkeypatch, 
     client = mlflow.MlflowClient(tracking_uri=url)
     experiment = client.get_experiment_by_name("empire")
     found = {r.info.run_name: r for r in client.search_runs([experiment.experiment_id])}
-    assert {"build_dataset", "annotate", "plan_cache", "stage1", "evaluate"} <= set(found)
+    assert {"build_dataset", "annotate", "plan_cache", "stage1", "stage2", "evaluate"} <= set(found)
     runs = client.search_runs([experiment.experiment_id])
     assert sum(r.info.run_name == "stage1" for r in runs) == 1  # the rerun elsewhere continued the same run
     assert found["build_dataset"].data.metrics["windows_written"] == len(local_windows)
