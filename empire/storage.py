@@ -250,8 +250,9 @@ def pull(store: Store, folder: Path, exclude: tuple[str, ...] = ()) -> None:
 
 
 def push(folder: Path, store: Store, exclude: tuple[str, ...] = ()) -> None:
-    """Upload what `folder` holds (each file whole or not at all, streamed), except under the
-    top-level names `exclude`; a large file only when the store lacks it or holds another size."""
+    """Upload what `folder` holds to an object store (each file whole or not at all, streamed),
+    except under the top-level names `exclude`; a large file only when the store lacks it or
+    holds another size."""
     import shutil
 
     if store.local and Path(store.path()) == Path(folder).resolve():
@@ -261,9 +262,6 @@ def push(folder: Path, store: Store, exclude: tuple[str, ...] = ()) -> None:
     for local in sorted(p for p in folder.rglob("*") if p.is_file() and not p.name.endswith(".tmp")):
         rel, size = local.relative_to(folder).as_posix(), local.stat().st_size
         if rel.split("/")[0] in exclude or (size >= SMALL and there.get(rel) == size):
-            continue
-        if store.local:
-            store.write_bytes(rel, local.read_bytes())
             continue
         with open(local, "rb") as src, store.fs.open_output_stream(store.path(rel)) as dst:
             shutil.copyfileobj(src, dst, 1 << 24)  # the object appears when the upload completes
@@ -300,3 +298,13 @@ class RunFolder:
 
     def push(self) -> None:
         push(self.path, self.store, self.KEPT_APART)
+
+    def reachable(self, where: str) -> str:
+        """`where` as every node reaches it: a path under the local working copy (what the job
+        made there, the tiny preset's random base) is pushed and named by its URI; anything else,
+        or any path when OUT is local, as it is."""
+        local, copy = Path(where).resolve(), self.path.resolve()
+        if not self.remote or is_uri(where) or not local.is_relative_to(copy):
+            return where
+        self.push()
+        return self.store.file_uri(local.relative_to(copy).as_posix())

@@ -97,9 +97,10 @@ def check_inputs(cfg, dataset: Store, planner: str, actor: str, mano_dir: str) -
     if not (local_actor / "actor.json").exists():
         raise Refused(f"--actor {actor} is not an actor bundle (no actor.json); jobs/stage2.py writes OUT/actor")
     trained = json.loads((local_actor / "actor.json").read_text()).get("planner_fingerprint")
-    if trained and trained != planner_fingerprint(planner):
+    fingerprint = planner_fingerprint(local_planner)
+    if trained and trained != fingerprint:
         raise Refused(f"--actor {actor} was trained against planner {trained}, not --planner {planner} "
-                      f"({planner_fingerprint(planner)}); pass the planner it was trained with")
+                      f"({fingerprint}); pass the planner it was trained with")
     from empire.hands.mano import SIDE_FILES, find_mano_file
 
     try:

@@ -65,10 +65,7 @@ def stage1(cfg, dataset: Store | Path | str, out: Path | str, base: str | None =
                for f in files):
         raise UserError(f"the windows under {dataset} have no plans (not annotated): run jobs/annotate.py "
                         f"--dataset {dataset} --out ANNOTATED and train on ANNOTATED")
-    base = base_checkpoint(cfg, out, base)
-    if folder.remote and Path(base) == out / "base":  # the tiny preset's random base, for workers on any node
-        folder.push()
-        base = folder.store.file_uri("base")
+    base = folder.reachable(base_checkpoint(cfg, out, base))  # the tiny preset's random base, for any node
     statistics = dataset.read_json("statistics.json") if dataset.is_file("statistics.json") else {}
     task = Stage1Task(cfg, out, dataset, base, statistics, held_out_rows(dataset, cfg, cfg.stage1.eval_windows),
                       provenance)

@@ -102,10 +102,7 @@ def stage2(cfg, dataset: Store | Path | str, planner: Path | str | None, out: Pa
             raise Refused(f"stage2.condition=prefix with stage2.planner=trainable is the single-stage baseline: it "
                           f"trains the VLM from its base (--base or planner.pretrained), not from --planner {planner}; "
                           f"drop --planner, or set stage2.planner=frozen to condition on that planner's prefix")
-        base = base_checkpoint(cfg, out, base_vlm)
-        if folder.remote and Path(base) == out / "base":  # the tiny preset's random base, for workers on any node
-            folder.push()
-            base = folder.store.file_uri("base")
+        base = folder.reachable(base_checkpoint(cfg, out, base_vlm))  # the tiny preset's random base, for any node
         fingerprint, plan_dim = None, text_width(base, cfg.planner)
     else:
         if planner is None:

@@ -33,7 +33,7 @@ from empire.config import config_to_dict
 from empire.data.schema import decode_row
 from empire.device import device_and_dtype
 from empire.errors import UserError
-from empire.storage import RunFolder, pull, push
+from empire.storage import RunFolder, Store, push
 from empire.tracking import mlflow_run, tracking_uri
 from empire.train.deepspeed import deepspeed_config
 
@@ -322,9 +322,8 @@ def train_loop_per_worker(loop: dict) -> None:
     engine.module.eval()
     with torch.no_grad():
         task.finish(engine, ctx)
-    if rank == 0 and task.remote:  # the bundle and eval.json, from whichever node rank 0 is on
-        folder = RunFolder(task.remote)
-        push(task.out, folder.store, folder.KEPT_APART)
+    if rank == 0 and task.remote:  # the bundle and eval.json, from whichever node rank 0 is on (OUT is
+        push(task.out, Store(task.remote), RunFolder.KEPT_APART)  # the driver's working-copy path there too)
     if tracking is not None:
         mlflow.end_run()
 
@@ -355,7 +354,7 @@ def storage_path(task: Task) -> str:
     (on the store itself when OUT is a URI)."""
     if task.cfg.train.storage_path:
         return task.cfg.train.storage_path
-    return RunFolder(task.remote).store.file_uri("ray") if task.remote else str(task.out / "ray")
+    return Store(task.remote).file_uri("ray") if task.remote else str(task.out / "ray")
 
 
 def latest_checkpoint(storage: str, name: str) -> str | None:
@@ -413,7 +412,7 @@ def fit(task: Task, datasets: dict, params: dict) -> str:
     run_id = mlflow_run_id(task, params)
     folder = RunFolder(task.remote) if task.remote else None
     if folder:  # what the driver wrote (config, statistics, the MLflow run id), for a rerun on any node
-        push(task.out, folder.store, folder.KEPT_APART)
+        folder.push()
     storage = storage_path(task)
     resume = latest_checkpoint(storage, task.name)
     if resume:
@@ -435,5 +434,5 @@ def fit(task: Task, datasets: dict, params: dict) -> str:
     if result.error:
         raise result.error
     if folder:  # what rank 0 exported, wherever it ran
-        pull(folder.store, task.out, folder.KEPT_APART)
+        folder.pull()
     return run_id
