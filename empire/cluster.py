@@ -71,6 +71,20 @@ def job_demands(job: str, cfg) -> list[Demand]:
         stage = getattr(cfg, job)
         stream = [] if stage.cache_shard else [Demand(f"{job}'s data stream", 1, DATA_STREAM_CPUS[job])]
         return [Demand.of(stage.resources, f"{job}.resources"), *stream]
+    if job == "annotate" and cfg.annotate.backend in ("vllm", "ray_http"):
+        # Three Ray Data LLM processors at once (empire.annotate.chain), one per step, and the
+        # tasks that read the frames in place of the annotation pool.
+        from empire.annotate.backends import HTTP_CLIENT_CPUS
+
+        a = cfg.annotate
+        if a.backend == "vllm":
+            per_step = [Demand(f"the {s} step's vLLM engines", a.vllm_engines, 1.0, 1.0, ("annotate.vllm_engines", "", ""))
+                        for s in ("caption", "plan", "consistency")]
+        else:
+            per_step = [Demand(f"the {s} step's HTTP clients", a.max_concurrency, HTTP_CLIENT_CPUS, 0,
+                               ("annotate.max_concurrency", "", "")) for s in ("caption", "plan", "consistency")]
+        return [Demand("the read tasks", 1, READ_CPUS),
+                Demand("the frame tasks", 1, a.resources.cpus, 0, ("", "annotate.resources.cpus", "")), *per_step]
     if job in ("plan_cache", "evaluate", "annotate"):
         section = "eval" if job == "evaluate" else job
         return [Demand.of(getattr(cfg, section).resources, f"{section}.resources"),

@@ -11,8 +11,8 @@ once) -> parts written by the workers, annotate.part_windows windows each:
   OUT/annotations/part-<id>.parquet   every window's answers, status and reject reason
   OUT/windows/<split>/part-<id>.parquet  the dataset's rows with caption and plan, CONSISTENT only
   OUT/parts/<id>.json                  the part's summary, which marks its windows done
-The vllm and ray_http backends are Ray Data LLM processors, pipelines of their own: the driver
-runs them part by part, written the same way. At the end OUT/manifest.json (reconciled by
+The vllm and ray_http backends are Ray Data LLM processors: the three steps become three
+processors in the same execution, in place of the pool (empire.annotate.chain). At the end OUT/manifest.json (reconciled by
 window id), OUT/statistics.json (copied), OUT/config.yaml, and the counts in MLflow. A rerun
 leaves out every window a summary holds: a killed job resumes, each window once.
 """
@@ -29,24 +29,20 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from empire.annotate.stage import (  # noqa: E402
-    ANNOTATION_FILES,
-    WINDOW_FILES,
-    AnnotateStage,
-    AnnotationWriter,
-    write_annotation_part,
-)
+from empire.annotate.backends import make_backend  # noqa: E402
+from empire.annotate.chain import annotate_with_processors  # noqa: E402
+from empire.annotate.stage import ANNOTATION_FILES, WINDOW_FILES, AnnotateStage, AnnotationWriter  # noqa: E402
 from empire.cli import job_config, job_parser, start_ray  # noqa: E402
 from empire.cluster import READ_CPUS, actor_pool, job_demands, require  # noqa: E402
 from empire.config import config_to_dict, config_yaml  # noqa: E402
-from empire.data.parts import read_parts, read_shards, shard_stream, shards_to_do, source_of  # noqa: E402
+from empire.data.parts import read_parts, shard_stream, shards_to_do, source_of  # noqa: E402
 from empire.errors import UserError, user_errors  # noqa: E402
 from empire.storage import Store, as_store, run_folder  # noqa: E402
 from empire.provenance import config_with_assets, dataset_provenance  # noqa: E402
 from empire.tracking import mlflow_run  # noqa: E402
 
 logger = logging.getLogger("empire.annotate")
-PROCESSOR_BACKENDS = ("vllm", "ray_http")  # Ray Data pipelines themselves
+PROCESSOR_BACKENDS = ("vllm", "ray_http")  # Ray Data LLM processors, chained into the dataset
 
 
 def _stream(shards: list[str], skip: set[str], cfg, out: Store, data_root: str | None):
@@ -55,28 +51,16 @@ def _stream(shards: list[str], skip: set[str], cfg, out: Store, data_root: str |
 
     resources = cfg.annotate.resources
     ds = shard_stream(shards, None, skip, READ_CPUS)
-    ds = ds.map_batches(AnnotateStage, fn_constructor_kwargs={"cfg": cfg, "data_root": data_root},
-                        batch_size=cfg.annotate.batch_size, compute=actor_pool(resources.workers, resources.max_workers),
-                        num_cpus=resources.cpus, num_gpus=resources.gpus, batch_format="pyarrow")
+    if cfg.annotate.backend in PROCESSOR_BACKENDS:  # the three steps as processors in this dataset
+        ds = annotate_with_processors(ds, make_backend(cfg), cfg, data_root, resources.cpus)
+    else:
+        ds = ds.map_batches(AnnotateStage, fn_constructor_kwargs={"cfg": cfg, "data_root": data_root},
+                            batch_size=cfg.annotate.batch_size,
+                            compute=actor_pool(resources.workers, resources.max_workers),
+                            num_cpus=resources.cpus, num_gpus=resources.gpus, batch_format="pyarrow")
     ds = ds.map_batches(AnnotationWriter, fn_constructor_kwargs={"out": out}, batch_size=cfg.annotate.part_windows,
                         compute=ray.data.ActorPoolStrategy(size=1), num_cpus=0, batch_format="pyarrow")
     yield from ds.iter_rows()
-
-
-def _part_by_part(shards: list[str], skip: set[str], cfg, out: Store, data_root: str | None):
-    """The processor backends: the driver feeds them part_windows windows at a time (each call
-    runs the processor's own Ray Data execution); yields what `_stream` yields."""
-    import pyarrow as pa
-
-    stage = AnnotateStage(cfg, data_root)
-    step = cfg.annotate.part_windows
-    for shard in shards:
-        table = read_shards(pa.table({"path": [shard]}), None, sorted(skip))
-        for start in range(0, table.num_rows, step):
-            summary = write_annotation_part(out, stage(table.slice(start, step)))
-            status = summary["status"]
-            yield {"part": summary["part"], "windows": sum(status.values()), "consistent": status.get("consistent", 0),
-                   "rejected": status.get("rejected", 0)}
 
 
 def annotate(cfg, dataset: Store | Path | str, out: Store | Path | str, data_root: Path | str | None = None) -> dict:
@@ -102,14 +86,10 @@ def annotate(cfg, dataset: Store | Path | str, out: Store | Path | str, data_roo
                 sum(windows_in.values()) - remaining, remaining)
     if todo:
         root = str(data_root) if data_root is not None else None
-        if cfg.annotate.backend in PROCESSOR_BACKENDS:
-            parts_made = _part_by_part(todo, skip, cfg, out, root)
-        else:
-            start_ray(progress_bars=True)
-            require(job_demands("annotate", cfg), "jobs/annotate.py")
-            parts_made = _stream(todo, skip, cfg, out, root)
+        start_ray(progress_bars=True)
+        require(job_demands("annotate", cfg), "jobs/annotate.py")
         started, annotated = time.time(), 0
-        for part in parts_made:
+        for part in _stream(todo, skip, cfg, out, root):
             annotated += int(part["windows"])
             logger.info("part %s written: %d windows annotated, %d consistent, %d rejected (%d/%d, %.0f s)",
                         part["part"], part["windows"], part["consistent"], part["rejected"], annotated, remaining,

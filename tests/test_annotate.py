@@ -2,6 +2,7 @@
 
 import json
 import re
+from collections import Counter
 import subprocess
 import sys
 
@@ -247,14 +248,106 @@ def test_openai_backend_against_a_real_server(tmp_path, built_dataset, tiny_qwen
     assert "unreachable after 2 tries" in records[0]["reject_reason"]
 
 
-def test_ray_data_http_backend_against_the_same_server(tmp_path, built_dataset, tiny_qwen, openai_server):
-    """The Ray Data LLM path (`ray_http`: Ray Data's HTTP processor); `vllm` differs only in its engine."""
-    llm = tiny_qwen[1]
+class ScriptedChat:
+    """A real OpenAI-compatible chat server on loopback whose answers are a fixed function of
+    the request, standing in for a VLM that gives valid answers (the tiny random Qwen models give
+    none, so their windows all stop at the caption). By a hash of the request: about one caption
+    in five and one plan in three fail their format check, a quarter of the pairs are labelled
+    INCONSISTENT, and the first request of every fourth caption is answered 503 (retried by the
+    clients). It counts the requests of each step."""
+
+    def __init__(self):
+        import threading
+        from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+        self.counts, self.seen, self.lock = {"caption": 0, "plan": 0, "label": 0, "503": 0}, set(), threading.Lock()
+        chat = self
+
+        class Handler(BaseHTTPRequestHandler):
+            def log_message(self, *args):
+                pass
+
+            def do_POST(self):
+                request = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+                status, answer = chat.answer(request["messages"][0]["content"])
+                body = json.dumps({"choices": [{"index": 0, "message": {"role": "assistant", "content": answer}}]}
+                                  if status == 200 else {"error": "busy"}).encode()
+                self.send_response(status)
+                self.send_header("Content-Type", "application/json")
+                self.send_header("Content-Length", str(len(body)))
+                self.end_headers()
+                self.wfile.write(body)
+
+        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
+        self.thread.start()
+        self.url = f"http://127.0.0.1:{self.server.server_address[1]}/v1"
+
+    def answer(self, content) -> tuple[int, str]:
+        import hashlib
+
+        parts = [{"type": "text", "text": content}] if isinstance(content, str) else content
+        text = next(p["text"] for p in parts if p.get("type") == "text")
+        images = [p["image_url"]["url"] for p in parts if p.get("type") == "image_url"]
+        h = int(hashlib.sha256(json.dumps([text, images]).encode()).hexdigest(), 16)
+        step = ("caption" if text == prompts.caption_prompt() else
+                "label" if not images else "plan")
+        with self.lock:
+            if step == "caption" and h % 4 == 3 and h not in self.seen:
+                self.seen.add(h)
+                self.counts["503"] += 1
+                return 503, ""
+            self.counts[step] += 1
+        if step == "caption":
+            return 200, "The hands move." if h % 5 == 0 else f"Left hand: None. Right hand: Pick up cube {h % 7}."
+        if step == "plan":
+            return 200, "1. Reach." if h % 3 == 0 else GOOD_PLAN
+        return 200, "INCONSISTENT" if h % 4 == 0 else "CONSISTENT"
+
+
+@pytest.fixture
+def scripted_chat():
+    chat = ScriptedChat()
+    yield chat
+    chat.server.shutdown()
+
+
+def test_ray_data_llm_chain_is_one_execution_equal_to_the_openai_backend_and_resumes(tmp_path, built_dataset,
+                                                                                     scripted_chat):
+    """`ray_http` (Ray Data's HTTP processor; `vllm` differs only in the processor's engine): the
+    three steps as processors in the job's one execution, killed after its first part and rerun.
+    Every window is annotated once, and every record equals the `openai` backend's on the same
+    server (asked once per step, as the chain asks)."""
+    common = [f"annotate.openai_base_url={scripted_chat.url}", "annotate.caption_model=vl",
+              "annotate.consistency_model=llm", "annotate.frame_width=64", "annotate.max_retries=0"]
+    _annotate(built_dataset, tmp_path / "openai", "annotate.backend=openai", *common)
+    expected = read_annotations(tmp_path / "openai" / "annotations")
+    statuses = Counter(r["status"] if r["status"] != "rejected" else r["reject_reason"].split(":")[0]
+                       for r in expected.values())
+    assert set(statuses) == {"consistent", "inconsistent", "caption", "plan"}, statuses  # every path is taken
+
     out = tmp_path / "ray_http"
-    _annotate(built_dataset, out, "annotate.backend=ray_http", f"annotate.openai_base_url={openai_server}",
-              f"annotate.caption_model={llm}", f"annotate.consistency_model={llm}", "annotate.max_new_tokens=16",
-              "annotate.frame_width=64", "annotate.max_concurrency=1")
-    manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["counts"]["annotated"] == manifest["counts"]["windows_in"] > 0
-    records = read_annotations(out / "annotations")
-    assert all(r["status"] == "rejected" and r["caption_raw"] and r["attempts"] == 3 for r in records.values())
+    cmd = [sys.executable, str(REPO / "jobs" / "annotate.py"), "--config", "tiny", "--dataset", str(built_dataset),
+           "--out", str(out), "annotate.backend=ray_http", "annotate.max_concurrency=1", "annotate.batch_size=1",
+           "annotate.part_windows=2", *common]
+    before = kill_after_first_part(cmd, out, "manifest.json")
+    scripted_chat.counts.update(caption=0, plan=0, label=0)
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
+    assert done.returncode == 0, done.stderr[-3000:]
+    n, done_before = len(expected), windows_in_parts(before)
+    assert 0 < done_before < n
+    assert f"{n} windows, {done_before} already annotated, {n - done_before} to go" in done.stderr
+    assert {p: p.stat().st_mtime_ns for p in before} == before  # finished parts are not redone
+    ids = [w for p in out.glob("annotations/*.parquet") for w in pq.read_table(p).column("window_id").to_pylist()]
+    assert len(ids) == len(set(ids)) == n
+    assert read_annotations(out / "annotations") == expected
+    assert json.loads((out / "manifest.json").read_text())["counts"]["consistent"] == statuses["consistent"]
+    assert {w["window_id"] for w in load_windows(out, columns=["window_id"])} == \
+        {w for w, r in expected.items() if r["status"] == "consistent"}
+    # The rerun asked only for its own windows, and a decided window asked nothing more.
+    rest = [r for w, r in expected.items() if w not in {i for p in before for v in json.loads(p.read_text())[
+        "windows"].values() for i in v}]
+    assert scripted_chat.counts["caption"] == len(rest)
+    assert scripted_chat.counts["plan"] == sum(r["caption"] != "" for r in rest)
+    assert scripted_chat.counts["label"] == sum(r["plan"] != "" for r in rest)
+    assert scripted_chat.counts["503"] > 0  # retried by both clients

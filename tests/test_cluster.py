@@ -68,10 +68,7 @@ def check_command(command: str, nodes: list[dict]) -> str:
     config = args[args.index("--config") + 1]
     overrides = [a for a in args if "=" in a and not a.startswith("-")]
     cfg = load_config(config, overrides)
-    if job == "annotate":  # one GPU per vLLM engine
-        assert cfg.annotate.vllm_engines <= sum(n.get("GPU", 0) for n in nodes)
-    else:
-        assert misfits(job_demands(job, cfg), nodes) == [], (job, misfits(job_demands(job, cfg), nodes))
+    assert misfits(job_demands(job, cfg), nodes) == [], (job, misfits(job_demands(job, cfg), nodes))
     return job
 
 

@@ -9,7 +9,7 @@ spec:
   clusterSelector:
     ray.io/cluster: empire         # cluster/kuberay/raycluster.yaml
   entrypoint: >-
-    python jobs/annotate.py --config paper --dataset /data/empire651k --out /data/empire651k-annotated annotate.backend=vllm annotate.vllm_engines=8 annotate.caption_model=/models/Qwen2.5-VL-7B-Instruct annotate.consistency_model=/models/Qwen3-30B-A3B-Instruct-2507
+    python jobs/annotate.py --config paper --dataset /data/empire651k --out /data/empire651k-annotated annotate.backend=vllm annotate.vllm_engines=5 annotate.caption_model=/models/Qwen2.5-VL-7B-Instruct annotate.consistency_model=/models/Qwen3-30B-A3B-Instruct-2507
   runtimeEnvYAML: |
     working_dir: /app
     env_vars:

@@ -20,11 +20,12 @@ the answers and retries. Implemented here:
   a timeout per request and retries with backoff on connection errors, 429 and 5xx. A request
   that still fails comes back as an exception, which the pipeline records as the reason.
 
-- `vllm` and `ray_http`: Ray Data LLM processors, for batch throughput on a cluster. `vllm`
-  runs vLLM engines in Ray actors (`annotate.vllm_engines` of them; GPU clusters, needs vllm);
+- `vllm` and `ray_http`: Ray Data LLM processors, for batch throughput on a cluster, one per
+  step, chained into the job's streaming execution by `empire.annotate.chain`. `vllm` runs vLLM
+  engines in Ray actors (`annotate.vllm_engines` per step; GPU clusters, needs vllm);
   `ray_http` sends the same requests to an OpenAI-compatible endpoint through Ray Data's HTTP
-  processor. Both take the requests of one call as a Ray dataset. The `vllm` variant is not
-  exercised by the CPU tests (no vllm there); `ray_http` is, against `transformers serve`.
+  processor. The `vllm` variant is not exercised by the CPU tests (no vllm there); `ray_http`
+  is, through the same chain.
 """
 
 from __future__ import annotations
@@ -36,6 +37,24 @@ from pathlib import Path
 import numpy as np
 
 from empire.images import encode_jpeg
+
+
+# The CPUs reserved by each HTTP client actor of the `ray_http` processors (waiting on sockets).
+HTTP_CLIENT_CPUS = 0.1
+# The `__inference_error__` of a row that a processor passes through without a request.
+SKIPPED = "skipped: the window was already decided"
+
+
+def image_urls(frames: list[np.ndarray]) -> list[str]:
+    """Frames as the JPEG data URLs of a chat request."""
+    import base64
+
+    return ["data:image/jpeg;base64," + base64.b64encode(encode_jpeg(f, 85)).decode() for f in frames]
+
+
+def with_images(urls: list[str], text: str) -> list[dict]:
+    """A user turn's content: the images, then the text."""
+    return [*({"type": "image_url", "image_url": {"url": u}} for u in urls), {"type": "text", "text": text}]
 
 
 @dataclass
@@ -208,11 +227,7 @@ class OpenAIBackend:
 
     @staticmethod
     def _with_frames(clip: Clip, text: str) -> list[dict]:
-        import base64
-
-        images = [{"type": "image_url", "image_url": {
-            "url": "data:image/jpeg;base64," + base64.b64encode(encode_jpeg(f, 85)).decode()}} for f in clip.frames]
-        return [*images, {"type": "text", "text": text}]
+        return with_images(image_urls(clip.frames), text)
 
     def caption(self, clips: list[Clip], prompt: str) -> list:
         return self.plan(clips, [prompt] * len(clips))
@@ -226,24 +241,47 @@ class OpenAIBackend:
 
 
 class RayLLMBackend:
+    """The `vllm` and `ray_http` backends: Ray Data LLM processors, one per step, that
+    `empire.annotate.chain` chains into the job's one streaming execution (they are Ray Data
+    pipelines themselves, so they cannot be called from inside a stage as the others are)."""
+
     needs_frames = True
 
     def __init__(self, kind: str, base_url: str, caption_model: str, consistency_model: str, api_key: str = "",
-                 concurrency: int = 1, batch_size: int = 16, retries: int = 3, max_new_tokens: int = 256):
+                 concurrency: int = 1, batch_size: int = 16, retries: int = 3, max_new_tokens: int = 256,
+                 client_cpus: float = HTTP_CLIENT_CPUS):
         if kind not in ("vllm", "ray_http"):
             raise ValueError(f"unknown Ray Data LLM backend {kind!r}")
         self.name, self.kind = kind, kind
         self.url = base_url.rstrip("/") + "/chat/completions"
         self.caption_model, self.consistency_model, self.api_key = caption_model, consistency_model, api_key
         self.concurrency, self.batch_size, self.retries = concurrency, batch_size, retries
-        self.max_new_tokens = max_new_tokens
+        self.max_new_tokens, self.client_cpus = max_new_tokens, client_cpus
 
     @property
     def model_ids(self) -> dict[str, str]:
         return {"caption": self.caption_model, "plan": self.caption_model, "consistency": self.consistency_model}
 
-    def _processor(self, model: str, max_tokens: int):
+    def step_model(self, step: str) -> tuple[str, int]:
+        """(model, max new tokens) of a step: the VLM captions and plans, the text model labels."""
+        return (self.consistency_model, 8) if step == "label" else (self.caption_model, self.max_new_tokens)
+
+    def processor(self, step: str, messages, postprocess, map_cpus: float = 1.0):
+        """The Ray Data LLM processor of `step`. `messages(row)` is the row's chat messages, or
+        None for a row that asks nothing; `postprocess(row, answer, error)` makes the output row;
+        its pre- and postprocess tasks take `map_cpus` each (Ray's default of 1 would wait for
+        the read tasks to finish on a small node, and nothing would stream)."""
         from ray.data.llm import HttpRequestProcessorConfig, build_processor, vLLMEngineProcessorConfig
+
+        model, max_tokens = self.step_model(step)
+        maps = {"preprocess_map_kwargs": {"num_cpus": map_cpus}, "postprocess_map_kwargs": {"num_cpus": map_cpus}}
+
+        def request(row: dict, body: dict) -> dict:
+            chat = messages(row)
+            if chat is None:  # Ray Data LLM passes a row with __inference_error__ set through every stage untouched
+                return {"__inference_error__": SKIPPED}
+            # Set on every row: a row without it would read as None, which the stages take for an error.
+            return {**body(chat), "__inference_error__": ""}
 
         if self.kind == "vllm":
             config = vLLMEngineProcessorConfig(model_source=model, batch_size=self.batch_size,
@@ -251,40 +289,28 @@ class RayLLMBackend:
                                                should_continue_on_error=True)
             return build_processor(
                 config,
-                preprocess=lambda row: {"idx": row["idx"], "messages": json.loads(row["messages"]),
-                                        "sampling_params": {"temperature": 0.0, "max_tokens": max_tokens}},
-                postprocess=lambda row: {"idx": row["idx"], "answer": row.get("generated_text") or ""})
+                preprocess=lambda row: request(row, lambda chat: {
+                    "messages": chat, "sampling_params": {"temperature": 0.0, "max_tokens": max_tokens}}),
+                postprocess=lambda row: postprocess(row, row.get("generated_text") or "", ""), **maps)
         headers = {"Content-Type": "application/json"}
         if self.api_key:
             headers["Authorization"] = f"Bearer {self.api_key}"
         config = HttpRequestProcessorConfig(url=self.url, headers=headers, concurrency=self.concurrency,
-                                            batch_size=self.batch_size, max_retries=self.retries)
+                                            batch_size=self.batch_size, max_retries=self.retries,
+                                            http_request_stage={"num_cpus": self.client_cpus})
+
+        def answer(row: dict):
+            response = row["http_response"]
+            try:
+                return postprocess(row, response["choices"][0]["message"]["content"] or "", "")
+            except (KeyError, IndexError, TypeError):  # an error body (HTTP 4xx/5xx that is not retried)
+                return postprocess(row, "", f"{self.url} answered {json.dumps(response)[:200]}")
+
         return build_processor(
             config,
-            preprocess=lambda row: {"idx": row["idx"], "payload": {
-                "model": model, "messages": json.loads(row["messages"]), "max_tokens": max_tokens, "temperature": 0.0}},
-            postprocess=lambda row: {"idx": row["idx"],
-                                     "answer": row["http_response"]["choices"][0]["message"]["content"] or ""})
-
-    def _run(self, model: str, contents: list, max_tokens: int) -> list:
-        import ray
-
-        if not ray.is_initialized():
-            ray.init(log_to_driver=False)
-        items = [{"idx": i, "messages": json.dumps([{"role": "user", "content": c}])} for i, c in enumerate(contents)]
-        rows = self._processor(model, max_tokens)(ray.data.from_items(items)).take_all()
-        answers = {int(r["idx"]): r["answer"] for r in rows}
-        return [answers.get(i, RuntimeError("no answer from the Ray Data LLM processor")) for i in range(len(contents))]
-
-    def caption(self, clips: list[Clip], prompt: str) -> list:
-        return self.plan(clips, [prompt] * len(clips))
-
-    def plan(self, clips: list[Clip], prompts: list[str]) -> list:
-        contents = [OpenAIBackend._with_frames(c, p) for c, p in zip(clips, prompts)]
-        return self._run(self.caption_model, contents, self.max_new_tokens)
-
-    def consistency(self, window_ids: list[str], prompts: list[str]) -> list:
-        return self._run(self.consistency_model, list(prompts), 8)
+            preprocess=lambda row: request(row, lambda chat: {"payload": {
+                "model": model, "messages": chat, "max_tokens": max_tokens, "temperature": 0.0}}),
+            postprocess=answer, **maps)
 
 
 BACKENDS = ("sidecar", "transformers", "openai", "vllm", "ray_http")

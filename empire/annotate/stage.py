@@ -1,6 +1,6 @@
 """The annotation job's stages (no Ray here): `jobs/annotate.py` composes them into one
-streaming Ray Data execution, or, for the backends that are Ray Data pipelines themselves
-(vllm, ray_http), calls them part by part from the driver.
+streaming Ray Data execution. For the backends that are Ray Data LLM processors (vllm,
+ray_http), `empire.annotate.chain` takes AnnotateStage's place.
 
     window shard rows --AnnotateStage--> + caption, plan, label, status --AnnotationWriter-->
     OUT/annotations/part-<id>.parquet + OUT/windows/<split>/part-<id>.parquet + OUT/parts/<id>.json
@@ -46,11 +46,46 @@ def clip_frames(rec, window: dict, cfg) -> list:
     return frames
 
 
+def window_frames(windows: list[dict], cfg, data_root: str | None) -> tuple[dict[str, list], dict[str, str]]:
+    """(window id -> frames, window id -> why its frames could not be read) for window rows
+    with CLIP_COLUMNS; each recording is opened (and staged from a store) once."""
+    frames: dict[str, list] = {w["window_id"]: [] for w in windows}
+    unreadable: dict[str, str] = {}
+    by_recording: dict[str, list[dict]] = {}
+    for w in windows:
+        by_recording.setdefault(w["recording"], []).append(w)
+    for recording, group in by_recording.items():
+        try:
+            with staged_recording(data_root, recording) as (_, path), read_recording(path) as rec:
+                for w in group:
+                    try:
+                        frames[w["window_id"]] = clip_frames(rec, w, cfg)
+                    except Exception as e:  # noqa: BLE001 - the window is rejected with its reason
+                        unreadable[w["window_id"]] = f"{type(e).__name__}: {e}"
+        except Exception as e:  # noqa: BLE001 - the recording's windows are rejected with the reason
+            unreadable.update({w["window_id"]: f"{type(e).__name__}: {e}" for w in group
+                               if w["window_id"] not in unreadable})
+    return frames, unreadable
+
+
+def with_annotations(table: pa.Table, records: list[dict]) -> pa.Table:
+    """Window rows with their records' columns (ANNOTATION_SCHEMA; `caption` and `plan` replaced),
+    records in the rows' order."""
+    annotations = pa.Table.from_pylist(records, schema=ANNOTATION_SCHEMA)
+    for name in ANNOTATION_SCHEMA.names[1:]:  # window_id is the table's own
+        column = annotations.column(name)
+        if name in table.column_names:
+            table = table.set_column(table.schema.get_field_index(name), name, column)
+        else:
+            table = table.append_column(name, column)
+    return table
+
+
 class AnnotateStage:
     """A Ray Data actor (or a plain callable): window rows (pyarrow) -> the same rows with the
-    annotation's columns (ANNOTATION_SCHEMA; `caption` and `plan` replaced). The backend, and so
-    its models, is made once per actor. A window whose frames cannot be read is rejected with
-    the reason (`frames: ...`), the others are still annotated."""
+    annotation's columns (`with_annotations`). The backend, and so its models, is made once per
+    actor. A window whose frames cannot be read is rejected with the reason (`frames: ...`),
+    the others are still annotated."""
 
     def __init__(self, cfg, data_root: str | None, backend=None):
         self.cfg, self.data_root = cfg, data_root
@@ -61,31 +96,11 @@ class AnnotateStage:
         frames: dict[str, list] = {w["window_id"]: [] for w in windows}
         unreadable: dict[str, str] = {}
         if self.backend.needs_frames:
-            by_recording: dict[str, list[dict]] = {}
-            for w in windows:
-                by_recording.setdefault(w["recording"], []).append(w)
-            for recording, group in by_recording.items():  # each recording opened (and staged) once
-                try:
-                    with staged_recording(self.data_root, recording) as (_, path), read_recording(path) as rec:
-                        for w in group:
-                            try:
-                                frames[w["window_id"]] = clip_frames(rec, w, self.cfg)
-                            except Exception as e:  # noqa: BLE001 - the window is rejected with its reason
-                                unreadable[w["window_id"]] = f"{type(e).__name__}: {e}"
-                except Exception as e:  # noqa: BLE001 - the recording's windows are rejected with the reason
-                    unreadable.update({w["window_id"]: f"{type(e).__name__}: {e}" for w in group
-                                       if w["window_id"] not in unreadable})
+            frames, unreadable = window_frames(windows, self.cfg, self.data_root)
         clips = [Clip(w["window_id"], frames[w["window_id"]]) for w in windows]
         records = annotate_clips(self.backend, clips, self.cfg.annotate.max_retries, self.cfg.annotate.prompt_version,
                                  unreadable)
-        annotations = pa.Table.from_pylist(records, schema=ANNOTATION_SCHEMA)
-        for name in ANNOTATION_SCHEMA.names[1:]:  # window_id is the table's own
-            column = annotations.column(name)
-            if name in table.column_names:
-                table = table.set_column(table.schema.get_field_index(name), name, column)
-            else:
-                table = table.append_column(name, column)
-        return table
+        return with_annotations(table, records)
 
 
 def write_annotation_part(out: Store | Path | str, table: pa.Table) -> dict:

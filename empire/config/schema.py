@@ -395,7 +395,8 @@ class AnnotateConfig:
     # Windows per written part: a killed run loses at most the parts in flight.
     part_windows: int = 256
     # The annotation actors of the streaming execution (sidecar, transformers, openai backends):
-    # each holds the backend (its models loaded once). vllm / ray_http run their own processors.
+    # each holds the backend (its models loaded once). vllm / ray_http: only `cpus` applies, to
+    # the tasks that read the frames (their engines are per step: vllm_engines, max_concurrency).
     resources: Resources = field(default_factory=lambda: Resources(workers=1, cpus=1.0, gpus=0.0))
 
 
