@@ -10,7 +10,12 @@ On the same synthetic recordings (tiny preset unless overridden), in one run, it
    its share of the recordings with its own actor pools (and model loads), emulated by building
    growing subsets into one folder;
 4. the driver's peak memory (RSS, a fresh process each) for a quarter of the recordings and all;
-5. throughput with 1 vs 2 MANO-fit actors.
+5. throughput with 1 vs 2 MANO-fit actors;
+6. a build whose one part is larger than the object store (Ray's minimum, 75 MiB): a fresh
+   process and local Ray, depth features made large (`--spill-recordings` recordings, a depth
+   encoder of 512 features on a 32 x 32 grid: 1 MiB a window), every window in one part, so
+   the part's blocks cannot all sit in the store at once. It must finish with every window,
+   the store spilling to disk; prints what Ray spilled and restored.
 Prints each time and the ratios (streaming / compute alone: target <= 1.2; per-shard /
 streaming; peak memory all / quarter: target within 1.2).
 """
@@ -77,12 +82,38 @@ def peak_rss(root: Path, out: Path, mano: Path, depth: Path, overrides: list[str
     return float(done.stdout.strip().splitlines()[-1])
 
 
+def spill_check(work: Path, mano: Path, recordings: int) -> dict:
+    """The build of a part larger than the object store, in a fresh process (its own local Ray
+    with a 75 MiB store); its windows, part count, bytes written and Ray's spill line."""
+    overrides = ["planner.depth_feature_dim=512", "planner.depth_grid=32", "data.part_windows=100000",
+                 "hands.fit_iterations=10"]
+    cfg = load_config("tiny", overrides)
+    root = work / "spill_egodex"
+    generate(root, SyntheticConfig(recordings=recordings, seed=1, splits=("part1",), width=128, height=72), cfg.data)
+    depth = save_tiny_depth_encoder(work / "spill_depth", 512, 32)
+    out = work / "spill_out"
+    code = (f"import sys, json, subprocess; sys.path.insert(0, {str(REPO)!r}); sys.path.insert(0, {str(REPO / 'jobs')!r})\n"
+            "import ray\nray.init(object_store_memory=75 * 1024 * 1024, log_to_driver=False)\n"
+            "from build_dataset import build\nfrom empire.config import load_config\nfrom pathlib import Path\n"
+            f"m = build(load_config('tiny', {overrides!r}), Path({str(root)!r}), Path({str(out)!r}), {str(mano)!r}, "
+            f"{str(depth)!r})\n"
+            "stats = subprocess.run([sys.executable, '-m', 'ray.scripts.scripts', 'memory', '--stats-only'], "
+            "capture_output=True, text=True).stdout\n"
+            "print(json.dumps({'windows': m['counts']['windows_written'], 'parts': m['parts'], "
+            "'spill': [l.strip() for l in stats.splitlines() if l.strip().startswith(('Spilled', 'Restored'))]}))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    result["written_mib"] = sum(p.stat().st_size for p in (out / "windows").rglob("*.parquet")) / 2 ** 20
+    return result
+
+
 def main() -> None:
     import ray
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--recordings", type=int, default=64)
     parser.add_argument("--shards", type=int, default=8)
+    parser.add_argument("--spill-recordings", type=int, default=32)
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_args()
     work = Path(tempfile.mkdtemp())
@@ -129,9 +160,13 @@ def main() -> None:
            "all": peak_rss(root, work / "rss_all", work / "mano", depth, args.overrides)}
     print(f"driver peak RSS: {len(paths) // 4} recordings {rss['quarter']:.0f} MiB, {len(paths)} recordings "
           f"{rss['all']:.0f} MiB")
+    spill = spill_check(work, work / "mano", args.spill_recordings)
+    print(f"a part larger than the 75 MiB object store: {spill['windows']} windows in {spill['parts']} part, "
+          f"{spill['written_mib']:.0f} MiB written; Ray: {'; '.join(spill['spill']) or 'nothing spilled'}")
     results = {"streaming_over_compute": streaming / alone, "streaming_over_read_and_compute": streaming / (read + alone),
                "per_shard_over_streaming": per_shard / streaming,
-               "fit_2_over_1": throughput[2] / throughput[1], "rss_all_over_quarter": rss["all"] / rss["quarter"]}
+               "fit_2_over_1": throughput[2] / throughput[1], "rss_all_over_quarter": rss["all"] / rss["quarter"],
+               "spill_part_mib": spill["written_mib"], "spill_windows": spill["windows"]}
     print(f"streaming / compute alone: {results['streaming_over_compute']:.2f}x (target <= 1.2); "
           f"/ (read + compute, one after the other): {results['streaming_over_read_and_compute']:.2f}x")
     print(f"per-shard loop / streaming: {results['per_shard_over_streaming']:.2f}x")
