@@ -276,7 +276,7 @@ class RayLLMBackend:
         model, max_tokens = self.step_model(step)
         maps = {"preprocess_map_kwargs": {"num_cpus": map_cpus}, "postprocess_map_kwargs": {"num_cpus": map_cpus}}
 
-        def request(row: dict, body: dict) -> dict:
+        def request(row: dict, body) -> dict:  # body: chat messages -> the request fields
             chat = messages(row)
             if chat is None:  # Ray Data LLM passes a row with __inference_error__ set through every stage untouched
                 return {"__inference_error__": SKIPPED}

@@ -390,7 +390,7 @@ class AnnotateConfig:
     max_concurrency: int = 8
     request_timeout_s: float = 120.0
     http_retries: int = 3
-    vllm_engines: int = 1  # vllm backend: vLLM engine actors (one GPU each by default)
+    vllm_engines: int = 1  # vllm backend: vLLM engine actors per step (3 steps), one GPU each
     prompt_version: int = 1
     # Windows per written part: a killed run loses at most the parts in flight.
     part_windows: int = 256
