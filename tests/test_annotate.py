@@ -254,13 +254,15 @@ class ScriptedChat:
     none, so their windows all stop at the caption). By a hash of the request: about one caption
     in five and one plan in three fail their format check, a quarter of the pairs are labelled
     INCONSISTENT, and the first request of every fourth caption is answered 503 (retried by the
-    clients). It counts the requests of each step."""
+    clients). Each answer takes `delay_s`, as a model's would, so that a job's parts come one
+    by one rather than all at once. It counts the requests of each step."""
 
-    def __init__(self):
+    def __init__(self, delay_s: float = 0.15):
         import threading
         from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
         self.counts, self.seen, self.lock = {"caption": 0, "plan": 0, "label": 0, "503": 0}, set(), threading.Lock()
+        self.delay_s = delay_s
         chat = self
 
         class Handler(BaseHTTPRequestHandler):
@@ -285,11 +287,13 @@ class ScriptedChat:
 
     def answer(self, content) -> tuple[int, str]:
         import hashlib
+        import time
 
         parts = [{"type": "text", "text": content}] if isinstance(content, str) else content
         text = next(p["text"] for p in parts if p.get("type") == "text")
         images = [p["image_url"]["url"] for p in parts if p.get("type") == "image_url"]
         h = int(hashlib.sha256(json.dumps([text, images]).encode()).hexdigest(), 16)
+        time.sleep(self.delay_s)
         step = ("caption" if text == prompts.caption_prompt() else
                 "label" if not images else "plan")
         with self.lock:
