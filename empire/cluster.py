@@ -71,11 +71,11 @@ def job_demands(job: str, cfg) -> list[Demand]:
         stage = getattr(cfg, job)
         stream = [] if stage.cache_shard else [Demand(f"{job}'s data stream", 1, DATA_STREAM_CPUS[job])]
         return [Demand.of(stage.resources, f"{job}.resources"), *stream]
-    if job == "annotate" and cfg.annotate.backend in ("vllm", "ray_http"):
+    from empire.annotate.backends import HTTP_CLIENT_CPUS, PROCESSOR_BACKENDS
+
+    if job == "annotate" and cfg.annotate.backend in PROCESSOR_BACKENDS:
         # Three Ray Data LLM processors at once (empire.annotate.chain), one per step, and the
         # tasks that read the frames in place of the annotation pool.
-        from empire.annotate.backends import HTTP_CLIENT_CPUS
-
         a = cfg.annotate
         if a.backend == "vllm":
             per_step = [Demand(f"the {s} step's vLLM engines", a.vllm_engines, 1.0, 1.0, ("annotate.vllm_engines", "", ""))

@@ -12,9 +12,10 @@ once) -> parts written by the workers, annotate.part_windows windows each:
   OUT/windows/<split>/part-<id>.parquet  the dataset's rows with caption and plan, CONSISTENT only
   OUT/parts/<id>.json                  the part's summary, which marks its windows done
 The vllm and ray_http backends are Ray Data LLM processors: the three steps become three
-processors in the same execution, in place of the pool (empire.annotate.chain). At the end OUT/manifest.json (reconciled by
-window id), OUT/statistics.json (copied), OUT/config.yaml, and the counts in MLflow. A rerun
-leaves out every window a summary holds: a killed job resumes, each window once.
+processors in the same execution, in place of the pool (empire.annotate.chain). At the end
+OUT/manifest.json (reconciled by window id), OUT/statistics.json (copied), OUT/config.yaml,
+and the counts in MLflow. A rerun leaves out every window a summary holds: a killed job
+resumes, each window once.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from empire.annotate.backends import make_backend  # noqa: E402
+from empire.annotate.backends import PROCESSOR_BACKENDS, make_backend  # noqa: E402
 from empire.annotate.chain import annotate_with_processors  # noqa: E402
 from empire.annotate.stage import ANNOTATION_FILES, WINDOW_FILES, AnnotateStage, AnnotationWriter  # noqa: E402
 from empire.cli import job_config, job_parser, start_ray  # noqa: E402
@@ -42,7 +43,6 @@ from empire.provenance import config_with_assets, dataset_provenance  # noqa: E4
 from empire.tracking import mlflow_run  # noqa: E402
 
 logger = logging.getLogger("empire.annotate")
-PROCESSOR_BACKENDS = ("vllm", "ray_http")  # Ray Data LLM processors, chained into the dataset
 
 
 def _stream(shards: list[str], skip: set[str], cfg, out: Store, data_root: str | None):

@@ -314,6 +314,8 @@ class RayLLMBackend:
 
 
 BACKENDS = ("sidecar", "transformers", "openai", "vllm", "ray_http")
+# The backends that are Ray Data LLM processors, chained into the job's dataset (empire.annotate.chain).
+PROCESSOR_BACKENDS = ("vllm", "ray_http")
 
 
 def make_backend(cfg):
