@@ -18,7 +18,11 @@ logger = logging.getLogger("empire.cluster")
 
 
 class InsufficientResources(UserError):
-    """The cluster cannot place what the job asks for."""
+    """The cluster cannot place what the job asks for; `overrides` would make it fit."""
+
+    def __init__(self, message: str, overrides: dict[str, str] | None = None):
+        super().__init__(message)
+        self.overrides = dict(overrides or {})
 
 
 @dataclass(frozen=True)
@@ -93,61 +97,129 @@ def job_demands(job: str, cfg) -> list[Demand]:
 
 
 def _nodes() -> list[dict[str, float]]:
+    """The alive nodes' resources. Connected to Ray, or with a cluster to join (RAY_ADDRESS,
+    `ray job submit`, a running `ray start`), the cluster's; otherwise the one local node that
+    `ray.init()` would start, without starting it: a job refused at its checks starts nothing."""
     import ray
 
+    if not ray.is_initialized():
+        try:
+            from ray._private.services import find_bootstrap_address
+            from ray._private.utils import get_num_cpus
+
+            joining = bool(os.environ.get("RAY_ADDRESS")) or bool(find_bootstrap_address(None))
+        except Exception:  # noqa: BLE001 - Ray's internals moved: ask the cluster itself
+            joining = True
+        if not joining:
+            import torch
+
+            return [{"CPU": float(get_num_cpus()), "GPU": float(torch.cuda.device_count())}]
+        from empire.cli import start_ray
+
+        start_ray()
     return [n["Resources"] for n in ray.nodes() if n.get("Alive")]
 
 
 def require(demands: list[Demand], job: str) -> None:
-    """Refuse (InsufficientResources) when `demands`, all at once, cannot fit the alive nodes."""
-    problems = misfits(demands, _nodes())
+    """Refuse (InsufficientResources) when `demands`, all at once, cannot fit the alive nodes:
+    one line per shortfall, then one command line with every override that makes it fit."""
+    problems, overrides = shortfalls(demands, _nodes())
     if not problems:
         return
-    message = "; ".join(problems)
     if os.environ.get("EMPIRE_WAIT_FOR_RESOURCES") == "1":
-        logger.warning("%s: %s; waiting for the cluster to grow (EMPIRE_WAIT_FOR_RESOURCES=1)", job, message)
+        logger.warning("%s: %s; waiting for the cluster to grow (EMPIRE_WAIT_FOR_RESOURCES=1)", job, "; ".join(problems))
         return
-    raise InsufficientResources(message + " (or set EMPIRE_WAIT_FOR_RESOURCES=1 where the cluster autoscales)")
+    lines = list(problems)
+    if len(problems) > 1 and overrides:
+        lines.append(f"all of these at once: {fitting_command(overrides)}")
+    lines[-1] += " (or set EMPIRE_WAIT_FOR_RESOURCES=1 where the cluster autoscales)"
+    raise InsufficientResources("\n".join(lines), overrides)
+
+
+def preflight(checks, job: str, cfg, needed: bool = True, script: str = "") -> None:
+    """A job's last check before any work: what it will ask the cluster for (when it has work to
+    do, or when other checks failed, so that every shortfall is named at once), then every
+    shortfall `checks` (empire.errors.Checks) found, raised together."""
+    if needed or checks.failed:
+        with checks:
+            require(job_demands(job, cfg), script or f"jobs/{job}.py")
+    checks.raise_any()
+
+
+def fitting_command(overrides: dict[str, str], argv: list[str] | None = None) -> str:
+    """This job's command line (sys.argv) with `overrides` in place of what it set for those keys."""
+    import shlex
+    import sys
+
+    argv = list(sys.argv if argv is None else argv)
+    kept = [a for a in argv[1:] if a.split("=", 1)[0] not in overrides or a.startswith("-")]
+    return " ".join(shlex.quote(a) for a in ["python", argv[0], *kept, *(f"{k}={v}" for k, v in overrides.items())])
 
 
 def misfits(demands: list[Demand], nodes: list[dict[str, float]]) -> list[str]:
     """Why `demands`, all at once, cannot be placed on `nodes` (Ray resource dicts), with the
     overrides that would fit; empty when they fit. Also checks a cluster config before it exists."""
-    total_cpu = sum(n.get("CPU", 0.0) for n in nodes)
-    total_gpu = sum(n.get("GPU", 0.0) for n in nodes)
-    cpus = sum(d.count * d.cpus for d in demands)
-    gpus = sum(d.count * d.gpus for d in demands)
-    problems = []
+    return shortfalls(demands, nodes)[0]
+
+
+def _number(value: float) -> str:
+    return f"{value:.2f}".rstrip("0").rstrip(".")
+
+
+def shortfalls(demands: list[Demand], nodes: list[dict[str, float]]) -> tuple[list[str], dict[str, str]]:
+    """(every reason `demands` cannot be placed on `nodes`, the overrides that fix them all). A
+    worker must fit on one node (GPUs first: a node without them runs it on CPU), then all of
+    them at once on the cluster, with the per-worker fixes applied."""
+    from dataclasses import replace
+
+    problems: list[str] = []
+    overrides: dict[str, str] = {}
+    fitted = []
     for d in demands:  # one worker must fit on one node
         workers_n, cpus_n, gpus_n = d.keys
         if d.gpus and not any(n.get("GPU", 0) >= d.gpus and n.get("CPU", 0) >= d.cpus for n in nodes):
             problems.append(f"{d.what} asks {d.gpus:g} GPU per worker and no node has it (set {gpus_n}=0 to run on CPU)")
-        elif not any(n.get("CPU", 0) >= d.cpus and n.get("GPU", 0) >= d.gpus for n in nodes):
+            if gpus_n:
+                overrides[gpus_n] = "0"
+            d = replace(d, gpus=0.0)
+        if not any(n.get("CPU", 0) >= d.cpus and n.get("GPU", 0) >= d.gpus for n in nodes):
             biggest = max((n.get("CPU", 0) for n in nodes), default=0)
             problems.append(f"{d.what} asks {d.cpus:g} CPU per worker, the largest node has {biggest:g} "
                             f"(set {cpus_n}={biggest:g} or less)")
-    if not problems and (cpus > total_cpu + 1e-9 or gpus > total_gpu + 1e-9):
+            if cpus_n:
+                overrides[cpus_n] = f"{biggest:g}"
+            d = replace(d, cpus=biggest)
+        fitted.append(d)
+    total_cpu = sum(n.get("CPU", 0.0) for n in nodes)
+    total_gpu = sum(n.get("GPU", 0.0) for n in nodes)
+    cpus = sum(d.count * d.cpus for d in fitted)
+    gpus = sum(d.count * d.gpus for d in fitted)
+    if cpus > total_cpu + 1e-9 or gpus > total_gpu + 1e-9:
         asks = " + ".join(f"{d.what} {d.count} x ({d.cpus:g} CPU" + (f", {d.gpus:g} GPU)" if d.gpus else ")")
-                          for d in demands)
-        fits = []
-        for d in demands:
-            workers_n, cpus_n, gpus_n = d.keys
+                          for d in fitted)
+        fits: dict[str, str] = {}
+        for d in fitted:
+            workers_n = d.keys[0]
             others_cpu = cpus - d.count * d.cpus
             others_gpu = gpus - d.count * d.gpus
             limits = [math.floor((total_cpu - others_cpu) / d.cpus + 1e-9) if d.cpus else d.count,
                       math.floor((total_gpu - others_gpu) / d.gpus + 1e-9) if d.gpus else d.count]
             if min(limits) >= 1 and workers_n:
-                fits.append(f"{workers_n}={min(d.count, min(limits))}")
+                fits[workers_n] = str(min(d.count, min(limits)))
         if not fits and cpus > total_cpu:  # no one pool can shrink enough: give every worker less CPU
             factor = total_cpu / cpus
-            scaled: dict[str, float] = {}
-            for d in demands:
+            for d in fitted:
                 key = d.keys[1]
                 if key and d.cpus:
                     value = math.floor(d.cpus * factor / 0.05 + 1e-9) * 0.05
-                    scaled[key] = min(scaled.get(key, value), value)
-            fits = [f"{k}={v:.2f}".rstrip("0").rstrip(".") for k, v in scaled.items() if v > 0]
-        hint = f"; for example {' '.join(fits)}" if fits else ""
-        problems.append(f"it asks {asks} = {cpus:g} CPU, {gpus:g} GPU at once; the cluster has {total_cpu:g} CPU, "
-                        f"{total_gpu:g} GPU{hint}")
-    return problems
+                    if value > 0:
+                        fits[key] = _number(min(float(fits.get(key, value)), value))
+        hint = f"; for example {' '.join(f'{k}={v}' for k, v in fits.items())}" if fits else ""
+        first = next(iter(fits.items()), None)  # one of the alternatives goes into the combined command
+        if first:
+            overrides[first[0]] = first[1]
+            if first[0].endswith(".cpus"):  # every pool's CPUs scaled together
+                overrides.update(fits)
+        problems.append(f"{'with that, ' if problems else ''}it asks {asks} = {cpus:g} CPU, {gpus:g} GPU at once; "
+                        f"the cluster has {total_cpu:g} CPU, {total_gpu:g} GPU{hint}")
+    return problems, overrides

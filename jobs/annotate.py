@@ -30,9 +30,15 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from empire.annotate.backends import PROCESSOR_BACKENDS, make_backend  # noqa: E402
+from empire.annotate.backends import HTTP_BACKENDS, PROCESSOR_BACKENDS, BackendUnavailable, make_backend  # noqa: E402
 from empire.annotate.chain import annotate_with_processors  # noqa: E402
-from empire.annotate.stage import ANNOTATION_FILES, WINDOW_FILES, AnnotateStage, AnnotationWriter  # noqa: E402
+from empire.annotate.stage import (  # noqa: E402
+    ANNOTATION_FILES,
+    WINDOW_FILES,
+    AnnotateStage,
+    AnnotationWriter,
+    requeue_request_failures,
+)
 from empire.cli import job_config, job_parser, start_ray  # noqa: E402
 from empire.cluster import READ_CPUS, actor_pool, job_demands, require  # noqa: E402
 from empire.config import config_to_dict, config_yaml  # noqa: E402
@@ -75,28 +81,58 @@ def annotate(cfg, dataset: Store | Path | str, out: Store | Path | str, data_roo
     if not shards:
         raise UserError(f"--dataset {dataset} has no windows (expected {dataset}/windows/<split>/*.parquet): "
                         f"pass jobs/build_dataset.py's --out")
-    out.make_dirs()
-    out.write_text("config.yaml", config_yaml(cfg))
     if data_root is None and cfg.annotate.backend != "sidecar":  # the others read the windows' frames
         data_root = dataset.read_json("manifest.json")["data_root"]  # a folder or a filesystem URI
+    backend = make_backend(cfg) if cfg.annotate.backend in HTTP_BACKENDS else None
+    if backend is not None:
+        backend.check()  # a server that does not answer stops the job here, before any work
     parts = read_parts(out, ANNOTATION_FILES, WINDOW_FILES)
+    parts, requeued = requeue_request_failures(out, parts)
+    if requeued:
+        logger.warning("windows rejected because their request got no answer (an earlier run could not reach its "
+                       "server), annotated again: %d", requeued)
     todo, skip, windows_in = shards_to_do(shards, parts)
     remaining = sum(windows_in[s] for s in map(source_of, todo)) - len(skip)
     logger.info("%d windows, %d already annotated, %d to go", sum(windows_in.values()),
                 sum(windows_in.values()) - remaining, remaining)
     if todo:
-        root = str(data_root) if data_root is not None else None
         start_ray(progress_bars=True)
         require(job_demands("annotate", cfg), "jobs/annotate.py")
+    out.make_dirs()  # once every check has passed
+    out.write_text("config.yaml", config_yaml(cfg))
+    if todo:
+        root = str(data_root) if data_root is not None else None
         started, annotated = time.time(), 0
-        for part in _stream(todo, skip, cfg, out, root):
-            annotated += int(part["windows"])
-            logger.info("part %s written: %d windows annotated, %d consistent, %d rejected (%d/%d, %.0f s)",
-                        part["part"], part["windows"], part["consistent"], part["rejected"], annotated, remaining,
-                        time.time() - started)
+        try:
+            for part in _stream(todo, skip, cfg, out, root):
+                annotated += int(part["windows"])
+                if part["windows"]:
+                    logger.info("part %s written: %d windows annotated, %d consistent, %d rejected (%d of %d, "
+                                "%.0f s)", part["part"], part["windows"], part["consistent"], part["rejected"],
+                                annotated, remaining, time.time() - started)
+                if part["unavailable"]:  # a batch the server did not answer: stop (the parts written are kept)
+                    raise BackendUnavailable(**json.loads(part["unavailable"]))
+        except Exception as e:  # noqa: BLE001 - a server that stopped answering ends the job in one line
+            unavailable = backend_failure(e, backend)  # the chain's HTTP stage raises, wrapped by Ray
+            if unavailable is None:
+                raise
+            raise BackendUnavailable(unavailable.url, f"{unavailable.why} ({annotated} windows annotated before that "
+                                     f"are kept)") from None
     if dataset.is_file("statistics.json"):
         out.write_bytes("statistics.json", dataset.read_bytes("statistics.json"))
     return _write_manifest(cfg, dataset, out, windows_in)
+
+
+def backend_failure(error: BaseException, backend) -> BackendUnavailable | None:
+    """The BackendUnavailable behind a failed execution, or None when the server had nothing to
+    do with it. Ray Data's HTTP stage (ray_http) raises its own error after its retries, and an
+    exception of the chain's postprocess reaches the driver as Ray Data's UserCodeException,
+    its cause only in the text of the worker's traceback."""
+    if isinstance(error, BackendUnavailable):
+        return error
+    if backend is not None and ("Reached maximum retries" in str(error) or "BackendUnavailable" in str(error)):
+        return BackendUnavailable(backend.url, "failed past its retries (annotate.http_retries) or refused a request")
+    return None
 
 
 def _write_manifest(cfg, dataset: Store, out: Store, windows_in: dict[str, int]) -> dict:
@@ -142,6 +178,12 @@ def main(argv: list[str] | None = None) -> dict:
                                             "dataset manifest's)")
     args = parser.parse_args(argv)
     cfg = config_with_assets(job_config(args), dataset_provenance(args.dataset))
+    if cfg.annotate.backend == "transformers":  # before Ray: the pool's actors load them (errors come back wrapped)
+        from empire.hub import check_model
+
+        check_model("annotate.caption_model", cfg.annotate.caption_model, example="Qwen/Qwen2.5-VL-7B-Instruct")
+        check_model("annotate.consistency_model", cfg.annotate.consistency_model,
+                    example="Qwen/Qwen3-30B-A3B-Instruct-2507")
     out = as_store(args.out)
     manifest = annotate(cfg, args.dataset, out, args.data_root)
     run_dir = run_folder(out)

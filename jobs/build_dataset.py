@@ -42,8 +42,8 @@ from empire.data.build import (  # noqa: E402
 from empire.data.parts import read_parts  # noqa: E402
 from empire.data.schema import SCHEMA_VERSION  # noqa: E402
 
-from empire.cluster import actor_pool, job_demands, require  # noqa: E402
-from empire.errors import UserError, user_errors  # noqa: E402
+from empire.cluster import actor_pool, job_demands, preflight, require  # noqa: E402
+from empire.errors import Checks, UserError, user_errors  # noqa: E402
 from empire.storage import Store, as_store, run_folder  # noqa: E402
 from empire.tracking import flatten, mlflow_run  # noqa: E402
 from empire.provenance import asset, config_with_assets, data_source, mano_asset  # noqa: E402
@@ -78,19 +78,20 @@ def build(cfg, data_root: Store | Path | str, out: Store | Path | str, mano_dir:
     """Build (or resume) the dataset from the recordings under DATA_ROOT into OUT (each a local
     folder or a filesystem URI: empire.storage); returns the manifest."""
     out, data_root = as_store(out), as_store(data_root)
-    out.make_dirs()
     if out.is_dir("shards"):
         raise UserError(f"{out} was built by an older version (shards/, one Ray Data execution per shard); "
                         f"build into a new --out")
     provenance = {"source": data_source(data_root), "mano": mano_asset(mano_dir), "depth_encoder": asset(depth_model)}
     cfg = config_with_assets(cfg, provenance)
-    out.write_text("config.yaml", config_yaml(cfg))
     paths = recordings(data_root)
     start_ray(progress_bars=True)  # the read tasks, the fit pool and the depth pool run at once
     require(job_demands("build_dataset", cfg), "jobs/build_dataset.py")
+    out.make_dirs()  # once every check has passed
+    out.write_text("config.yaml", config_yaml(cfg))
     complete, written = completion(read_parts(out, WINDOW_FILES))
     todo = [(name, frozenset(written.get(name, ()))) for name in paths if name not in complete]
-    logger.info("%d recordings: %d already built; skipped, %d to build", len(paths), len(paths) - len(todo), len(todo))
+    logger.info("%d recording%s to build, %d already built (of %d)", len(todo), "" if len(todo) == 1 else "s",
+                len(paths) - len(todo), len(paths))
     started, windows, parts = time.time(), 0, 0
     if todo:
         for part in _stream(todo, data_root, cfg, out, mano_dir, depth_model):
@@ -182,15 +183,17 @@ def main(argv: list[str] | None = None) -> dict:
     if not depth_model:
         parser.error("--depth-model is required (or planner.depth_encoder)")
     from empire.depth.encoder import check_depth_model
-    from empire.hands.mano import SIDE_FILES, find_mano_file
+    from empire.hands.mano import check_mano_dir
 
-    recordings(args.data_root)
-    check_depth_model(depth_model)
-    try:
-        for side in SIDE_FILES:
-            find_mano_file(mano_dir, side)
-    except Exception as e:  # noqa: BLE001 - the loader's message names the file and the fix
-        raise UserError(f"--mano-dir: {e}") from None
+    checks = Checks()  # every shortfall in one message
+    with checks:
+        recordings(args.data_root)
+    # The depth pool's and the fit pool's actors load these, where an error would come back wrapped.
+    with checks:
+        check_depth_model(depth_model, "--depth-model" if args.depth_model else "planner.depth_encoder")
+    with checks:
+        check_mano_dir(mano_dir, "--mano-dir" if args.mano_dir else "hands.mano_dir")
+    preflight(checks, "build_dataset", cfg)  # the read tasks, the fit pool and the depth pool at once
     out = as_store(args.out)
     manifest = build(cfg, args.data_root, out, mano_dir, depth_model)
     counts = manifest["counts"]

@@ -45,7 +45,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 
 from empire.cli import job_config, job_parser
 from empire.config import config_to_dict, load_config, row_overrides
-from empire.errors import user_errors
+from empire.cluster import preflight
+from empire.depth.encoder import check_depth_model
+from empire.errors import Checks, user_errors
+from empire.hands.mano import check_mano_dir
 from empire.data.synthetic import generate, load_annotations
 from empire.data.windows import iter_windows, summarize
 from empire.eval.tables import comparison, markdown, ordering
@@ -140,6 +143,17 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--depth-model", type=Path, help="depth encoder checkpoint (default: a tiny random one)")
     args = parser.parse_args(argv)
     cfg = job_config(args)
+    checks = Checks()  # every shortfall in one message, before anything is written into --out
+    if args.data_root:
+        with checks:
+            recordings(args.data_root)
+    if args.mano_dir:
+        with checks:
+            check_mano_dir(str(args.mano_dir), "--mano-dir")
+    if args.depth_model:
+        with checks:
+            check_depth_model(str(args.depth_model), "--depth-model")
+    preflight(checks, "build_dataset", cfg, script="jobs/demo.py")  # the build's pools: the later stages ask less
     args.out.mkdir(parents=True, exist_ok=True)
     # Every stage logs into one MLflow store: the demo's SQLite file unless a server is named.
     if not (os.environ.get("MLFLOW_TRACKING_URI") or cfg.tracking.tracking_uri):

@@ -32,9 +32,9 @@ import numpy as np  # noqa: E402
 
 from empire.cli import job_config, job_parser, start_ray  # noqa: E402
 from empire.config import save_config  # noqa: E402
-from empire.cluster import READ_CPUS, actor_pool, job_demands, require  # noqa: E402
+from empire.cluster import READ_CPUS, actor_pool, preflight  # noqa: E402
 from empire.data.parts import read_parts, shard_stream, shards_to_do, write_summary  # noqa: E402
-from empire.errors import UserError, user_errors  # noqa: E402
+from empire.errors import Checks, UserError, user_errors  # noqa: E402
 from empire.storage import RunFolder, Store, as_store, local_copy, location  # noqa: E402
 from empire.models.bundle import planner_fingerprint  # noqa: E402
 from empire.eval.analysis import difficulty, seen_unseen  # noqa: E402
@@ -91,29 +91,38 @@ def _local_bundle(where: str, flag: str) -> Path:
 
 
 def check_inputs(cfg, dataset: Store, planner: str, actor: str, mano_dir: str) -> list[str]:
-    local_planner, local_actor = _local_bundle(planner, "--planner"), _local_bundle(actor, "--actor")
-    if not (local_planner / "planner.json").exists():
-        raise Refused(f"--planner {planner} is not a planner bundle (no planner.json); jobs/stage1.py writes OUT/planner")
-    if not (local_actor / "actor.json").exists():
-        raise Refused(f"--actor {actor} is not an actor bundle (no actor.json); jobs/stage2.py writes OUT/actor")
-    trained = json.loads((local_actor / "actor.json").read_text()).get("planner_fingerprint")
-    fingerprint = planner_fingerprint(local_planner)
-    if trained and trained != fingerprint:
-        raise Refused(f"--actor {actor} was trained against planner {trained}, not --planner {planner} "
-                      f"({fingerprint}); pass the planner it was trained with")
-    from empire.hands.mano import SIDE_FILES, find_mano_file
+    """The test shards of DATASET once the bundles, the MANO folder and the splits fit; every
+    one that does not, one line each (empire.errors.Checks)."""
+    from empire.hands.mano import check_mano_dir
 
-    try:
-        for side in SIDE_FILES:
-            find_mano_file(mano_dir, side)
-    except Exception as e:  # noqa: BLE001 - the loader's message names the file and the fix
-        raise Refused(f"--mano-dir: {e}") from None
+    checks = Checks()
+    local_planner = local_actor = None
+    with checks:
+        local_planner = _local_bundle(planner, "--planner")
+        if not (local_planner / "planner.json").exists():
+            raise Refused(f"--planner {planner} is not a planner bundle (no planner.json); jobs/stage1.py writes "
+                          f"OUT/planner")
+    with checks:
+        local_actor = _local_bundle(actor, "--actor")
+        if not (local_actor / "actor.json").exists():
+            raise Refused(f"--actor {actor} is not an actor bundle (no actor.json); jobs/stage2.py writes OUT/actor")
+    if not checks.failed:
+        trained = json.loads((local_actor / "actor.json").read_text()).get("planner_fingerprint")
+        fingerprint = planner_fingerprint(local_planner)
+        with checks:
+            if trained and trained != fingerprint:
+                raise Refused(f"--actor {actor} was trained against planner {trained}, not --planner {planner} "
+                              f"({fingerprint}); pass the planner it was trained with")
+    with checks:
+        check_mano_dir(mano_dir)
     splits = cfg.eval.splits or cfg.data.test_splits
     shards = [dataset.file_uri(f) for s in splits for f in dataset.list(f"windows/{s}", ".parquet")]
-    if not shards:
-        found = dataset.folders("windows")
-        raise Refused(f"no windows of splits {list(splits)} under {dataset}/windows/ (found: {found or 'none'}); "
-                      f"set eval.splits")
+    with checks:
+        if not shards:
+            found = dataset.folders("windows")
+            raise Refused(f"no windows of splits {list(splits)} under {dataset}/windows/ (found: {found or 'none'}); "
+                          f"set eval.splits")
+    checks.raise_any()
     return shards
 
 
@@ -139,33 +148,42 @@ def evaluate(cfg, dataset: Store | Path | str, planner: Path | str, actor: Path 
     written in OUT's local copy and uploaded at the end (empire.storage.RunFolder)."""
     dataset, planner, actor, mano_dir = as_store(dataset), location(planner), location(actor), location(mano_dir)
     folder = RunFolder(out)
-    shards = check_inputs(cfg, dataset, planner, actor, mano_dir)
-    wanted = protocol(cfg, planner, actor)
-    if folder.store.is_dir("shards"):
-        raise Refused(f"{folder.store} was written by an older version (shards/, one Ray Data execution per shard); "
-                      f"evaluate into a new --out")
-    parts = read_parts(folder.store, PREDICTION_FILES)
-    for p in parts:  # before any work: never mix two evaluations
-        if p["protocol"] != wanted:
-            raise Refused(f"{folder.store} holds predictions of another evaluation (parts/{p['part']}.json: "
-                          f"{p['protocol']}); this one is {wanted}: use a new --out")
-    save_config(cfg, folder.path / "config.yaml")
+    checks = Checks()  # every shortfall in one message, before any work and any write into OUT
+    if depth_model:  # the inference actors load it, where an error comes back wrapped
+        from empire.depth.encoder import check_depth_model
+
+        with checks:
+            check_depth_model(depth_model)
+    shards, parts, wanted = [], [], None
+    with checks:
+        shards = check_inputs(cfg, dataset, planner, actor, mano_dir)
+        wanted = protocol(cfg, planner, actor)
+        if folder.store.is_dir("shards"):
+            raise Refused(f"{folder.store} was written by an older version (shards/, one Ray Data execution per "
+                          f"shard); evaluate into a new --out")
+        parts = read_parts(folder.store, PREDICTION_FILES)
+        for p in parts:  # never mix two evaluations
+            if p["protocol"] != wanted:
+                raise Refused(f"{folder.store} holds predictions of another evaluation (parts/{p['part']}.json: "
+                              f"{p['protocol']}); this one is {wanted}: use a new --out")
+    todo, skip, windows_in = shards_to_do(shards, parts)
+    preflight(checks, "evaluate", cfg, needed=bool(todo))
+    save_config(cfg, folder.path / "config.yaml")  # once every check has passed
     resources = cfg.eval.resources
     stage = {"planner": planner, "actor": actor, "mano_dir": mano_dir, "depth_model": depth_model,
              "k": cfg.eval.num_samples, "steps": cfg.eval.euler_steps, "cfg_scale": cfg.eval.cfg_scale,
              "seed": cfg.eval.seed, "use_gpu": resources.use_gpu, "bf16": cfg.eval.bf16,
              "threads": 0 if resources.use_gpu else max(1, int(resources.cpus))}
-    todo, skip, windows_in = shards_to_do(shards, parts)
-    logger.info("%d window shards: %d already evaluated; skipped, %d to evaluate (%d of their windows evaluated)",
-                len(shards), len(shards) - len(todo), len(todo), len(skip))
+    logger.info("%d window shard%s to evaluate, %d already evaluated (of %d)%s", len(todo),
+                "" if len(todo) == 1 else "s", len(shards) - len(todo), len(shards),
+                f"; {len(skip)} windows of those to evaluate were scored by an earlier run" if skip else "")
     if todo:
         start_ray(progress_bars=True)
-        require(job_demands("evaluate", cfg), "jobs/evaluate.py")
         started, scored = time.time(), 0
         for part in _stream(todo, skip, cfg, stage, wanted, folder.store):
             scored += int(part["scored"])
-            logger.info("part %s written: %d windows scored, %d quarantined (%d so far, %.1f s)", part["part"],
-                        part["scored"], part["quarantined"], scored, time.time() - started)
+            logger.info("part %s written: %d windows scored, %d quarantined (%d windows scored so far, %.1f s)",
+                        part["part"], part["scored"], part["quarantined"], scored, time.time() - started)
     metrics = report(cfg, dataset, folder, sum(windows_in.values()), wanted, reference)
     track(cfg, folder, metrics)
     return metrics

@@ -40,8 +40,8 @@ from empire.inference import PlanStage  # noqa: E402
 from empire.models.bundle import planner_fingerprint  # noqa: E402
 from empire.tracking import mlflow_run  # noqa: E402
 
-from empire.cluster import READ_CPUS, actor_pool, job_demands, require  # noqa: E402
-from empire.errors import UserError, user_errors  # noqa: E402
+from empire.cluster import READ_CPUS, actor_pool, preflight  # noqa: E402
+from empire.errors import Checks, UserError, user_errors  # noqa: E402
 from empire.storage import Store, as_store, location, run_folder, without_options  # noqa: E402
 
 logger = logging.getLogger("empire.plan_cache")
@@ -81,27 +81,33 @@ def plan_cache(cfg, dataset: Store | Path | str, bundle: Path | str, out: Store 
         raise UserError(f"{out} was written by an older version (shards/, one Ray Data execution per shard); "
                         f"cache into a new --out")
     bundle = location(bundle)  # the actors may run in another working directory (or node: a URI is copied there)
-    try:
-        fingerprint = planner_fingerprint(bundle)
-    except FileNotFoundError as e:
-        raise UserError(f"--planner {without_options(bundle)} is not a planner bundle ({e}); jobs/stage1.py writes "
-                        f"OUT/planner") from None
-    out.make_dirs()
-    out.write_text("config.yaml", config_yaml(cfg))
+    checks = Checks()  # every shortfall in one message, before any work and any write into OUT
+    fingerprint, shards = "", []
+    with checks:
+        try:
+            fingerprint = planner_fingerprint(bundle)
+        except FileNotFoundError as e:
+            raise UserError(f"--planner {without_options(bundle)} is not a planner bundle ({e}); jobs/stage1.py "
+                            f"writes OUT/planner") from None
     splits = cfg.plan_cache.splits or cfg.data.train_splits
     splits = [s for s in splits if dataset.is_dir(f"windows/{s}")]
-    shards = input_shards(dataset, splits)
+    with checks:
+        shards = input_shards(dataset, splits)
     parts = read_parts(out, PLAN_FILES)
-    for p in parts:  # before any work: never mix two planners
-        if p["planner"] != fingerprint:
-            raise UserError(f"{out} holds plans of planner {p['planner']} (parts/{p['part']}.json); this run's "
-                            f"planner {bundle} is {fingerprint}: use a new --out")
+    with checks:
+        for p in parts:  # never mix two planners
+            if fingerprint and p["planner"] != fingerprint:
+                raise UserError(f"{out} holds plans of planner {p['planner']} (parts/{p['part']}.json); this run's "
+                                f"planner {bundle} is {fingerprint}: use a new --out")
     todo, skip, windows_in = shards_to_do(shards, parts)
-    logger.info("%d window shards: %d already cached; skipped, %d to cache (%d of their windows cached)",
-                len(shards), len(shards) - len(todo), len(todo), len(skip))
+    preflight(checks, "plan_cache", cfg, needed=bool(todo))
+    out.make_dirs()  # once every check has passed
+    out.write_text("config.yaml", config_yaml(cfg))
+    logger.info("%d window shard%s to cache, %d already cached (of %d)%s", len(todo), "" if len(todo) == 1 else "s",
+                len(shards) - len(todo), len(shards),
+                f"; {len(skip)} windows of those to cache were cached by an earlier run" if skip else "")
     if todo:
         start_ray(progress_bars=True)
-        require(job_demands("plan_cache", cfg), "jobs/plan_cache.py")
         started, plans, quarantined = time.time(), 0, 0
         for part in _stream(todo, skip, cfg, str(bundle), fingerprint, out):
             plans, quarantined = plans + int(part["plans"]), quarantined + int(part["quarantined"])

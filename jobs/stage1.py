@@ -32,9 +32,10 @@ import pyarrow.parquet as pq
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
 from empire.cli import job_config, job_parser, start_ray  # noqa: E402
-from empire.cluster import job_demands, require  # noqa: E402
+from empire.cluster import preflight  # noqa: E402
 from empire.config import save_config  # noqa: E402
-from empire.errors import UserError, user_errors  # noqa: E402
+from empire.errors import Checks, UserError, user_errors  # noqa: E402
+from empire.models.planner import check_base  # noqa: E402
 from empire.storage import RunFolder, Store, as_store  # noqa: E402
 from empire.standins.planner import base_checkpoint  # noqa: E402
 from empire.provenance import config_with_assets, dataset_provenance  # noqa: E402
@@ -50,31 +51,40 @@ def stage1(cfg, dataset: Store | Path | str, out: Path | str, base: str | None =
     import mlflow
     import ray
 
+    checks = Checks()  # every shortfall in one message, before any work and any write
+    if base or cfg.planner.pretrained:  # the workers load it, where an error would come back wrapped
+        with checks:
+            check_base(str(base or cfg.planner.pretrained), "--base" if base else "planner.pretrained")
     folder, dataset = RunFolder(out), as_store(dataset)
     folder.pull()  # OUT a URI: what a run on any node left there (a finished bundle, the targets)
     out = folder.path
-    provenance = dataset_provenance(dataset)
-    cfg = config_with_assets(cfg, provenance)  # the depth features are the dataset's encoder's
-    files = split_files(dataset, cfg.data.train_splits)
-    if not files:
-        found = dataset.folders("windows")
-        raise UserError(f"no training windows under {dataset}/windows/<{'|'.join(cfg.data.train_splits)}> (splits "
-                        f"found: {found or 'none'}): " + (f"set data.train_splits=[{','.join(found)}]" if found else
-                                                          "build it with jobs/build_dataset.py, then jobs/annotate.py"))
-    if not any(any(pq.read_table(f, columns=["plan"], filesystem=dataset.fs).column("plan").to_pylist())
-               for f in files):
-        raise UserError(f"the windows under {dataset} have no plans (not annotated): run jobs/annotate.py "
-                        f"--dataset {dataset} --out ANNOTATED and train on ANNOTATED")
-    base = folder.reachable(base_checkpoint(cfg, out, base))  # the tiny preset's random base, for any node
-    statistics = dataset.read_json("statistics.json") if dataset.is_file("statistics.json") else {}
-    task = Stage1Task(cfg, out, dataset, base, statistics, held_out_rows(dataset, cfg, cfg.stage1.eval_windows),
-                      provenance)
-    task.remote = folder.remote
-    if task.check_finished_run():
-        logger.info("Stage I already finished in %s", out)
-        return json.loads((out / "eval.json").read_text())
+    files, provenance = [], {}
+    with checks:
+        provenance = dataset_provenance(dataset)
+        cfg = config_with_assets(cfg, provenance)  # the depth features are the dataset's encoder's
+        files = split_files(dataset, cfg.data.train_splits)
+        if not files:
+            found = dataset.folders("windows")
+            raise UserError(f"no training windows under {dataset}/windows/<{'|'.join(cfg.data.train_splits)}> "
+                            f"(splits found: {found or 'none'}): " + (f"set data.train_splits=[{','.join(found)}]"
+                                                                      if found else "build it with "
+                                                                      "jobs/build_dataset.py, then jobs/annotate.py"))
+        if not any(any(pq.read_table(f, columns=["plan"], filesystem=dataset.fs).column("plan").to_pylist())
+                   for f in files):
+            raise UserError(f"the windows under {dataset} have no plans (not annotated): run jobs/annotate.py "
+                            f"--dataset {dataset} --out ANNOTATED and train on ANNOTATED")
+    task = None
+    if not checks.failed:
+        statistics = dataset.read_json("statistics.json") if dataset.is_file("statistics.json") else {}
+        task = Stage1Task(cfg, out, dataset, "", statistics, held_out_rows(dataset, cfg, cfg.stage1.eval_windows),
+                          provenance)
+        task.remote = folder.remote
+        if task.check_finished_run():
+            logger.info("Stage I already finished in %s", out)
+            return json.loads((out / "eval.json").read_text())
+    preflight(checks, "stage1", cfg)  # the resources, then every shortfall at once
     start_ray(log_to_driver=True)
-    require(job_demands("stage1", cfg), "jobs/stage1.py")  # resources the cluster lacks: refused before any work
+    task.base = base = folder.reachable(base_checkpoint(cfg, out, base))  # the tiny preset's random base, for any node
     save_config(cfg, out / "config.yaml")  # once the run is known to train: a refused rerun keeps the file
     targets_file = out / "targets.json"  # written once: a resumed run trains on the same windows
     if targets_file.exists():

@@ -27,22 +27,24 @@ A rerun with the same --out resumes from the newest checkpoint; a finished run i
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import sys
+import tempfile
 from pathlib import Path
 
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
 from empire.cli import job_config, job_parser, start_ray  # noqa: E402
-from empire.cluster import DATA_STREAM_CPUS, job_demands, require  # noqa: E402
+from empire.cluster import DATA_STREAM_CPUS, preflight  # noqa: E402
 from empire.config import save_config  # noqa: E402
-from empire.errors import UserError, user_errors  # noqa: E402
+from empire.errors import Checks, UserError, user_errors  # noqa: E402
 from empire.storage import RunFolder, Store, as_store, local_copy, location, num_rows  # noqa: E402
 from empire.models.bundle import planner_fingerprint  # noqa: E402
 from empire.hands.representation import representation  # noqa: E402
-from empire.models.planner import text_width  # noqa: E402
+from empire.models.planner import check_base, text_width  # noqa: E402
 from empire.standins.planner import base_checkpoint  # noqa: E402
 from empire.provenance import config_with_assets, dataset_provenance, mano_asset  # noqa: E402
 from empire.tracking import mlflow_run  # noqa: E402
@@ -87,55 +89,64 @@ def stage2(cfg, dataset: Store | Path | str, planner: Path | str | None, out: Pa
     planner = location(planner) if planner else None
     plans = as_store(plans) if plans else None
     stage = cfg.stage2
-    if mano_dir:  # checked here, before any work; the workers read it from another directory
-        from empire.hands.mano import SIDE_FILES, find_mano_file
+    checks = Checks()  # every shortfall in one message, before any work and any write into OUT
+    if mano_dir:  # the workers read it from another directory
+        from empire.hands.mano import check_mano_dir
 
         mano_dir = location(mano_dir)
-        try:
-            for side in SIDE_FILES:
-                find_mano_file(mano_dir, side)
-        except Exception as e:  # noqa: BLE001 - the loader's message names the file and the fix
-            raise Refused(f"--mano-dir: {e}") from None
-    base = ""
+        with checks:
+            check_mano_dir(mano_dir)
+    fingerprint, plan_dim = None, cfg.planner.text_hidden_size
     if stage.single_stage:  # the caption-only baseline starts from the base VLM, not from Stage I
-        if planner is not None:
-            raise Refused(f"stage2.condition=prefix with stage2.planner=trainable is the single-stage baseline: it "
-                          f"trains the VLM from its base (--base or planner.pretrained), not from --planner {planner}; "
-                          f"drop --planner, or set stage2.planner=frozen to condition on that planner's prefix")
-        base = folder.reachable(base_checkpoint(cfg, out, base_vlm))  # the tiny preset's random base, for any node
-        fingerprint, plan_dim = None, text_width(base, cfg.planner)
+        with checks:
+            if planner is not None:
+                raise Refused(f"stage2.condition=prefix with stage2.planner=trainable is the single-stage baseline: "
+                              f"it trains the VLM from its base (--base or planner.pretrained), not from --planner "
+                              f"{planner}; drop --planner, or set stage2.planner=frozen to condition on that "
+                              f"planner's prefix")
+        if base_vlm or cfg.planner.pretrained:  # the workers load it
+            with checks:
+                check_base(str(base_vlm or cfg.planner.pretrained), "--base" if base_vlm else "planner.pretrained")
+            plan_dim = text_width(str(base_vlm or cfg.planner.pretrained), cfg.planner)
+        # else: the tiny preset's random base, built from the config once the checks have passed
     else:
-        if planner is None:
-            raise Refused("--planner (jobs/stage1.py's OUT/planner) is needed unless this is the single-stage "
-                          "baseline (stage2.condition=prefix stage2.planner=trainable)")
-        try:
-            local = local_copy(planner)  # a URI: copied to this node once
-        except FileNotFoundError as e:
-            raise Refused(f"--planner: {e}") from None
-        if not (local / "planner.json").exists():
-            raise Refused(f"--planner {planner} is not a planner bundle (no planner.json); jobs/stage1.py writes OUT/planner")
-        fingerprint = planner_fingerprint(local)
-        plan_dim = json.loads((local / "planner.json").read_text())["planner"]["text_hidden_size"]
+        with checks:
+            if planner is None:
+                raise Refused("--planner (jobs/stage1.py's OUT/planner) is needed unless this is the single-stage "
+                              "baseline (stage2.condition=prefix stage2.planner=trainable)")
+            try:
+                local = local_copy(planner)  # a URI: copied to this node once
+            except FileNotFoundError as e:
+                raise Refused(f"--planner: {e}") from None
+            if not (local / "planner.json").exists():
+                raise Refused(f"--planner {planner} is not a planner bundle (no planner.json); jobs/stage1.py writes "
+                              f"OUT/planner")
+            fingerprint = planner_fingerprint(local)
+            plan_dim = json.loads((local / "planner.json").read_text())["planner"]["text_hidden_size"]
     cached_hidden = False
     with_plans = stage.condition != "prefix"
-    if with_plans and stage.plan_source == "predicted":
-        if plans is None:
-            raise Refused("stage2.plan_source=predicted needs --plans (jobs/plan_cache.py's output), or set "
-                          "stage2.plan_source=annotated for the ground-truth-plan row")
-        cached_hidden = bool(plan_cache_manifest(plans, fingerprint, planner).get("hidden")) \
-            and stage.condition == "auto" and stage.planner == "frozen"
-    if stage.flip_prob > 0 and cached_hidden:
-        raise Refused(f"stage2.flip_prob={stage.flip_prob} mirrors the image, but the condition comes from the cached "
-                      f"H_plan of {plans}, which a flip cannot change; set stage2.condition=reencode (the frozen "
-                      f"planner re-encodes the mirrored prefix) or stage2.flip_prob=0")
+    if with_plans and stage.plan_source == "predicted" and not checks.failed:
+        with checks:
+            if plans is None:
+                raise Refused("stage2.plan_source=predicted needs --plans (jobs/plan_cache.py's output), or set "
+                              "stage2.plan_source=annotated for the ground-truth-plan row")
+            cached_hidden = bool(plan_cache_manifest(plans, fingerprint, planner).get("hidden")) \
+                and stage.condition == "auto" and stage.planner == "frozen"
+    with checks:
+        if stage.flip_prob > 0 and cached_hidden:
+            raise Refused(f"stage2.flip_prob={stage.flip_prob} mirrors the image, but the condition comes from the "
+                          f"cached H_plan of {plans}, which a flip cannot change; set stage2.condition=reencode (the "
+                          f"frozen planner re-encodes the mirrored prefix) or stage2.flip_prob=0")
     train_splits = [s for s in cfg.data.train_splits if dataset.is_dir(f"windows/{s}")]
-    if not train_splits:
-        raise Refused(f"no training windows under {dataset}/windows/<{'|'.join(cfg.data.train_splits)}>; "
-                      f"run jobs/annotate.py first, or set data.train_splits")
+    with checks:
+        if not train_splits:
+            raise Refused(f"no training windows under {dataset}/windows/<{'|'.join(cfg.data.train_splits)}>; "
+                          f"run jobs/annotate.py first, or set data.train_splits")
+    if checks.failed:  # what follows reads the inputs these checks found wanting
+        preflight(checks, "stage2", cfg)
     source = plans if with_plans and stage.plan_source == "predicted" else None
     pairs = shard_pairs(dataset, source, train_splits)
 
-    out.mkdir(parents=True, exist_ok=True)
     provenance = dataset_provenance(dataset)
     if mano_dir:
         used = mano_asset(mano_dir)
@@ -146,12 +157,16 @@ def stage2(cfg, dataset: Store | Path | str, planner: Path | str | None, out: Pa
     cfg = config_with_assets(cfg, provenance)
     if source is not None:
         coverage = plan_coverage(pairs)
-        (out / "coverage.json").write_text(json.dumps(coverage, indent=2))
-        if coverage["share"] < stage.min_plan_coverage:
-            raise Refused(f"only {coverage['with_plan']} of {coverage['windows']} training windows "
-                          f"({coverage['share']:.1%}) have a plan in {plans} (stage2.min_plan_coverage "
-                          f"{stage.min_plan_coverage:.0%}; missing ones in {out / 'coverage.json'}); cache the "
-                          f"missing splits with jobs/plan_cache.py, or lower stage2.min_plan_coverage")
+        with checks:
+            if coverage["share"] < stage.min_plan_coverage:
+                # The list of the missing windows goes beside, not into OUT: a refused run writes nothing there.
+                digest = hashlib.sha256(str(folder.store).encode()).hexdigest()[:12]
+                listing = Path(tempfile.gettempdir()) / f"empire-coverage-{digest}.json"
+                listing.write_text(json.dumps(coverage, indent=2))
+                raise Refused(f"only {coverage['with_plan']} of {coverage['windows']} training windows "
+                              f"({coverage['share']:.1%}) have a plan in {plans} (stage2.min_plan_coverage "
+                              f"{stage.min_plan_coverage:.0%}; missing ones in {listing}); cache the missing splits "
+                              f"with jobs/plan_cache.py, or lower stage2.min_plan_coverage")
         if coverage["missing"]:
             logger.warning("%d training windows have no cached plan and are left out (%s)", len(coverage["missing"]),
                            out / "coverage.json")
@@ -163,7 +178,7 @@ def stage2(cfg, dataset: Store | Path | str, planner: Path | str | None, out: Pa
     stats_file = out / "statistics.json"
     statistics = json.loads(stats_file.read_text()) if stats_file.exists() else None
     fresh_statistics = statistics is None or statistics.get("representation") != rep.name
-    if fresh_statistics:
+    if fresh_statistics and not checks.failed:
         statistics = rep.statistics(statistics_batches(pairs))
 
     test_splits = [s for s in cfg.data.test_splits if dataset.is_dir(f"windows/{s}")]
@@ -173,15 +188,24 @@ def stage2(cfg, dataset: Store | Path | str, planner: Path | str | None, out: Pa
     if not held_out_windows:
         logger.warning("no held-out windows with a plan (splits %s): no held-out flow loss, empty eval.json; "
                        "cache the test split's plans too (plan_cache.splits)", cfg.data.test_splits)
-    task = Stage2Task(cfg, out, str(planner or ""), fingerprint, statistics, cached_hidden, held_out, mano_dir, plan_dim,
-                      base, provenance, pairs)
-    task.remote = folder.remote
-    if task.check_finished_run():
-        logger.info("Stage II already finished in %s", out)
-        return json.loads((out / "eval.json").read_text())
+    task = None
+    if not checks.failed:
+        task = Stage2Task(cfg, out, str(planner or ""), fingerprint, statistics, cached_hidden, held_out, mano_dir,
+                          plan_dim, "", provenance, pairs)
+        task.remote = folder.remote
+        if task.check_finished_run():
+            logger.info("Stage II already finished in %s", out)
+            return json.loads((out / "eval.json").read_text())
+    preflight(checks, "stage2", cfg)  # the resources, then every shortfall at once
     start_ray(log_to_driver=True)
-    require(job_demands("stage2", cfg), "jobs/stage2.py")  # resources the cluster lacks: refused before any work
-    # Written once the run is known to train: a finished or refused rerun keeps its files.
+    # Written once every check has passed: a finished or refused rerun keeps its files.
+    out.mkdir(parents=True, exist_ok=True)
+    if stage.single_stage:
+        task.base = base = folder.reachable(base_checkpoint(cfg, out, base_vlm))  # the tiny random base: for any node
+    else:
+        base = ""
+    if source is not None:
+        (out / "coverage.json").write_text(json.dumps(coverage, indent=2))
     save_config(cfg, out / "config.yaml")
     if fresh_statistics:
         stats_file.write_text(json.dumps(statistics, indent=2))

@@ -7,14 +7,15 @@ import subprocess
 import sys
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
 from conftest import REPO, kill_after_first_part, windows_in_parts
 from empire.annotate import prompts
-from empire.annotate.backends import Clip, SidecarBackend
+from empire.annotate.backends import BackendUnavailable, Clip, SidecarBackend
 from empire.annotate.parse import AnswerError, parse_caption, parse_label, parse_plan
-from empire.annotate.pipeline import annotate_clips
+from empire.annotate.pipeline import annotate_clips, is_request_failure
 from empire.annotate.table import read_annotations
 from empire.data.schema import load_windows
 from empire.data.synthetic import load_annotations
@@ -242,10 +243,10 @@ def test_openai_backend_against_a_real_server(tmp_path, built_dataset, tiny_qwen
 
     backend = OpenAIBackend(openai_server, str(llm), str(llm), max_new_tokens=8)
     assert all(isinstance(x, str) for x in backend.consistency(["a", "b", "c"], ["p1", "p2", "p3"]))
+    # A server that cannot be reached is no verdict on the window: the batch fails, naming the URL.
     dead = OpenAIBackend("http://127.0.0.1:9/v1", "m", "m", retries=1, timeout_s=2)
-    records = annotate_clips(dead, [Clip("x", [np.zeros((8, 8, 3), np.uint8)])], max_retries=0)
-    assert records[0]["status"] == "rejected" and "request failed" in records[0]["reject_reason"]
-    assert "unreachable after 2 tries" in records[0]["reject_reason"]
+    with pytest.raises(BackendUnavailable, match=re.escape("127.0.0.1:9/v1/chat/completions did not answer in 2 tries")):
+        annotate_clips(dead, [Clip("x", [np.zeros((8, 8, 3), np.uint8)])], max_retries=0)
 
 
 class ScriptedChat:
@@ -263,6 +264,8 @@ class ScriptedChat:
 
         self.counts, self.seen, self.lock = {"caption": 0, "plan": 0, "label": 0, "503": 0}, set(), threading.Lock()
         self.delay_s = delay_s
+        # Past this many requests in all, every request is answered 503 (a server that died).
+        self.total, self.dead_after = 0, None
         chat = self
 
         class Handler(BaseHTTPRequestHandler):
@@ -297,6 +300,9 @@ class ScriptedChat:
         step = ("caption" if text == prompts.caption_prompt() else
                 "label" if not images else "plan")
         with self.lock:
+            self.total += 1
+            if self.dead_after is not None and self.total > self.dead_after:
+                return 503, ""
             if step == "caption" and h % 4 == 3 and h not in self.seen:
                 self.seen.add(h)
                 self.counts["503"] += 1
@@ -355,3 +361,71 @@ def test_ray_data_llm_chain_is_one_execution_equal_to_the_openai_backend_and_res
     assert scripted_chat.counts["plan"] == sum(r["caption"] != "" for r in rest)
     assert scripted_chat.counts["label"] == sum(r["plan"] != "" for r in rest)
     assert scripted_chat.counts["503"] > 0  # retried by both clients
+
+
+def test_a_backend_that_does_not_answer_stops_the_job_and_rejects_nothing(tmp_path, built_dataset, scripted_chat):
+    """A server that cannot be reached, or stops answering mid-run, ends the job (exit 3, one line
+    naming the URL) and no window is rejected for it; the rerun once it answers annotates every
+    window once, as a healthy server's run does. Windows an older version rejected as `request
+    failed` (the server unreachable) are asked again."""
+    from conftest import _free_port
+
+    common = ["annotate.backend=openai", "annotate.caption_model=vl", "annotate.consistency_model=llm",
+              "annotate.frame_width=64", "annotate.max_retries=0", "annotate.http_retries=1",
+              "annotate.part_windows=2", "annotate.batch_size=2"]
+    at = f"annotate.openai_base_url={scripted_chat.url}"
+    _annotate(built_dataset, tmp_path / "healthy", at, *common)
+    expected = read_annotations(tmp_path / "healthy" / "annotations")
+    requests = scripted_chat.total
+
+    def run(*extra):
+        cmd = [sys.executable, str(REPO / "jobs" / "annotate.py"), "--config", "tiny", "--dataset",
+               str(built_dataset), "--out", str(out), *common, *extra]
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=REPO, check=False)
+
+    def stopped(done, url: str, why: str) -> None:
+        assert done.returncode == 3 and "Traceback" not in done.stderr, done.stderr[-3000:]
+        lines = [line for line in done.stderr.splitlines() if line.startswith("jobs/annotate.py:")]
+        assert len(lines) == 1 and f"{url}/chat/completions {why}" in lines[0], done.stderr[-3000:]
+        assert "rerun with the same --out" in lines[0]
+
+    out = tmp_path / "annotated"
+    closed = f"http://127.0.0.1:{_free_port()}/v1"
+    stopped(run(f"annotate.openai_base_url={closed}"), closed, "did not answer in 2 tries")
+    assert not out.exists()  # refused before any work, and before any write
+
+    scripted_chat.dead_after = scripted_chat.total + requests // 2  # dies half-way through
+    stopped(run(at), scripted_chat.url, "answered HTTP 503 2 times")
+    written = read_annotations(out / "annotations") if (out / "annotations").exists() else {}
+    assert not any(is_request_failure(r["reject_reason"]) for r in written.values())
+    kept = {p: p.stat().st_mtime_ns for p in (out / "parts").glob("*.json")}
+    assert 0 < len(kept) and not (out / "manifest.json").exists()
+
+    scripted_chat.dead_after = None
+    done = _annotate(built_dataset, out, at, *common)
+    assert {p: p.stat().st_mtime_ns for p in kept} == kept  # what the stopped run wrote is kept
+    assert read_annotations(out / "annotations") == expected
+    ids = [w for p in out.glob("annotations/*.parquet") for w in pq.read_table(p).column("window_id").to_pylist()]
+    assert len(ids) == len(set(ids)) == len(expected)
+
+    # Records as versions before 2026-12 wrote them for an unreachable server: asked again.
+    summary_file = next(p for p in sorted((out / "parts").glob("*.json")) if json.loads(p.read_text())["rejected"])
+    summary = json.loads(summary_file.read_text())
+    failed = summary["rejected"][0]["window_id"]
+    old = "caption: request failed (http://127.0.0.1:9/v1/chat/completions unreachable after 4 tries: <urlopen error " \
+          "[Errno 111] Connection refused>)"
+    summary["rejected"][0]["reason"] = old
+    summary_file.write_text(json.dumps(summary))
+    table = pq.read_table(out / summary["files"]["annotations"])
+    reasons = [old if w == failed else r for w, r in zip(table.column("window_id").to_pylist(),
+                                                         table.column("reject_reason").to_pylist())]
+    pq.write_table(table.set_column(table.schema.get_field_index("reject_reason"), "reject_reason",
+                                    pa.array(reasons, pa.string())), out / summary["files"]["annotations"])
+    before = scripted_chat.counts["caption"]
+    done = _annotate(built_dataset, out, at, *common)
+    assert "windows rejected because their request got no answer (an earlier run could not reach its server), " \
+           "annotated again: 1" in done.stderr
+    assert "1 to go" in done.stderr and scripted_chat.counts["caption"] == before + 1
+    assert read_annotations(out / "annotations") == expected
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["counts"]["annotated"] == manifest["counts"]["windows_in"] == len(expected)

@@ -128,3 +128,22 @@ def test_a_job_that_does_not_fit_is_named():
     assert problems and "stage1.resources" in problems[0] and "stage1.resources.workers=16" in problems[0]
     with pytest.raises(ValueError, match="no resource demands known"):
         job_demands("audit", cfg)
+
+
+@pytest.mark.parametrize("job", ["build_dataset", "stage1", "stage2", "plan_cache", "evaluate"])
+def test_every_shortfall_at_once_and_overrides_that_fit(job):
+    """The paper preset on this 2-CPU machine: every shortfall named at once (not one per rerun),
+    and the overrides they suggest, applied together, fit."""
+    from empire.cluster import fitting_command, shortfalls
+
+    node = [{"CPU": 2.0}]
+    cfg = load_config("paper")
+    problems, overrides = shortfalls(job_demands(job, cfg), node)
+    assert problems and overrides
+    fixed = load_config("paper", [f"{k}={v}" for k, v in overrides.items()])
+    assert shortfalls(job_demands(job, fixed), node) == ([], {}), (job, overrides)
+    command = fitting_command(overrides, [f"jobs/{job}.py", "--config", "paper", "data.fit_workers=2"])
+    assert command.startswith(f"python jobs/{job}.py --config paper")
+    assert command.endswith(" ".join(f"{k}={v}" for k, v in overrides.items()))
+    if "data.fit_workers" in overrides:
+        assert "data.fit_workers=2" not in command

@@ -111,3 +111,27 @@ def test_a_killed_plan_cache_resumes_with_every_window_once(tmp_path, annotated_
     assert {p["window_id"]: p["plan"] for p in load_plans(out, hidden=False)} == whole
     assert manifest["counts"] == {**json.loads((plan_cache / "manifest.json").read_text())["counts"],
                                   "parts": manifest["counts"]["parts"]}
+
+
+def test_a_relative_path_under_ray_job_submit_is_refused(tmp_path, ray_head, planner_bundle, annotated_dataset):
+    """Under `ray job submit --working-dir .` a job runs in Ray's temporary copy of the checkout:
+    a relative --out would be written there and lost, a relative input looked for there. Every
+    relative path is named in one line before any work; nothing is written (the absolute paths of
+    the test above work)."""
+    import os
+
+    ray_cli, address = ray_head
+    relative_dataset = os.path.relpath(annotated_dataset, REPO)
+    cmd = [ray_cli, "job", "submit", "--address", address, "--working-dir", str(REPO), "--",
+           "python", "jobs/plan_cache.py", "--config", "tiny", "--dataset", relative_dataset,
+           "--planner", str(planner_bundle), "--out", "runs/plan-cache-rel"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=REPO, check=False)
+    log = done.stdout + done.stderr
+    assert done.returncode != 0, log[-3000:]
+    lines = {line for line in log.splitlines() if line.startswith("jobs/plan_cache.py:")}  # streamed, then in the status
+    assert len(lines) == 1 and "Traceback" not in log, log[-3000:]
+    lines = sorted(lines)
+    assert f"--out runs/plan-cache-rel, --dataset {relative_dataset} are relative" in lines[0]
+    assert "Ray's uploaded copy of the working directory" in lines[0] and "_ray_pkg_" in lines[0]
+    assert "absolute paths on storage every node sees" in lines[0] and "s3://" in lines[0]
+    assert not (REPO / "runs" / "plan-cache-rel").exists()

@@ -17,14 +17,16 @@ the answers and retries. Implemented here:
 
 - `openai`: any OpenAI-compatible chat-completions server (vLLM in production, `transformers
   serve` in the tests): frames as JPEG data URLs, `annotate.max_concurrency` requests in flight,
-  a timeout per request and retries with backoff on connection errors, 429 and 5xx. A request
-  that still fails comes back as an exception, which the pipeline records as the reason.
+  a timeout per request and retries with backoff on connection errors, 408, 429 and 5xx. A
+  request that still gets no answer raises `BackendUnavailable`, which stops the job: a server
+  that cannot be reached says nothing about a window, so no window is rejected for it.
 
 - `vllm` and `ray_http`: Ray Data LLM processors, for batch throughput on a cluster, one per
   step, chained into the job's streaming execution by `empire.annotate.chain`. `vllm` runs vLLM
   engines in Ray actors (`annotate.vllm_engines` per step; GPU clusters, needs vllm);
   `ray_http` sends the same requests to an OpenAI-compatible endpoint through Ray Data's HTTP
-  processor. The `vllm` variant is not exercised by the CPU tests (no vllm there); `ray_http`
+  processor (which retries as `openai` does, then fails its task; an error body it does not
+  retry raises `BackendUnavailable`: either way the job stops). The `vllm` variant is not exercised by the CPU tests (no vllm there); `ray_http`
   is, through the same chain.
 """
 
@@ -36,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from empire.errors import Unavailable
 from empire.images import encode_jpeg
 
 
@@ -112,13 +115,19 @@ class TransformersBackend:
     def __init__(self, vlm: str, llm: str, max_new_tokens: int = 256, batch_size: int = 4, device: str = "cpu"):
         from transformers import AutoModelForCausalLM, AutoModelForImageTextToText, AutoTokenizer, Qwen2VLImageProcessor
 
+        from empire.hub import model_load
+
         self.vlm_id, self.llm_id = vlm, llm
         self.max_new_tokens, self.batch_size, self.device = max_new_tokens, batch_size, device
-        self.vlm_tokenizer = AutoTokenizer.from_pretrained(vlm, padding_side="left")
-        self.image_processor = Qwen2VLImageProcessor.from_pretrained(vlm)
-        self.vlm = AutoModelForImageTextToText.from_pretrained(vlm).to(device).eval()
-        self.llm_tokenizer = AutoTokenizer.from_pretrained(llm, padding_side="left")
-        self.llm = AutoModelForCausalLM.from_pretrained(llm).to(device).eval()
+        # A model that is not here (not cached and no hub, gated, no such repo, not a model
+        # folder) ends as one UserError naming the config key (empire.hub).
+        with model_load("annotate.caption_model", vlm, example="Qwen/Qwen2.5-VL-7B-Instruct"):
+            self.vlm_tokenizer = AutoTokenizer.from_pretrained(vlm, padding_side="left")
+            self.image_processor = Qwen2VLImageProcessor.from_pretrained(vlm)
+            self.vlm = AutoModelForImageTextToText.from_pretrained(vlm).to(device).eval()
+        with model_load("annotate.consistency_model", llm, example="Qwen/Qwen3-30B-A3B-Instruct-2507"):
+            self.llm_tokenizer = AutoTokenizer.from_pretrained(llm, padding_side="left")
+            self.llm = AutoModelForCausalLM.from_pretrained(llm).to(device).eval()
 
     @property
     def model_ids(self) -> dict[str, str]:
@@ -189,41 +198,25 @@ class OpenAIBackend:
         return {"caption": self.caption_model, "plan": self.caption_model, "consistency": self.consistency_model}
 
     def _chat(self, model: str, content, max_tokens: int) -> str:
-        import time
-        import urllib.error
-        import urllib.request
-
         body = json.dumps({"model": model, "messages": [{"role": "user", "content": content}],
                            "max_tokens": max_tokens, "temperature": 0.0}).encode()
-        headers = {"Content-Type": "application/json"}
-        if self.api_key:
-            headers["Authorization"] = f"Bearer {self.api_key}"
-        for attempt in range(self.retries + 1):
-            request = urllib.request.Request(self.url, data=body, headers=headers, method="POST")
-            try:
-                with urllib.request.urlopen(request, timeout=self.timeout_s) as response:
-                    return json.loads(response.read())["choices"][0]["message"]["content"] or ""
-            except urllib.error.HTTPError as e:
-                if e.code not in (429, 500, 502, 503, 504) or attempt == self.retries:
-                    raise RuntimeError(f"{self.url} answered HTTP {e.code}: {e.read()[:200]!r}") from None
-            except (urllib.error.URLError, TimeoutError, ConnectionError) as e:
-                if attempt == self.retries:
-                    raise RuntimeError(f"{self.url} unreachable after {self.retries + 1} tries: {e}") from None
-            time.sleep(0.5 * 2 ** attempt)
-        raise AssertionError("unreachable")
+        answer = http_request(self.url, body, self.api_key, self.timeout_s, self.retries)
+        try:
+            return json.loads(answer)["choices"][0]["message"]["content"] or ""
+        except (ValueError, KeyError, IndexError, TypeError):
+            raise BackendUnavailable(self.url, f"answered without a chat completion: {answer[:200]!r}") from None
+
+    def check(self) -> None:
+        """Before any work: the server answers at all (BackendUnavailable otherwise)."""
+        reachable(self.url, self.api_key, min(self.timeout_s, 10.0), self.retries)
 
     def _map(self, calls) -> list:
-        """Run calls concurrently; a failed call yields its exception in place of the answer."""
+        """Run calls concurrently. A request that gets no answer raises BackendUnavailable, which
+        ends the batch (and the job): it says nothing about the window."""
         from concurrent.futures import ThreadPoolExecutor
 
-        def guarded(call):
-            try:
-                return call()
-            except RuntimeError as e:
-                return e
-
         with ThreadPoolExecutor(self.max_concurrency) as pool:
-            return list(pool.map(guarded, calls))
+            return list(pool.map(lambda call: call(), calls))
 
     @staticmethod
     def _with_frames(clip: Clip, text: str) -> list[dict]:
@@ -238,6 +231,67 @@ class OpenAIBackend:
 
     def consistency(self, window_ids: list[str], prompts: list[str]) -> list:
         return self._map([lambda p=p: self._chat(self.consistency_model, p, 8) for p in prompts])
+
+
+# --------------------------------------------------------------------------- a server that does not answer
+# HTTP statuses retried with backoff before the server counts as unavailable (as Ray Data's
+# HTTP stage retries them).
+RETRIED_STATUSES = (408, 429, 500, 502, 503, 504)
+
+
+class BackendUnavailable(Unavailable):
+    """The annotation server at `url` gave no answer: unreachable, timing out, failing past its
+    retries or refusing the request. Never a verdict on a window: the job stops (exit 3), what
+    it wrote is kept, and a rerun once the server answers asks again."""
+
+    def __init__(self, url: str, why: str, status: int | None = None):
+        self.url, self.why, self.status = url, why, status  # status: the HTTP status it answered, if any
+        super().__init__(f"the annotation backend {url} {why}; nothing was recorded against the windows it did not "
+                         f"answer: check annotate.openai_base_url and the server, then rerun with the same --out "
+                         f"(it resumes)")
+
+    def __reduce__(self):  # rebuilt from its fields when it crosses from a Ray worker
+        return BackendUnavailable, (self.url, self.why, self.status)
+
+
+def http_request(url: str, body: bytes | None, api_key: str, timeout_s: float, retries: int) -> bytes:
+    """POST `body` (GET when None) to `url`; the answer's bytes. Connection errors, timeouts and
+    RETRIED_STATUSES are retried `retries` times with exponential backoff (0.5 s, 1 s, 2 s, ...);
+    past that, or for any other HTTP error, BackendUnavailable."""
+    import time
+    import urllib.error
+    import urllib.request
+
+    headers = {"Content-Type": "application/json"}
+    if api_key:
+        headers["Authorization"] = f"Bearer {api_key}"
+    for attempt in range(retries + 1):
+        request = urllib.request.Request(url, data=body, headers=headers, method="GET" if body is None else "POST")
+        try:
+            with urllib.request.urlopen(request, timeout=timeout_s) as response:
+                return response.read()
+        except urllib.error.HTTPError as e:
+            if e.code not in RETRIED_STATUSES:
+                raise BackendUnavailable(url, f"answered HTTP {e.code}: {e.read()[:200]!r}", e.code) from None
+            if attempt == retries:
+                raise BackendUnavailable(url, f"answered HTTP {e.code} {retries + 1} times", e.code) from None
+        except (urllib.error.URLError, TimeoutError, ConnectionError, OSError) as e:
+            if attempt == retries:
+                reason = getattr(e, "reason", e)
+                raise BackendUnavailable(url, f"did not answer in {retries + 1} tries ({reason})") from None
+        time.sleep(0.5 * 2 ** attempt)
+    raise AssertionError("unreachable")
+
+
+def reachable(chat_url: str, api_key: str, timeout_s: float, retries: int) -> None:
+    """Whether the server of an OpenAI-compatible `.../chat/completions` URL answers at all: GET
+    its `models` route; any HTTP status counts (a server without the route still answers)."""
+    models = chat_url.rsplit("/chat/completions", 1)[0] + "/models"
+    try:
+        http_request(models, None, api_key, timeout_s, retries)
+    except BackendUnavailable as e:
+        if e.status is None:
+            raise BackendUnavailable(chat_url, e.why) from None
 
 
 class RayLLMBackend:
@@ -261,6 +315,11 @@ class RayLLMBackend:
     @property
     def model_ids(self) -> dict[str, str]:
         return {"caption": self.caption_model, "plan": self.caption_model, "consistency": self.consistency_model}
+
+    def check(self) -> None:
+        """Before any work: the HTTP endpoint answers at all (vLLM engines start in the job)."""
+        if self.kind == "ray_http":
+            reachable(self.url, self.api_key, 10.0, self.retries)
 
     def step_model(self, step: str) -> tuple[str, int]:
         """(model, max new tokens) of a step: the VLM captions and plans, the text model labels."""
@@ -303,8 +362,8 @@ class RayLLMBackend:
             response = row["http_response"]
             try:
                 return postprocess(row, response["choices"][0]["message"]["content"] or "", "")
-            except (KeyError, IndexError, TypeError):  # an error body (HTTP 4xx/5xx that is not retried)
-                return postprocess(row, "", f"{self.url} answered {json.dumps(response)[:200]}")
+            except (KeyError, IndexError, TypeError):  # an error body (HTTP 4xx that Ray does not retry)
+                raise BackendUnavailable(self.url, f"answered {json.dumps(response)[:200]}") from None
 
         return build_processor(
             config,
@@ -314,6 +373,8 @@ class RayLLMBackend:
 
 
 BACKENDS = ("sidecar", "transformers", "openai", "vllm", "ray_http")
+# The backends that talk to a server over HTTP: checked to answer before any work.
+HTTP_BACKENDS = ("openai", "ray_http")
 # The backends that are Ray Data LLM processors, chained into the job's dataset (empire.annotate.chain).
 PROCESSOR_BACKENDS = ("vllm", "ray_http")
 

@@ -41,13 +41,19 @@ def step_prompt(step: str, record: dict, prompt_version: int = 1) -> str:
     return prompts.consistency_prompt(record["caption"], record["plan"], prompt_version)
 
 
+# The reason of a window whose request got no answer (a vLLM engine's error; before 2026-12,
+# also an HTTP server that could not be reached). Not a verdict on the window: a rerun asks
+# again (empire.annotate.stage.requeue_request_failures).
+REQUEST_FAILED = "request failed"
+
+
 def settle(step: str, record: dict, raw: str | Exception) -> bool:
     """Record one answer of `step` (or the exception of a request that got none); True when it
     parses. The window's status is left to the caller, which may ask again."""
     record["attempts"] += 1
     if isinstance(raw, Exception):  # the backend could not get an answer at all
         record[f"{step}_raw"] = ""
-        record["reject_reason"] = f"{step}: request failed ({raw})"
+        record["reject_reason"] = f"{step}: {REQUEST_FAILED} ({raw})"
         return False
     record[f"{step}_raw"] = raw
     try:
@@ -104,3 +110,8 @@ def annotate_clips(backend, clips: list[Clip], max_retries: int, prompt_version:
     for i in alive:
         conclude(records[i])
     return records
+
+
+def is_request_failure(reason: str) -> bool:
+    """Whether a reject reason says the request got no answer, rather than what the model said."""
+    return reason.split(": ", 1)[-1].startswith(REQUEST_FAILED)

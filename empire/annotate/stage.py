@@ -18,15 +18,20 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from empire.annotate.backends import Clip, make_backend
-from empire.annotate.pipeline import annotate_clips
+import json
+
+from empire.annotate.backends import BackendUnavailable, Clip, make_backend
+from empire.annotate.pipeline import annotate_clips, is_request_failure, new_record
 from empire.annotate.table import ANNOTATION_SCHEMA
 from empire.data import read_recording, staged_recording
-from empire.data.parts import part_id, source_of, write_summary
+from empire.data.parts import PARTS_DIR, part_id, source_of, write_summary
 from empire.data.schema import ARROW_SCHEMA
 from empire.storage import Store, as_store
 
 ANNOTATION_FILES = "annotations/*.parquet"
+# The column AnnotateStage marks a batch with when its server did not answer (BackendUnavailable's
+# fields as JSON; "" when it did): the writer writes none of those rows, the driver stops.
+UNAVAILABLE = "unavailable"
 WINDOW_FILES = "windows/*/*.parquet"
 # The window columns the stage reads to find a window's frames.
 CLIP_COLUMNS = ["window_id", "recording", "start_frame"]
@@ -98,9 +103,15 @@ class AnnotateStage:
         if self.backend.needs_frames:
             frames, unreadable = window_frames(windows, self.cfg, self.data_root)
         clips = [Clip(w["window_id"], frames[w["window_id"]]) for w in windows]
-        records = annotate_clips(self.backend, clips, self.cfg.annotate.max_retries, self.cfg.annotate.prompt_version,
-                                 unreadable)
-        return with_annotations(table, records)
+        unavailable = ""
+        try:
+            records = annotate_clips(self.backend, clips, self.cfg.annotate.max_retries,
+                                     self.cfg.annotate.prompt_version, unreadable)
+        except BackendUnavailable as e:  # no verdict on these windows: marked, never written (AnnotationWriter)
+            records = [new_record(c.window_id, self.backend.model_ids, self.cfg.annotate.prompt_version) for c in clips]
+            unavailable = json.dumps({"url": e.url, "why": e.why, "status": e.status})
+        table = with_annotations(table, records)
+        return table.append_column(UNAVAILABLE, pa.array([unavailable] * table.num_rows, pa.string()))
 
 
 def write_annotation_part(out: Store | Path | str, table: pa.Table) -> dict:
@@ -136,6 +147,38 @@ def write_annotation_part(out: Store | Path | str, table: pa.Table) -> dict:
     return summary
 
 
+def requeue_request_failures(out: Store | Path | str, parts: list[dict]) -> tuple[list[dict], int]:
+    """Take the windows rejected because their request got no answer (`request failed`: an
+    unreachable server, as versions before 2026-12 recorded it, or an engine's error) out of
+    their parts, so that this run asks again; returns (the parts, how many windows). Each
+    part's annotation file is rewritten first and its summary last, so a job killed between the
+    two finds the same windows again. A part left with no window is removed, summary first."""
+    out = as_store(out)
+    kept, requeued = [], 0
+    for p in parts:
+        failed = {r["window_id"] for r in p["rejected"] if is_request_failure(r["reason"])}
+        if not failed:
+            kept.append(p)
+            continue
+        requeued += len(failed)
+        windows = {s: [w for w in ids if w not in failed] for s, ids in p["windows"].items()}
+        windows = {s: ids for s, ids in windows.items() if ids}
+        if not windows:
+            out.delete(f"{PARTS_DIR}/{p['part']}.json")
+            out.delete(p["files"]["annotations"])
+            continue
+        table = out.read_table(p["files"]["annotations"])
+        table = table.filter(pc.invert(pc.is_in(table.column("window_id"), pa.array(sorted(failed), pa.string()))))
+        out.write_table(table, p["files"]["annotations"])
+        status = Counter(p["status"])
+        status["rejected"] -= len(failed)
+        p = {**p, "windows": windows, "status": {k: v for k, v in status.items() if v > 0},
+             "rejected": [r for r in p["rejected"] if r["window_id"] not in failed]}
+        write_summary(out, p)
+        kept.append(p)
+    return kept, requeued
+
+
 class AnnotationWriter:
     """The streaming execution's last stage (one actor): a batch of rows -> one part, written
     by the worker; returns one small row per part (the driver's progress)."""
@@ -144,7 +187,16 @@ class AnnotationWriter:
         self.out = as_store(out)
 
     def __call__(self, table: pa.Table) -> pa.Table:
-        summary = write_annotation_part(self.out, table)
-        status = summary["status"]
-        return pa.table({"part": [summary["part"]], "windows": [table.num_rows],
-                         "consistent": [status.get("consistent", 0)], "rejected": [status.get("rejected", 0)]})
+        unavailable = ""
+        if UNAVAILABLE in table.column_names:
+            marked = pc.not_equal(table.column(UNAVAILABLE), "")
+            if pc.any(marked).as_py():
+                unavailable = pc.filter(table.column(UNAVAILABLE), marked)[0].as_py()
+                table = table.filter(pc.invert(marked))
+        row = {"part": [""], "windows": [0], "consistent": [0], "rejected": [0], "unavailable": [unavailable]}
+        if table.num_rows:
+            summary = write_annotation_part(self.out, table)
+            row.update(part=[summary["part"]], windows=[table.num_rows],
+                       consistent=[summary["status"].get("consistent", 0)],
+                       rejected=[summary["status"].get("rejected", 0)])
+        return pa.table(row)

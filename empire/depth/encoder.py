@@ -23,11 +23,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from empire.errors import UserError
-
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 PATCH_SIZE = 14  # both backends: DINOv2 /14
+PAPER_ENCODER = "depth-anything/DA3METRIC-LARGE"
 
 
 def _local(path_or_id: str) -> Path:
@@ -44,33 +43,12 @@ def _local(path_or_id: str) -> Path:
 
 
 def check_depth_model(path_or_id: str, flag: str = "--depth-model") -> None:
-    """Before any work: a local path that does not exist is the user's mistake; a hub id that is
-    not in the local Hugging Face cache gets a warning (loading it needs the network); a URI
-    must name files (empire.storage.local_copy)."""
-    from empire.storage import is_uri, local_copy
+    """Before any work, in the driver: a local folder must hold config.json, a URI must name
+    such a folder (empire.storage.local_copy), a hub id must be in the local Hugging Face cache
+    or answered for by the hub; else one `UserError` naming `flag` and the fix (empire.hub)."""
+    from empire.hub import check_model
 
-    if is_uri(path_or_id):
-        try:
-            local_copy(path_or_id)
-        except FileNotFoundError as e:
-            raise UserError(f"{flag}: {e}") from None
-        return
-
-    path = Path(path_or_id).expanduser()
-    if path.exists():
-        return
-    if path.is_absolute() or str(path_or_id).startswith((".", "~")) or str(path_or_id).count("/") != 1:
-        raise UserError(f"{flag} {path_or_id} does not exist (a local checkpoint folder, or a hub id such as "
-                        f"depth-anything/DA3METRIC-LARGE)")
-    try:
-        from huggingface_hub import snapshot_download
-
-        snapshot_download(path_or_id, local_files_only=True)
-    except Exception:  # noqa: BLE001 - not cached: the workers will need the network
-        import logging
-
-        logging.getLogger("empire.depth").warning(
-            "%s %s is not a local folder nor in the Hugging Face cache: loading it needs the network", flag, path_or_id)
+    check_model(flag, path_or_id, example=PAPER_ENCODER)
 
 
 def da3_network(model_name: str):
@@ -85,21 +63,32 @@ def da3_network(model_name: str):
 class DepthFeatureEncoder:
     """Frozen encoder: RGB uint8 images (N, H, W, 3) -> features (N, grid * grid, dim) float32."""
 
-    def __init__(self, path_or_id: str, grid: int, layer: int = -1, device: str | torch.device = "cpu"):
+    def __init__(self, path_or_id: str, grid: int, layer: int = -1, device: str | torch.device = "cpu",
+                 argument: str = "--depth-model"):
+        """`argument`: what the user passed `path_or_id` as, for the one line a model that is not
+        here ends with (empire.hub)."""
+        from empire.hub import model_load, not_a_model_folder
+
         self.device = torch.device(device)
         self.layer = layer
         self.grid = grid
         self.input_size = grid * PATCH_SIZE
-        folder = _local(str(path_or_id))
+        with model_load(argument, path_or_id, example=PAPER_ENCODER):
+            folder = _local(str(path_or_id))
+        if not (folder / "config.json").is_file():
+            raise not_a_model_folder(argument, path_or_id, "no config.json", PAPER_ENCODER)
         meta = json.loads((folder / "config.json").read_text())
         if "model_name" in meta and str(meta["model_name"]).startswith("da3"):
+            if not (folder / "model.safetensors").is_file():
+                raise not_a_model_folder(argument, path_or_id, "no model.safetensors", PAPER_ENCODER)
             self.backend = "depth_anything_3"
             self.model = self._load_da3(folder, meta["model_name"])
         elif meta.get("model_type") == "depth_anything":
             from transformers import DepthAnythingForDepthEstimation
 
             self.backend = "transformers"
-            self.model = DepthAnythingForDepthEstimation.from_pretrained(folder)
+            with model_load(argument, path_or_id, local=folder, example=PAPER_ENCODER):
+                self.model = DepthAnythingForDepthEstimation.from_pretrained(folder)
             if int(self.model.config.backbone_config.patch_size) != PATCH_SIZE:
                 raise ValueError(f"depth encoder {path_or_id} has patch size "
                                  f"{self.model.config.backbone_config.patch_size}, expected {PATCH_SIZE}")

@@ -126,6 +126,19 @@ def find_mano_file(mano_dir: os.PathLike | str, side: str) -> Path:
                         f"folder as --mano-dir (or generate a stand-in: python -m empire.standins.mano)")
 
 
+def check_mano_dir(mano_dir: os.PathLike | str, argument: str = "--mano-dir") -> None:
+    """Before any work, in the driver (a load in a Ray actor comes back wrapped by Ray): both
+    hand files are in `mano_dir` (a folder or a URI), else one `UserError` naming `argument`,
+    the file and the fix (docs/ERRORS.md). MANO is licence-gated: never a hub id."""
+    from empire.errors import UserError
+
+    try:
+        for side in SIDE_FILES:
+            find_mano_file(mano_dir, side)
+    except Exception as e:  # noqa: BLE001 - the loader's message names the file and the fix
+        raise UserError(f"{argument}: {e}") from None
+
+
 def load_mano(mano_dir: os.PathLike | str, side: str) -> ManoModel:
     if side not in SIDE_FILES:
         raise ValueError(f"side must be 'left' or 'right', got {side!r}")

@@ -48,6 +48,17 @@ from empire.models.processor import (
 logger = logging.getLogger(__name__)
 
 BUNDLE_FORMAT, BUNDLE_VERSION = "empire-planner", 1
+PAPER_BASE = "google/paligemma2-3b-mix-224"
+# What names the base checkpoint: a job's --base, else the config's planner.pretrained.
+BASE_ARGUMENT = "--base / planner.pretrained"
+
+
+def check_base(base: str, argument: str = BASE_ARGUMENT) -> None:
+    """Before any work, in the driver: the base checkpoint `base` (a folder, a URI or a hub id)
+    can be loaded here, else one `UserError` naming `argument` and the fix (empire.hub)."""
+    from empire.hub import check_model
+
+    check_model(argument, base, example=PAPER_BASE)
 
 
 # --------------------------------------------------------------------------- model
@@ -123,15 +134,20 @@ class Planner(nn.Module):
         return cls(PaliGemmaForConditionalGeneration(vlm_config(cfg, tokenizer)), cfg)
 
     @classmethod
-    def from_base(cls, path_or_id: str, cfg: PlannerConfig, dtype: torch.dtype | None = None) -> tuple[Planner, PlannerProcessor]:
-        """Stage I's starting point: a PaliGemma checkpoint (hub id or folder) and new adapters."""
+    def from_base(cls, path_or_id: str, cfg: PlannerConfig, dtype: torch.dtype | None = None,
+                  argument: str = BASE_ARGUMENT) -> tuple[Planner, PlannerProcessor]:
+        """Stage I's starting point: a PaliGemma checkpoint (hub id, folder or URI) and new
+        adapters. A base that is not here ends as one `UserError` naming `argument` (empire.hub)."""
         from transformers import AutoTokenizer, PaliGemmaForConditionalGeneration
 
+        from empire.hub import model_load
         from empire.storage import is_uri, local_copy
 
-        local = local_copy(path_or_id) if is_uri(path_or_id) else path_or_id  # else a folder or a hub id
-        vlm = PaliGemmaForConditionalGeneration.from_pretrained(local, dtype=dtype)
-        tokenizer = AutoTokenizer.from_pretrained(local)
+        with model_load(argument, path_or_id, example=PAPER_BASE):
+            local = local_copy(path_or_id) if is_uri(path_or_id) else path_or_id  # else a folder or a hub id
+        with model_load(argument, path_or_id, local=local if is_uri(path_or_id) else None, example=PAPER_BASE):
+            vlm = PaliGemmaForConditionalGeneration.from_pretrained(local, dtype=dtype)
+            tokenizer = AutoTokenizer.from_pretrained(local)
         if vlm.config.vision_config.image_size != cfg.image_size:
             raise ValueError(f"{path_or_id} takes {vlm.config.vision_config.image_size} px images; "
                              f"planner.image_size is {cfg.image_size}")
