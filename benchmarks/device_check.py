@@ -16,12 +16,15 @@ Random-initialised at the preset's architecture (no checkpoint is needed). Measu
      encoding instead of plan decoding), depth features given as the dataset stores them; the
      paper: 1.0 s and 0.4 s per window on one GPU, its depth network included.
 Prints every shape, parameter count, time and the peak accelerator memory. On a machine
-without a GPU it runs on the CPU in fp32 (`--config tiny`: seconds; a test does that).
+without a GPU it runs on the CPU in fp32 at the tiny preset (`--config tiny`: about 30 s on 2
+cores; a test does that); a paper-scale model without a GPU is refused at once with one line and
+exit 2 (in fp32 it needs more memory than a workstation has), unless `--allow-cpu` is given.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -31,10 +34,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from empire.config import load_config  # noqa: E402
+from empire.config import ConfigError, load_config  # noqa: E402
 from empire.data.synthetic import text_corpus  # noqa: E402
 from empire.models.actor import HORIZON, Actor, actor_parameters  # noqa: E402
-from empire.models.planner import Planner, parameter_counts
+from empire.models.planner import Planner, parameter_counts  # noqa: E402
 from empire.models.processor import PlannerProcessor  # noqa: E402
 from empire.standins.tokenizer import build_plan_tokenizer  # noqa: E402
 
@@ -51,12 +54,45 @@ def timed(device: torch.device, fn):
     return out, f"{time.perf_counter() - start:.2f} s{peak}"
 
 
+# Above this many planner + actor parameters a CPU run is refused without --allow-cpu: the tiny
+# preset has about 0.6M; the paper's, ~2.5B here (its 3.0B planner less most of the vocabulary:
+# the plan tokenizer below has 1024 tokens), need ~19 GiB in fp32 for weights and gradients alone
+# and were OOM-killed at 23.5 GB on a 24 GB machine.
+CPU_PARAMETER_LIMIT = 100e6
+
+
+def estimated_parameters(cfg) -> float:
+    """The planner's and actor's weights from the config alone (attention and MLP blocks,
+    embeddings): close enough to tell a smoke-test model from a paper-scale one."""
+    p, a = cfg.planner, cfg.actor
+    text = p.text_layers * (p.text_hidden_size * p.text_head_dim * (2 * p.text_heads + 2 * p.text_kv_heads)
+                            + 3 * p.text_hidden_size * p.text_intermediate_size)
+    vision = p.vision_layers * (4 * p.vision_hidden_size ** 2 + 2 * p.vision_hidden_size * p.vision_intermediate_size)
+    embeddings = min(p.vocab_size, 1024) * p.text_hidden_size  # the plan tokenizer built below
+    actor = a.depth * 12 * a.width ** 2
+    return float(text + vision + embeddings + actor)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", default="paper")
+    parser.add_argument("--allow-cpu", action="store_true",
+                        help="run a model larger than the tiny preset's on the CPU when there is no GPU")
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_args(argv)
-    cfg = load_config(args.config, args.overrides)
+    try:
+        cfg = load_config(args.config, args.overrides)
+    except ConfigError as e:
+        print(f"benchmarks/device_check.py: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    size = estimated_parameters(cfg)
+    if not torch.cuda.is_available() and size > CPU_PARAMETER_LIMIT and not args.allow_cpu:
+        memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+        print(f"benchmarks/device_check.py: no GPU (torch.cuda.is_available() is false) and preset {cfg.preset} "
+              f"is paper-scale (~{size / 1e9:.1f}B parameters: ~{size * 8 / 2**30:.0f} GiB of fp32 weights and "
+              f"gradients before activations, this machine has {memory:.0f} GiB): give --config tiny for a CPU "
+              f"smoke run, or --allow-cpu to run it on the CPU anyway", file=sys.stderr)
+        raise SystemExit(2)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     dtype = torch.bfloat16 if device.type == "cuda" and cfg.train.bf16 else torch.float32
     print(f"device {device} ({torch.cuda.get_device_name() if device.type == 'cuda' else 'no GPU'}), {dtype}, "
@@ -72,7 +108,10 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_default_dtype(default)
     counts = parameter_counts(planner)
     print(f"planner built in {built}: " + ", ".join(f"{k} {v / 1e6:.1f}M" for k, v in counts.items()))
-    processor = PlannerProcessor(tokenizer, cfg.planner.image_size, cfg.planner.max_plan_tokens)
+    # Training targets are cut at max_plan_tokens here (max_target_tokens), so the Stage I step
+    # measures the 96-token plan the docstring names, not the whole joined corpus below.
+    processor = PlannerProcessor(tokenizer, cfg.planner.image_size, cfg.planner.max_plan_tokens,
+                                 max_target_tokens=cfg.planner.max_plan_tokens)
     rng = np.random.default_rng(0)
     plan = " ".join(t for t in text_corpus(40) if t.startswith("<cot>"))  # longer than 96 tokens: truncated
     captions = [t for t in text_corpus(4) if not t.startswith("<cot>")]

@@ -20,6 +20,7 @@ from empire.cli import add_config_arguments, job_config, job_parser  # noqa: E40
 from empire.errors import UserError, user_errors  # noqa: E402
 from empire.annotate.audit import (  # noqa: E402
     AUDIT_SEED,
+    SheetError,
     audit_report,
     case_frames,
     case_html,
@@ -61,7 +62,10 @@ def sample(args) -> None:
 def score(args) -> None:
     if not args.sheet.is_file():
         raise UserError(f"--sheet {args.sheet} does not exist: `jobs/audit.py sample` writes OUT/sheet.csv to fill")
-    report = audit_report(*read_sheet(args.sheet))
+    try:
+        report = audit_report(*read_sheet(args.sheet))
+    except SheetError as e:
+        raise UserError(str(e)) from None
     out = args.out or args.sheet.with_name("report.json")
     out.write_text(json.dumps(report, indent=2))
     print(f"{'part':<10} {'caption':>8} {'plan':>8} {'overall':>8} {'usable':>8}")

@@ -1,6 +1,6 @@
-"""The paper's tables in miniature on the synthetic benchmark, written to docs/RESULTS.md.
+"""The paper's tables in miniature on the synthetic benchmark, written to OUT/RESULTS.md.
 
-    python jobs/paper_tables.py --demo runs/demo --out runs/paper_tables [--write docs/RESULTS.md]
+    python jobs/paper_tables.py --demo runs/demo --out runs/paper_tables [--write PATH]
 
 Starts from a finished `make demo` (its annotated dataset, MANO stand-in, Stage I planner, plan
 cache, Stage II actor and both evaluations) and runs every row of configs/paper/ on the `tiny`
@@ -10,7 +10,9 @@ tiny actor with the paper's ratios (MINIATURE). Runs are keyed by the config sec
 depend on, so rows that are the same model (Table 4's default and Table 7's predicted-plan row,
 the single stage and the caption-only row) train once; each is resumable like the jobs it calls
 (jobs/stage1.py, plan_cache.py, stage2.py, evaluate.py). The Markdown puts the paper's numbers
-beside the measured ones, with the config and run folder of every row.
+beside the measured ones, with the config and run folder of every row and the git commit it was
+made from. It goes to OUT/RESULTS.md (runs/paper_tables/RESULTS.md, which git ignores); `--write
+PATH` copies it to PATH as well (docs/RESULTS.md is the tracked copy, rewritten only when asked).
 """
 
 from __future__ import annotations
@@ -134,11 +136,20 @@ def _mm(value) -> str:
     return "-" if value is None else f"{value:.1f}"
 
 
-def commit() -> str:
+def commit(repo: Path = REPO) -> str:
+    """`git rev-parse HEAD` of the checkout, with a note when its tracked files have changes
+    since; "unknown" outside a git checkout (or without git)."""
     import subprocess
 
-    done = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=REPO)
-    return done.stdout.strip() or "unknown"
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=repo).stdout.strip()
+        if not head:
+            return "unknown"
+        changed = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                                 text=True, cwd=repo).stdout.strip()
+    except OSError:
+        return "unknown"
+    return head + (" (with uncommitted changes to tracked files)" if changed else "")
 
 
 def results_markdown(results: dict, demo: Path, seconds: dict) -> str:
@@ -152,7 +163,7 @@ def results_markdown(results: dict, demo: Path, seconds: dict) -> str:
              "file of `configs/paper/` of that name, run on the `tiny` preset (its own fields on top of tiny; its "
              "`data.*` fields left out, Table 6's sizes scaled to the tiny actor) on the synthetic benchmark of "
              f"`make demo` ({_shown(demo)}), then scored by `jobs/evaluate.py` on the held-out windows with the paper's "
-             f"protocol (K = 8 samples, 4 Euler steps). Code: commit {commit()}.", "",
+             f"protocol (K = 8 samples, 4 Euler steps). Made from git commit {commit()}.", "",
              "What this is and is not: tiny random-initialised models trained for a few hundred steps on a few dozen "
              "synthetic windows. The numbers test that every row is a real, different configuration that trains "
              "and is scored by the same code; they are not a reproduction of the paper's numbers, which need "
@@ -211,7 +222,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--demo", type=Path, default=Path("runs/demo"), help="a finished `make demo` output")
     parser.add_argument("--out", type=Path, default=Path("runs/paper_tables"))
     parser.add_argument("--rows", nargs="*", help="row names (default: every file in configs/paper/)")
-    parser.add_argument("--write", type=Path, help="write the Markdown here (e.g. docs/RESULTS.md)")
+    parser.add_argument("--write", type=Path,
+                        help="also write the Markdown here (default: only OUT/RESULTS.md; docs/RESULTS.md is the "
+                             "tracked copy)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     demo, out = args.demo.resolve(), args.out.resolve()
@@ -237,8 +250,10 @@ def main(argv: list[str] | None = None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     (out / "RESULTS.md").write_text(text)
     if args.write:
+        args.write.parent.mkdir(parents=True, exist_ok=True)
         args.write.write_text(text)
     print(text)
+    print(f"results: {_shown(out / 'RESULTS.md')}" + (f" and {_shown(args.write)}" if args.write else ""))
     return results
 
 

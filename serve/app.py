@@ -10,8 +10,10 @@ Three deployments (docs/SERVING.md):
   hand that it fits), MANO joints, the medoid: `empire.inference.Acting`, batched;
 - `Forecaster`: the FastAPI ingress. It validates a request before any model runs
   (`serve.api`), asks the Planner, then the Actor, through deployment handles, and answers
-  JSON; `GET /healthz` (503 with the reason while the models load), `GET /v1/info`, and `GET /`,
-  a page that draws the forecast over an uploaded image.
+  JSON; `GET /healthz` (503 with the reason while the models load), `GET /v1/info`, `GET /`,
+  a page that draws the forecast over an uploaded image, and `GET /docs` and `GET /redoc`, the
+  API's OpenAPI pages, whose Swagger UI and ReDoc assets are served by the app itself
+  (`fastapi-offline`), so they work without a network.
 
 The models load in a background thread of each replica, so the service answers `/healthz`
 from the start; bundles load weights from safetensors and JSON (no pickle), and no pickle
@@ -25,8 +27,9 @@ import threading
 import time
 from pathlib import Path
 
-from fastapi import FastAPI, Request
+from fastapi import Request
 from fastapi.responses import HTMLResponse, JSONResponse, Response
+from fastapi_offline import FastAPIOffline
 from ray import serve
 
 from empire.storage import is_uri, local_copy
@@ -148,8 +151,10 @@ class Actor(_Loading):
         return out
 
 
-app = FastAPI(title="EMPIRE", version="1",
-              description="Egocentric two-hand motion forecasting: plan, then act (docs/SERVING.md).")
+# FastAPI's own /docs and /redoc load their scripts and styles from a CDN (blank offline); these
+# serve them from the package, under /static-offline-docs/. No online validator either.
+app = FastAPIOffline(title="EMPIRE", version="1", swagger_ui_parameters={"validatorUrl": None},
+                     description="Egocentric two-hand motion forecasting: plan, then act (docs/SERVING.md).")
 
 
 @serve.deployment

@@ -121,7 +121,7 @@ def test_build_counts_schema_statistics_and_resume(tmp_path, data_root, mano_dir
     files = sorted((out / "windows").rglob("*.parquet"))
     before = {f: f.stat().st_mtime_ns for f in files}
     done = _build(root, out, mano_dir, depth_model)
-    assert "9 recordings: 9 already built; skipped, 0 to build" in done.stderr
+    assert "0 recordings to build, 9 already built (of 9)" in done.stderr
     assert {f: f.stat().st_mtime_ns for f in files} == before
     # A part whose summary is lost (a run killed between the Parquet write and the summary) is
     # deleted and its rows built again, once.

@@ -100,12 +100,12 @@ def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     before = mp4.stat().st_mtime_ns
     done = _run_demo(out, *overrides)
     assert "synthetic data already in" in done.stderr
-    assert "3 recordings: 3 already built; skipped, 0 to build" in done.stderr
+    assert "0 recordings to build, 3 already built (of 3)" in done.stderr
     assert mp4.stat().st_mtime_ns == before
     assert "Stage I already finished" in done.stderr
-    assert "already cached; skipped" in done.stderr
+    assert " already cached (of " in done.stderr
     assert "Stage II already finished" in done.stderr
-    assert "already evaluated; skipped" in done.stderr
+    assert " already evaluated (of " in done.stderr
     stage1_run = json.loads((out / "stage1" / "mlflow_run.json").read_text())["run_id"]
     assert mlflow.get_run(stage1_run).data.metrics["eval.planner.windows"] == stage1["planner"]["windows"]
 

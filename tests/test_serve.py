@@ -57,6 +57,30 @@ def test_health_and_info_name_the_models(service, planner_bundle):
     planner = next(m for m in info["models"] if m["name"] == "planner")
     assert planner["planner_fingerprint"] == planner_fingerprint(planner_bundle) and planner["condition"] == "plan"
     assert info["limits"]["max_body_bytes"] == 2 * 2**20
+    _docs_work_offline(service.url)
+
+
+def _docs_work_offline(url: str) -> None:
+    """/docs and /redoc name no URL outside the server (FastAPI's own load from a CDN) and
+    every script, style and icon they name, and the OpenAPI schema, load from it."""
+    import re
+    import urllib.request
+
+    def get(path: str) -> tuple[int, bytes]:
+        with urllib.request.urlopen(url + path, timeout=60) as r:
+            return r.status, r.read()
+
+    for page in ("/docs", "/redoc"):
+        status, html = get(page)
+        assert status == 200, page
+        html = html.decode()
+        assert not [u for u in re.findall(r"https?://[^\s'\"<>]+", html) if not u.startswith(url)], html
+        assets = [a or b for a, b in re.findall(r"""(?:src|href|spec-url)="(/[^"]+)"|url: '(/[^']+)'""", html)]
+        assert len(assets) >= 2 and "/openapi.json" in assets, (page, assets)
+        for asset in assets:
+            status, body = get(asset)
+            assert status == 200 and body, asset
+    assert "/v1/forecast" in json.loads(get("/openapi.json")[1])["paths"]
 
 
 def test_a_forecast_equals_the_inference_objects_for_the_same_input_and_seed(service, annotated_dataset, planner_bundle,

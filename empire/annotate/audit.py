@@ -112,20 +112,43 @@ class CaseScore:
 
 
 def read_sheet(path: Path) -> tuple[list[CaseScore], dict[str, float]]:
-    scores, per_criterion = [], {c: [] for c in CRITERIA}
+    """The cases' scores; a sheet with any criterion not an integer 1-5 raises `SheetError`
+    naming every such case (case id, window id) and column, in one line."""
+    scores, per_criterion, empty, partial, cells = [], {c: [] for c in CRITERIA}, [], [], 0
     with open(path, newline="") as f:
-        for row in csv.DictReader(f):
-            values = {}
-            for c in CRITERIA:
-                raw = (row.get(c) or "").strip()
-                if raw not in {"1", "2", "3", "4", "5"}:
-                    raise SheetError(f"{path}: case {row.get('case')} has {c}={raw!r}; scores are integers 1-5")
-                values[c] = int(raw)
-                per_criterion[c].append(values[c])
-            scores.append(CaseScore(row["case"], row["split"], float(np.mean([values[c] for c in CAPTION_CRITERIA])),
-                                    float(np.mean([values[c] for c in PLAN_CRITERIA]))))
+        reader = csv.DictReader(f)
+        missing = [c for c in ("case", "split", *CRITERIA) if c not in (reader.fieldnames or [])]
+        if missing:
+            raise SheetError(f"{path}: the sheet has no column {', '.join(missing)} (columns: "
+                             f"{', '.join(SHEET_COLUMNS)}, as `jobs/audit.py sample` writes them)")
+        rows = list(reader)
+    for row in rows:
+        raw = {c: (row.get(c) or "").strip() for c in CRITERIA}
+        bad = [c for c in CRITERIA if raw[c] not in {"1", "2", "3", "4", "5"}]
+        if bad:
+            cells += len(bad)
+            window = f"(window {row.get('window_id') or '?'})"
+            if all(raw[c] == "" for c in CRITERIA):
+                empty.append(f"case {row['case']} {window}")
+            else:
+                partial.append(f"case {row['case']} has " + ", ".join(f"{c}={raw[c]!r}" for c in bad) + f" {window}")
+            continue
+        values = {c: int(raw[c]) for c in CRITERIA}
+        for c in CRITERIA:
+            per_criterion[c].append(values[c])
+        scores.append(CaseScore(row["case"], row["split"], float(np.mean([values[c] for c in CAPTION_CRITERIA])),
+                                float(np.mean([values[c] for c in PLAN_CRITERIA]))))
+    if empty or partial:
+        def first(items: list[str], sep: str) -> str:
+            return sep.join(items[:5]) + (f"{sep}and {len(items) - 5} more" if len(items) > 5 else "")
+
+        named = ([f"every criterion empty in {first(empty, ', ')}"] if empty else []) + \
+            ([first(partial, '; ')] if partial else [])
+        raise SheetError(f"{path}: {len(empty) + len(partial)} of {len(rows)} cases are not scored ({cells} cells): "
+                         f"{'; '.join(named)}; fill {', '.join(CRITERIA)} with an integer 1-5 per case "
+                         f"(notes may stay empty)")
     if not scores:
-        raise SheetError(f"{path}: no scored cases")
+        raise SheetError(f"{path}: no scored cases (the sheet has no rows; `jobs/audit.py sample` writes them)")
     return scores, {c: float(np.mean(v)) for c, v in per_criterion.items()}
 
 
