@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test clean browser
+.PHONY: demo test test-fast clean browser
 
 $(STAMP): pyproject.toml Makefile
 	$(PYTHON) -m venv $(VENV)
@@ -20,7 +20,12 @@ demo: $(STAMP)
 	$(PY) jobs/demo.py --config tiny --out runs/demo
 
 test: $(STAMP) browser
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q --durations=15 tests
+
+# Everyday work: the tests that build nothing expensive (no dataset, model, cluster or server;
+# conftest.py marks the others `slow`). Not CI's command: `make test` runs everything.
+test-fast: $(STAMP)
+	$(PY) -m pytest -q --durations=10 -m "not slow" tests
 
 # The serving page's test drives a real headless Chromium (Debian's chromium-headless-shell).
 browser:

@@ -40,10 +40,10 @@ from empire.device import device_and_dtype
 from empire.eval.motion import medoid
 from empire.hands.fit import HandFitter, states_from_joints
 from empire.hands.mano import load_mano
-from empire.hands.representation import representation
-from empire.hands.state import load_two_hands, state_to_joints
+from empire.hands.state import load_two_hands
 from empire.images import as_rgb
-from empire.models.actor import load_actor, pad_spans
+from empire.models.actor import load_actor
+from empire.models.actor_processor import ActorProcessor
 from empire.models.bundle import planner_fingerprint
 from empire.models.planner import Planner, PlanOutput
 from empire.storage import local_copy
@@ -62,18 +62,6 @@ class Forecast:
     joints: np.ndarray  # (B, K, 60, 2, 21, 3) metres, camera frame of the observation
     deployable: np.ndarray  # (B,) the sample index to deploy (medoid of the K)
     seconds: dict[str, float] = field(default_factory=dict)  # per stage, for the whole batch
-
-
-def trajectories(normaliser, rep, hands, samples: torch.Tensor, state: np.ndarray, state_valid: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """Normalised actor samples (B, K, 60, 2d) -> MANO states (B, K, 60, 2, 51) and joints
-    (B, K, 60, 2, 21, 3), from s_0 (B, 2, 51) with its validity (B, 2), where deltas start."""
-    k = samples.shape[1]
-    actions = normaliser.denormalise(samples.float().cpu()).numpy()
-    states = rep.decode(np.repeat(state[:, None], k, 1), np.repeat(state_valid[:, None], k, 1), actions)
-    with torch.no_grad():
-        joints = state_to_joints(hands, torch.from_numpy(states).float()).numpy()
-    return states, joints
 
 
 class PlanDecoder:
@@ -153,7 +141,9 @@ class Acting:
 
     def __init__(self, actor, normaliser, hands, device: torch.device, fitter=None):
         self.actor, self.normaliser, self.hands, self.device, self.fitter = actor, normaliser, hands, device, fitter
-        self.representation = representation(actor.cfg.representation)
+        # The one path from rows to the actor's tensors, shared with Stage II's training batch.
+        self.inputs = ActorProcessor(actor.cfg.representation, normaliser, depth=bool(actor.depth_dim))
+        self.representation = self.inputs.representation
 
     def current_state(self, rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
         """(B, 2, 51) s_0 and (B, 2) its validity: `state`/`state_valid`, `states[0]`/`valid[0]`,
@@ -179,14 +169,10 @@ class Acting:
             state: tuple[np.ndarray, np.ndarray] | None = None) -> torch.Tensor:
         """K normalised trajectories per window (B, K, 60, 2d) from H and s_0 (seeds: one per window)."""
         s0, state_valid = state if state is not None else self.current_state(rows)
-        d = self.representation.dim
-        encoded = self.representation.from_pose(s0)  # s_0 in the representation's absolute form
-        z_state = self.normaliser.normalise(torch.from_numpy(encoded).float(), "state").to(self.device)
-        mask = torch.from_numpy(np.repeat(state_valid, d, axis=-1).astype(np.float32)).to(self.device)
-        plan, plan_mask = pad_spans([h.to(self.device) for h in hidden], self.actor.plan_dim, self.device)
-        depth = None
-        if self.actor.depth_dim:  # the depth cross-attention ablation reads the features directly
-            depth = torch.from_numpy(np.stack([np.asarray(r["depth_features"], np.float32) for r in rows])).to(self.device)
+        z_state, mask = (t.to(self.device) for t in self.inputs.state(s0, state_valid))
+        plan, plan_mask = (t.to(self.device) for t in self.inputs.condition(hidden, self.actor.plan_dim))
+        depth = self.inputs.depth(rows)  # the depth cross-attention ablation reads the features directly
+        depth = None if depth is None else depth.to(self.device)
         noise = None
         if seeds is not None:
             noise = initial_noise(seeds, k, (self.actor.horizon, self.actor.action_dim), self.device)
@@ -200,7 +186,7 @@ class Acting:
         samples = self.act(rows, hidden, k, steps, cfg_scale, seeds, state=state)
         if lap:
             lap("actor")
-        states, joints = trajectories(self.normaliser, self.representation, self.hands, samples, *state)
+        states, joints = self.inputs.trajectories(samples, *state, self.hands)
         return states, joints, np.array([medoid(j) for j in joints])
 
 

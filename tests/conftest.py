@@ -26,6 +26,23 @@ SAMPLE_RECORDINGS = {
 }
 
 
+# What makes a test `slow` (pyproject.toml's marker; `make test-fast` runs the others): the
+# session's built artefacts (a dataset, trained models, a Ray cluster, model servers), and the
+# modules whose every test runs a job, a cluster or a served app as a user would.
+EXPENSIVE_FIXTURES = {"synthetic_root", "built_dataset", "annotated_dataset", "dataset_with_a_corrupt_window",
+                      "tiny_base", "planner_bundle", "stage1_run", "plan_cache", "actor_bundle", "ray_head",
+                      "tiny_qwen", "openai_server", "scripted_chat"}
+SLOW_MODULES = {"test_demo", "test_first_hour", "test_multinode", "test_storage", "test_serve", "test_device_check",
+                "test_stage1", "test_stage2", "test_evaluate", "test_plan_cache", "test_build_dataset"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        module = item.module.__name__.rsplit(".", 1)[-1]
+        if module in SLOW_MODULES or EXPENSIVE_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
+
+
 @pytest.fixture(autouse=True)
 def _no_leaked_tracking_uri():
     """`mlflow.set_tracking_uri` in a test also sets MLFLOW_TRACKING_URI for every later child

@@ -74,6 +74,7 @@ def test_padding_and_dropped_plans():
     assert torch.allclose(empty, nulls[0], atol=1e-6)
 
 
+@pytest.mark.slow  # trains the tiny actor for a few hundred steps
 def test_flow_matching_learns_plan_conditioned_motion():
     """Two plans, two target trajectories from the same state: after training, 4-step Euler
     samples follow the trajectory of the plan they are given (a short, narrow actor for speed)."""
@@ -217,3 +218,53 @@ def test_guidance_runs_both_branches_in_one_call_and_combines_them():
     plain = actor.sample(state, state_mask, hidden, plan_mask, num_samples=k, steps=steps, cfg_scale=0.0,
                          generator=torch.Generator().manual_seed(5))
     assert not torch.allclose(plain, guided, atol=1e-4)
+
+
+@pytest.mark.parametrize("name", ["absolute", "delta_euler"])
+def test_the_actor_receives_the_same_tensors_in_training_and_at_inference(tmp_path, annotated_dataset, name,
+                                                                          monkeypatch):
+    """No train/serve skew: the same windows through Stage II's training batch (no mirror, no
+    state masking) and through the inference path (empire.inference.Acting, which the evaluation
+    and Serve run) give the actor equal tensors: state, state mask, condition and its validity,
+    depth. Windows with a hand untracked at the observation are among them."""
+    from empire.data.schema import load_windows
+    from empire.hands.representation import representation
+    from empire.inference import Acting
+    from empire.models.actor import Normaliser
+    from empire.train.engine import WorkerContext
+    from empire.train.stage2 import Stage2Task
+
+    cfg = load_config("tiny", [f"actor.representation={name}", "actor.depth_cross_attention=true",
+                               "stage2.state_mask_prob=0"])
+    rows = list(load_windows(annotated_dataset, split="part1"))[:6]
+    rows[1]["valid"][0, 0] = False  # the left hand untracked at the observation
+    generator = torch.Generator().manual_seed(0)
+    plan_dim = 16
+    hidden = [torch.randn(3 + i, plan_dim, generator=generator) for i in range(len(rows))]
+    for row, h in zip(rows, hidden):  # as the plan cache hands them to Stage II
+        row["hidden"], row["hidden_dim"] = h.numpy().reshape(-1), plan_dim
+    states = np.stack([r["states"] for r in rows])
+    valid = np.stack([r["valid"] for r in rows])
+    statistics = representation(name).statistics([(states, valid)])
+    task = Stage2Task(cfg, tmp_path, "", None, statistics, True, [], None, plan_dim)
+    task.build(WorkerContext(rank=0, world=1, local_rank=0, device=torch.device("cpu"), dtype=None))
+    trained = task.batch(rows, train=True)  # the training batch, without the mirror and state masking
+    assert cfg.stage2.flip_prob == 0 and cfg.stage2.state_mask_prob == 0
+    held_out = task.batch(rows, train=False)
+
+    actor = task.new_actor().eval()
+    acting = Acting(actor, Normaliser(statistics), hands=None, device=torch.device("cpu"))
+    seen = {}
+
+    def sample(z_state, mask, plan, plan_mask, **options):
+        seen.update(state=z_state, state_mask=mask, plan_hidden=plan, plan_mask=plan_mask, depth=options["depth"])
+        return torch.zeros(len(rows), 1, HORIZON, actor.action_dim)
+
+    monkeypatch.setattr(actor, "sample", sample)
+    acting.act(rows, [torch.from_numpy(r["hidden"].reshape(-1, plan_dim)) for r in rows], k=1)
+    for key in ("state", "state_mask", "plan_hidden", "plan_mask", "depth"):
+        torch.testing.assert_close(seen[key], held_out[key], rtol=0, atol=0, msg=key)
+    for key in ("state", "state_mask", "actions", "mask", "depth"):
+        torch.testing.assert_close(trained[key], held_out[key], rtol=0, atol=0, msg=key)
+    assert seen["state_mask"][1, :actor.action_dim // 2].eq(0).all()  # the untracked hand: masked
+    assert seen["state_mask"][1, actor.action_dim // 2:].eq(1).all()

@@ -37,11 +37,11 @@ from empire.data.parts import source_of
 from empire.data.plan_cache import plan_files, read_plan_files
 from empire.data.schema import decode_row
 from empire.eval.motion import aggregate, constant_pose_baseline, window_scores
-from empire.hands.representation import mirror_states, representation
+from empire.hands.representation import mirror_states
 from empire.hands.state import load_two_hands
 from empire.images import as_rgb
-from empire.inference import trajectories
 from empire.models.actor import Actor, Normaliser, pad_spans, save_actor
+from empire.models.actor_processor import ActorProcessor
 from empire.models.bundle import planner_fingerprint
 from empire.models.planner import Planner
 from empire.storage import as_store, parquet_file, read_table
@@ -254,7 +254,10 @@ class Stage2Task(Task):
     def build(self, ctx: WorkerContext):
         self.device = ctx.device
         self.normaliser = Normaliser(self.statistics)
-        self.representation = representation(self.cfg.actor.representation)
+        # The one path from rows to the actor's tensors, shared with the evaluation and Serve.
+        self.actor_inputs = ActorProcessor(self.cfg.actor.representation, self.normaliser,
+                                           depth=self.cfg.actor.depth_cross_attention)
+        self.representation = self.actor_inputs.representation
         self.rng = np.random.default_rng(self.cfg.train.seed + 1 + ctx.rank)
         actor = self.new_actor()
         planner = None
@@ -312,7 +315,7 @@ class Stage2Task(Task):
                 batch, ids = self.planner_inputs(rows)
                 batch.pop("plan_ids", None), batch.pop("plan_lengths", None)
                 spans = self.planner.encode_prefix(batch) if ids is None else self.planner.encode_plan(batch, ids)
-        return pad_spans([s.float().cpu() for s in spans], self.plan_dim)
+        return self.actor_inputs.condition(spans, self.plan_dim)
 
     def batch(self, rows: list[dict], ctx: WorkerContext | None = None, train: bool = True) -> dict:
         import torch
@@ -320,20 +323,9 @@ class Stage2Task(Task):
         stage = self.stage
         if train and stage.flip_prob > 0:
             rows = [flip_row(r) if self.rng.random() < stage.flip_prob else r for r in rows]
-        states = np.stack([r["states"] for r in rows])
-        valid = np.stack([r["valid"] for r in rows]).astype(bool)
-        state, actions = self.representation.encode(states, valid)
-        d = self.representation.dim
-        state_mask = np.repeat(valid[:, 0], d, axis=-1).astype(np.float32)  # (B, 2d)
+        batch = self.actor_inputs(rows)  # state, state_mask, actions, mask (and depth): as at inference
         if train and stage.state_mask_prob > 0:  # the whole current state hidden (public code)
-            state_mask[self.rng.random(len(rows)) < stage.state_mask_prob] = 0.0
-        action_mask = np.repeat(valid[:, 1:], d, axis=-1).astype(np.float32)  # (B, 60, 2d)
-        norm = self.normaliser
-        batch = {"actions": norm.normalise(torch.from_numpy(actions).float(), "action"),
-                 "mask": torch.from_numpy(action_mask), "state": norm.normalise(torch.from_numpy(state).float(), "state"),
-                 "state_mask": torch.from_numpy(state_mask)}
-        if self.cfg.actor.depth_cross_attention:
-            batch["depth"] = torch.from_numpy(np.stack([np.asarray(r["depth_features"], np.float32) for r in rows]))
+            batch["state_mask"][torch.from_numpy(self.rng.random(len(rows)) < stage.state_mask_prob)] = 0.0
         if not (train and self.trainable):
             batch["plan_hidden"], batch["plan_mask"] = self.condition(rows)
         batch = {k: v.to(self.device) for k, v in batch.items()}
@@ -457,7 +449,7 @@ class Stage2Task(Task):
 
         s0 = np.stack([r["states"][0] for r in rows])
         v0 = np.stack([r["valid"][0] for r in rows])
-        return trajectories(self.normaliser, self.representation, hands, z, s0, v0)[1]
+        return self.actor_inputs.trajectories(z, s0, v0, hands)[1]
 
 
 def scored(row: dict) -> np.ndarray:
