@@ -74,11 +74,11 @@ def ray_job_working_dir() -> str | None:
 
 
 def _is_relative_path(value: str, model: bool) -> bool:
+    from empire.hub import is_hub_id
+
     if not value or "://" in value or os.path.isabs(os.path.expanduser(value)):
         return False
-    if model and value.count("/") == 1 and not value.startswith(".") and not os.path.exists(value):
-        return False  # a hub id (org/name)
-    return True
+    return not (model and is_hub_id(value))  # a hub id (org/name) is no path
 
 
 def check_paths(args: argparse.Namespace, cfg: EmpireConfig | None = None) -> None:

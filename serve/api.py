@@ -1,10 +1,15 @@
 """The HTTP API's requests and answers, without Ray or a model (docs/SERVING.md).
 
-`parse_forecast(body, limits)` checks a `POST /v1/forecast` body before any model runs and
-turns it into an observation row of `empire.inference` (the same row format the evaluation
-scores); every problem is an `ApiError` with an HTTP status, the field it names and the reason.
-`forecast_answer(...)` shapes the models' output as the JSON answer. Nothing here unpickles:
-the body is JSON, the image base64 JPEG or PNG decoded by OpenCV.
+`parse_forecast(body, limits, admission)` checks a `POST /v1/forecast` body before any model
+runs and turns it into an observation row of `empire.inference` (the same row format the
+evaluation scores); every problem is an `ApiError` with an HTTP status, the field it names and
+the reason. `forecast_answer(...)` shapes the models' output as the JSON answer. Nothing here
+unpickles: the body is JSON, the image base64 JPEG or PNG decoded by OpenCV.
+
+The same request and answer as typed models for the OpenAPI schema (`request_model(limits,
+admission)`, `ForecastAnswer`, `ErrorBody`, ...): they describe, `parse_forecast` checks (the
+body is read only up to the byte limit and its errors keep their codes), and a test runs
+schemathesis against the served schema to keep the two in step.
 """
 
 from __future__ import annotations
@@ -15,11 +20,18 @@ import json
 import math
 from dataclasses import dataclass
 
+from typing import Annotated, Any, Literal
+
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
 HANDS = ("left", "right")  # hand 0 = left, as everywhere in EMPIRE
-FIELDS = ("image", "caption", "intrinsics", "fov_deg", "hand_state", "num_samples", "seed", "arrays")
+FIELDS = ("image", "caption", "intrinsics", "fov_deg", "hand_state", "num_samples", "seed", "arrays", "deadline_s")
 ARRAYS = ("lists", "base64")  # how the answer's trajectories are written
+MIN_DEADLINE_S = 1.0  # the shortest deadline a client may ask for (the config's may be shorter)
+# A 32 x 24 PNG, the image of the schema's example request.
+EXAMPLE_IMAGE = ("iVBORw0KGgoAAAANSUhEUgAAACAAAAAYCAIAAAAUMWhjAAAAN0lEQVRIx2OMiopioCVgYqAxGLVg1ALKAQt+6Ty5cwSNmPTIa"
+                 "DQORi0Y1vkAfxofjYNRC4aJBQDsFAXouwI58AAAAABJRU5ErkJggg==")
 
 
 @dataclass(frozen=True)
@@ -29,6 +41,32 @@ class Limits:
     max_caption_chars: int = 2000
     max_samples: int = 32
     observation_width: int = 640  # the dataset's observation width: images are resized to it
+
+
+@dataclass(frozen=True)
+class Admission:
+    """What the ingress admits (docs/SERVING.md, "Admission control")."""
+    deadline_s: float = 20.0  # a request whose planner or actor has not started by then is dropped (503)
+    retry_after_s: float = 1.0  # the Retry-After of every 503
+    max_forecasts: int = 32  # forecasts in flight per ingress replica; one more gets 503 before its body is read
+
+    def __post_init__(self):
+        for name in ("deadline_s", "retry_after_s", "max_forecasts"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or \
+                    value < (0 if name == "retry_after_s" else 1e-9):
+                raise ValueError(f"serve config: args.admission.{name} must be a positive number, got {value!r}")
+        if not isinstance(self.max_forecasts, int):
+            raise ValueError(f"serve config: args.admission.max_forecasts must be an integer, got {self.max_forecasts!r}")
+
+    @property
+    def min_deadline_s(self) -> float:
+        return min(MIN_DEADLINE_S, self.deadline_s)
+
+    @property
+    def retry_after(self) -> str:
+        """The Retry-After header's value: whole seconds, rounded up."""
+        return str(max(0, math.ceil(self.retry_after_s)))
 
 
 def observation_width(planner_bundle) -> int:
@@ -48,6 +86,13 @@ class ApiError(ValueError):
         return {"error": self.reason, "field": self.field}
 
 
+def _only_numbers(value) -> bool:
+    """Nested JSON lists whose leaves are numbers (not booleans, strings or null), as the schema says."""
+    if isinstance(value, list):
+        return all(_only_numbers(v) for v in value)
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
 def _numbers(value, shape: tuple[int, ...], field: str) -> np.ndarray:
     try:
         array = np.asarray(value, dtype=np.float64)
@@ -57,6 +102,8 @@ def _numbers(value, shape: tuple[int, ...], field: str) -> np.ndarray:
         raise ApiError(422, field, f"must have shape {list(shape)}, got {list(array.shape)}")
     if not np.isfinite(array).all():
         raise ApiError(422, field, "must be finite numbers (no NaN or infinity)")
+    if not _only_numbers(value):
+        raise ApiError(422, field, f"must be numbers of shape {list(shape)} (no strings, booleans or null)")
     return array
 
 
@@ -136,10 +183,11 @@ def parse_hand_state(value) -> tuple[dict, np.ndarray]:
     return ({"state_joints": joints} if kinds == {"joints"} else {"state": state}), valid
 
 
-def parse_forecast(body: bytes, limits: Limits) -> tuple[dict, dict]:
-    """A request body -> (the observation row, the options {num_samples, seed})."""
+def parse_forecast(body: bytes, limits: Limits, admission: Admission | None = None) -> tuple[dict, dict]:
+    """A request body -> (the observation row, the options {num_samples, seed, arrays, deadline_s})."""
     import cv2
 
+    admission = admission or Admission()
     if len(body) > limits.max_body_bytes:
         raise ApiError(413, "body", f"is {len(body)} bytes, more than {limits.max_body_bytes}")
     try:
@@ -168,6 +216,10 @@ def parse_forecast(body: bytes, limits: Limits) -> tuple[dict, dict]:
     arrays = request.get("arrays", "lists")
     if arrays not in ARRAYS:
         raise ApiError(422, "arrays", f"must be one of {list(ARRAYS)}")
+    deadline = request.get("deadline_s", admission.deadline_s)
+    low, high = admission.min_deadline_s, admission.deadline_s
+    if isinstance(deadline, bool) or not isinstance(deadline, (int, float)) or not low <= deadline <= high:
+        raise ApiError(422, "deadline_s", f"must be a number of seconds from {low:g} to {high:g}")
     if ("intrinsics" in request) == ("fov_deg" in request):
         raise ApiError(422, "intrinsics", "give exactly one of `intrinsics` (3 x 3) and `fov_deg` ([horizontal, vertical])")
     hands, valid = parse_hand_state(request.get("hand_state"))
@@ -194,7 +246,7 @@ def parse_forecast(body: bytes, limits: Limits) -> tuple[dict, dict]:
         k3[:2] *= np.array([[size[0] / width], [size[1] / height]])
     row = {"window_id": "request", "image_jpeg": np.ascontiguousarray(rgb), "fov": np.array(fov, np.float32),
            "caption": caption, "intrinsics": k3, "state_valid": valid, **hands}
-    return row, {"num_samples": k, "seed": seed, "arrays": arrays}
+    return row, {"num_samples": k, "seed": seed, "arrays": arrays, "deadline_s": float(deadline)}
 
 
 def project(joints: np.ndarray, intrinsics: np.ndarray) -> list:
@@ -239,3 +291,146 @@ def forecast_answer(row: dict, plan: dict, acted: dict, seconds: dict, arrays: s
                  "deployable sample in the resized image (image_size); with arrays=base64 each trajectory array "
                  "is {dtype, shape, base64} of little-endian float32",
     }
+
+
+# --- The API as typed models, for the OpenAPI schema (served at /openapi.json, drawn by /docs) ---
+
+Floats3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+
+
+class _Closed(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class HandMano(_Closed):
+    """A hand as a MANO state (docs/DATA_SCHEMA.md's layout)."""
+    mano: list[float] = Field(min_length=51, max_length=51, description="51 numbers: the MANO state of the hand")
+
+
+class HandJoints(_Closed):
+    """A hand as 21 joints, fitted to MANO by the actor's `hands` settings."""
+    joints: list[Floats3] = Field(min_length=21, max_length=21,
+                                  description="21 x [x, y, z]: joints in metres in the camera frame, OpenPose order")
+
+
+class HandState(_Closed):
+    """The current hands; either may be absent (or null). Give both the same way (both `mano` or both `joints`)."""
+    left: HandMano | HandJoints | None = None
+    right: HandMano | HandJoints | None = None
+
+
+def request_model(limits: Limits, admission: Admission) -> type[BaseModel]:
+    """The body of POST /v1/forecast with this service's limits as its ranges."""
+
+    class ForecastRequest(_Closed):
+        """One observation and what to sample for it. Give exactly one of `intrinsics` and `fov_deg`."""
+        model_config = ConfigDict(extra="forbid", json_schema_extra={
+            "oneOf": [{"required": ["intrinsics"]}, {"required": ["fov_deg"]}],
+            "examples": [{"image": EXAMPLE_IMAGE, "caption": "Open the box.", "fov_deg": [80.0, 50.0],
+                          "num_samples": 2, "seed": 0, "arrays": "base64"}]})
+
+        image: str = Field(min_length=1, examples=[EXAMPLE_IMAGE], description=(
+            f"base64 JPEG or PNG (a `data:` URL prefix is allowed), at most {limits.max_image_side} px on a side "
+            f"(judged from its header before decoding); the whole body is at most {limits.max_body_bytes} bytes"))
+        caption: str = Field(min_length=1, max_length=limits.max_caption_chars, pattern=r"\S",
+                             examples=["Open the box."], description="what the hands are to do (not only whitespace)")
+        intrinsics: list[Floats3] = Field(None, min_length=3, max_length=3,
+                                          examples=[[[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]]],
+                                          description="the 3 x 3 camera matrix of this image (positive fx, fy)")
+        fov_deg: list[Annotated[float, Field(gt=0, lt=180)]] = Field(
+            None, min_length=2, max_length=2, examples=[[80.0, 50.0]],
+            description="the camera's field of view, [horizontal, vertical] degrees, each in (0, 180)")
+        hand_state: HandState | None = Field(None, description="the current hands (absent: none given)")
+        num_samples: int = Field(8, ge=1, le=limits.max_samples, description="K, the trajectories sampled")
+        seed: int = Field(0, ge=0, le=2**31 - 1, description="the sampler's noise: the same seed, the same answer")
+        arrays: Literal["lists", "base64"] = Field(
+            "lists", description="how the trajectories are written: nested lists, or {dtype, shape, base64}")
+        deadline_s: float = Field(admission.deadline_s, ge=admission.min_deadline_s, le=admission.deadline_s,
+                                  description="seconds from arrival by which the planner and the actor must have "
+                                              "started the request, or it is dropped with 503 (at most the "
+                                              "service's admission.deadline_s)")
+
+    return ForecastRequest
+
+
+def request_schema(limits: Limits, admission: Admission) -> tuple[dict, dict]:
+    """(ForecastRequest's JSON schema, the schemas it refers to), refs under #/components/schemas/."""
+    schema = request_model(limits, admission).model_json_schema(ref_template="#/components/schemas/{model}")
+    defs = schema.pop("$defs", {})
+    for part in (schema, *defs.values()):  # an optional field that may not be null has no default to show
+        for prop in part.get("properties", {}).values():
+            if prop.get("default", 0) is None and "anyOf" not in prop:
+                del prop["default"]
+    return schema, defs
+
+
+class Base64Array(BaseModel):
+    """A float32 array: little-endian bytes in base64 (`serve.api.decode_array` reads it)."""
+    dtype: Literal["float32"]
+    shape: list[int]
+    base64: str
+
+
+class Trajectories(BaseModel):
+    states: list[list[list[list[float]]]] | Base64Array = Field(
+        description="(K, 60, 2, 51) MANO states, metres, camera frame, 12 fps; hand 0 = left")
+    joints: list[list[list[list[list[float]]]]] | Base64Array = Field(
+        description="(K, 60, 2, 21, 3) MANO joints in metres in the observation's camera frame")
+
+
+class HandsGiven(BaseModel):
+    left: bool
+    right: bool
+
+
+class ForecastAnswer(BaseModel):
+    """The plan and K trajectories of both hands for the next 5 s."""
+    plan: str | None = Field(description="the plan the planner decoded (empty for the caption-only baseline)")
+    plan_closed: bool = Field(description="whether the plan ended with its closing token")
+    condition: Literal["plan", "prefix"] = Field(description="what the actor was conditioned on")
+    num_samples: int = Field(ge=1, description="K")
+    deployable: int = Field(ge=0, description="the index of the medoid sample, the one to deploy")
+    hands_given: HandsGiven
+    trajectories: Trajectories
+    deployable_pixels: list[list[list[list[float | None]]]] = Field(
+        description="(60, 2, 21, [u, v]) the deployable sample's joints in pixels of the resized image "
+                    "(null behind the camera)")
+    image_size: list[int] = Field(min_length=2, max_length=2, description="[width, height] of the resized image")
+    seconds: dict[str, float] = Field(description="validate, depth, plan, actor, total (batched stages: the "
+                                                  "batch's time divided among its requests)")
+    units: str
+
+
+class ErrorBody(BaseModel):
+    """An error: the reason and the field it names (null when it is no field's)."""
+    error: str
+    field: str | None
+
+
+class Health(BaseModel):
+    status: Literal["ok", "loading", "failed"]
+    reason: str | None = Field(None, description="why not ok")
+
+
+class ModelState(BaseModel):
+    """One deployment's model: its state and, once loaded, names and fingerprints (never paths)."""
+    model_config = ConfigDict(extra="allow")
+    name: str
+    state: Literal["loading", "ready", "failed"]
+
+
+class Info(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    models: list[ModelState]
+    limits: dict[str, Any]
+    admission: dict[str, Any]
+    bundles: dict[str, dict[str, Any]] = Field(description="each bundle by name and fingerprint")
+    key_required: bool
+
+
+class Stats(BaseModel):
+    """Counters of the ingress and of one replica of each deployment (docs/SERVING.md)."""
+    model_config = ConfigDict(extra="allow")
+    ingress: dict[str, Any]
+    planner: dict[str, Any]
+    actor: dict[str, Any]

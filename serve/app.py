@@ -1,7 +1,7 @@
 """Ray Serve: the planner and the actor as composed deployments behind an HTTP API.
 
     serve run serve/config.yaml            # the tiny models of `make demo`, on the CPU
-    serve run serve/config.paper.yaml      # the paper's models on GPU nodes
+    EMPIRE_API_KEY=... serve deploy serve/config.paper.yaml --address http://HEAD:8265   # GPU nodes
 
 Three deployments (docs/SERVING.md):
 - `Planner`: depth features (when the observation has none) and the plan with H_plan, or the
@@ -10,10 +10,21 @@ Three deployments (docs/SERVING.md):
   hand that it fits), MANO joints, the medoid: `empire.inference.Acting`, batched;
 - `Forecaster`: the FastAPI ingress. It validates a request before any model runs
   (`serve.api`), asks the Planner, then the Actor, through deployment handles, and answers
-  JSON; `GET /healthz` (503 with the reason while the models load), `GET /v1/info`, `GET /`,
-  a page that draws the forecast over an uploaded image, and `GET /docs` and `GET /redoc`, the
-  API's OpenAPI pages, whose Swagger UI and ReDoc assets are served by the app itself
-  (`fastapi-offline`), so they work without a network.
+  JSON; `GET /healthz` (liveness) and `GET /healthz/ready` (readiness), `GET /v1/info`,
+  `GET /v1/stats`, `GET /`, a page that draws the forecast over an uploaded image, and
+  `GET /docs` and `GET /redoc`, the API's OpenAPI pages (the request and the answer as typed
+  models), whose Swagger UI and ReDoc assets are served by the app itself (`fastapi-offline`),
+  so they work without a network.
+
+Admission control (docs/SERVING.md): each deployment's queue is bounded (Serve's
+`max_ongoing_requests` and `max_queued_requests`, from the config), the ingress admits at most
+`admission.max_forecasts` forecasts at a time, and what does not fit is refused at once with
+503 and `Retry-After`. Each request carries a deadline (`admission.deadline_s`, or the
+client's shorter `deadline_s`) through the handles; the Planner and the Actor drop a request
+whose deadline passed, and Serve cancels one whose client went away, before computing it (the
+replicas count both: `GET /v1/stats`). The health routes answer from state the ingress holds
+(a background task polls the models), never behind the request queue. An API key (the
+environment's EMPIRE_API_KEY, or a file) guards every route but the health routes.
 
 The models load in a background thread of each replica, so the service answers `/healthz`
 from the start; bundles load weights from safetensors and JSON (no pickle), and no pickle
@@ -22,27 +33,69 @@ crosses the wire. The same `Planning` / `Acting` code scores a test split (jobs/
 
 
 import asyncio
+import hashlib
+import hmac
+import ipaddress
 import json
+import os
 import threading
 import time
 from pathlib import Path
 
 from fastapi import Request
+from fastapi.openapi.utils import get_openapi
 from fastapi.responses import HTMLResponse, JSONResponse, Response
 from fastapi_offline import FastAPIOffline
 from ray import serve
+from ray.serve.exceptions import BackPressureError, DeploymentUnavailableError
 
+from empire.models.bundle import planner_fingerprint
 from empire.storage import is_uri, local_copy
-from serve.api import ApiError, Limits, forecast_answer, observation_width, parse_forecast
+from serve.api import (Admission, ApiError, ErrorBody, ForecastAnswer, Health, Info, Limits, Stats, forecast_answer,
+                       observation_width, parse_forecast, request_schema)
 
 PAGE = Path(__file__).with_name("page.html")
+KEY_ENV, KEY_FILE_ENV = "EMPIRE_API_KEY", "EMPIRE_API_KEY_FILE"
+OPEN_PATHS = frozenset({"/healthz", "/healthz/ready"})  # the only routes answered without the key
+TITLE, DESCRIPTION = "EMPIRE", "Egocentric two-hand motion forecasting: plan, then act (docs/SERVING.md)."
+
+
+def bundle_name(path: str | None) -> str | None:
+    """What /v1/info calls a bundle: its folder's name (a hub id as it is), never the path to it."""
+    if not path:
+        return None
+    if is_uri(path):
+        return path.split("?", 1)[0].rstrip("/").rsplit("/", 1)[-1]
+    local = Path(path)
+    return local.name if local.is_absolute() or local.exists() else path
+
+
+def fingerprint(path: str | None) -> str | None:
+    """A bundle's identity without its path: the names, sizes and first MiB of its files."""
+    try:
+        folder = local_copy(path) if path else None
+    except (OSError, ValueError):
+        return None
+    if folder is None or not folder.exists():
+        return None
+    files = [folder] if folder.is_file() else sorted(f for f in folder.rglob("*") if f.is_file())
+    digest = hashlib.sha256()
+    for file in files[:512]:
+        digest.update(f"{file.relative_to(folder) if file != folder else file.name}:{file.stat().st_size}".encode())
+        with open(file, "rb") as f:
+            digest.update(f.read(1 << 20))
+    return digest.hexdigest()[:16]
 
 
 class _Loading:
-    """Loads the models in a thread; `status()` says loading, ready, or the error."""
+    """Loads the models in a thread; `status()` says loading, ready, or the error. Counts what
+    reached the model and what was dropped before it (`stats()`)."""
 
     def _start(self, load, name: str) -> None:
         self._name, self._ready, self._error = name, threading.Event(), None
+        self._lock = threading.Lock()
+        self.counts = {"computed": 0, "expired": 0, "cancelled_waiting": 0, "cancelled_computed": 0, "batches": 0,
+                       "compute_s": 0.0}
 
         def run():
             try:
@@ -60,18 +113,50 @@ class _Loading:
         return {"name": self._name, "state": "failed", "reason": self._error} if self._error else \
             {"name": self._name, "state": "ready", **getattr(self, "info", {})}
 
+    def stats(self) -> dict:
+        try:
+            replica = serve.get_replica_context().replica_id.unique_id
+        except Exception:  # noqa: BLE001 - outside a replica
+            replica = None
+        with self._lock:
+            return {"replica": replica, **self.counts}
+
+    def _count(self, **add) -> None:
+        with self._lock:
+            for name, value in add.items():
+                self.counts[name] += value
+
     async def _wait(self) -> None:
         await asyncio.to_thread(self._ready.wait)
         if self._error:
             raise RuntimeError(self._error)
+
+    async def _admit(self, batched, request: dict) -> dict:
+        """One request through the batch; a cancellation (its client went away) is counted as
+        dropped while waiting or, when its batch had already started, as wasted compute."""
+        try:
+            return await batched(request)
+        except asyncio.CancelledError:
+            self._count(**{"cancelled_computed" if request.get("_started") else "cancelled_waiting": 1})
+            raise
+
+    def _live(self, requests: list[dict]) -> list[int]:
+        """The requests whose deadline has not passed (the others are dropped, counted, and
+        answered {"expired": stage}); marks the live ones started."""
+        now = time.time()
+        live = [i for i, r in enumerate(requests) if r.get("deadline") is None or now < r["deadline"]]
+        for i in live:
+            requests[i]["_started"] = True
+        self._count(expired=len(requests) - len(live), computed=len(live), batches=1 if live else 0)
+        return live
 
 
 @serve.deployment
 class Planner(_Loading):
     def __init__(self, planner_bundle: str, actor_bundle: str, depth_model: str | None = None, bf16: bool = True,
                  max_batch_size: int = 8, batch_wait_timeout_s: float = 0.01, threads: int = 0):
-        self.plan.set_max_batch_size(max_batch_size)
-        self.plan.set_batch_wait_timeout_s(batch_wait_timeout_s)
+        self._plan_batch.set_max_batch_size(max_batch_size)
+        self._plan_batch.set_batch_wait_timeout_s(batch_wait_timeout_s)
 
         def load():
             import torch
@@ -81,35 +166,47 @@ class Planner(_Loading):
             if threads:
                 torch.set_num_threads(threads)
             self.planning, meta = load_planning(planner_bundle, actor_bundle, depth_model, bf16=bf16)
-            self.info = {"planner": planner_bundle, "planner_fingerprint": meta["fingerprint"],
-                         "condition": self.planning.condition, "depth_model": depth_model,
-                         "device": str(self.planning.decoder.device)}
+            self.info = {"planner": bundle_name(planner_bundle), "planner_fingerprint": meta["fingerprint"],
+                         "condition": self.planning.condition, "depth_model": bundle_name(depth_model),
+                         "depth_fingerprint": fingerprint(depth_model), "device": str(self.planning.decoder.device)}
 
         self._start(load, "planner")
 
-    @serve.batch
-    async def plan(self, rows: list[dict]) -> list[dict]:
-        await self._wait()
-        return await asyncio.to_thread(self._plan, rows)
+    async def plan(self, request: dict) -> dict:
+        """{"row": the observation, "deadline": epoch seconds or None} -> the plan, or {"expired": "planner"}."""
+        return await self._admit(self._plan_batch, request)
 
-    def _plan(self, rows: list[dict]) -> list[dict]:
+    @serve.batch
+    async def _plan_batch(self, requests: list[dict]) -> list[dict]:
+        await self._wait()
+        return await asyncio.to_thread(self._plan, requests)
+
+    def _plan(self, requests: list[dict]) -> list[dict]:
+        out: list[dict] = [{"expired": "planner"} for _ in requests]
+        live = self._live(requests)
+        if not live:
+            return out
         started = time.perf_counter()
-        rows = self.planning.depth(rows)
+        rows = self.planning.depth([requests[i]["row"] for i in live])
         depth = time.perf_counter()
-        out = self.planning(rows)
+        planned = self.planning(rows)
         done = time.perf_counter()
         n = len(rows)
-        return [{"plan": out.text[i], "closed": out.closed[i], "hidden": out.hidden[i].float().cpu().numpy(),
-                 "depth_features": rows[i]["depth_features"], "condition": self.planning.condition, "batch": n,
-                 "seconds": {"depth": (depth - started) / n, "plan": (done - depth) / n}} for i in range(n)]
+        self._count(compute_s=done - started)
+        for j, i in enumerate(live):
+            out[i] = {"plan": planned.text[j], "closed": planned.closed[j],
+                      "hidden": planned.hidden[j].float().cpu().numpy(), "depth_features": rows[j]["depth_features"],
+                      "condition": self.planning.condition, "batch": n,
+                      "seconds": {"depth": (depth - started) / n, "plan": (done - depth) / n}}
+        return out
 
 
 @serve.deployment
 class Actor(_Loading):
     def __init__(self, actor_bundle: str, mano_dir: str, euler_steps: int | None = None, cfg_scale: float | None = None,
                  max_batch_size: int = 8, batch_wait_timeout_s: float = 0.01, threads: int = 0):
-        self.act.set_max_batch_size(max_batch_size)
-        self.act.set_batch_wait_timeout_s(batch_wait_timeout_s)
+        self._act_batch.set_max_batch_size(max_batch_size)
+        self._act_batch.set_batch_wait_timeout_s(batch_wait_timeout_s)
         self.steps, self.cfg_scale = euler_steps, cfg_scale
 
         def load():
@@ -120,91 +217,228 @@ class Actor(_Loading):
             if threads:
                 torch.set_num_threads(threads)
             self.acting = load_acting(actor_bundle, mano_dir)
-            self.info = {"actor": actor_bundle, "representation": self.acting.actor.cfg.representation,
+            self.info = {"actor": bundle_name(actor_bundle), "actor_fingerprint": fingerprint(actor_bundle),
+                         "mano": bundle_name(mano_dir), "mano_fingerprint": fingerprint(mano_dir),
+                         "representation": self.acting.actor.cfg.representation,
                          "euler_steps": euler_steps or self.acting.actor.cfg.euler_steps,
                          "cfg_scale": self.acting.actor.cfg.cfg_scale if cfg_scale is None else cfg_scale}
 
         self._start(load, "actor")
 
+    async def act(self, request: dict) -> dict:
+        """{"row", "hidden", "k", "seed", "deadline"} -> K trajectories and the medoid, or {"expired": "actor"}."""
+        return await self._admit(self._act_batch, request)
+
     @serve.batch
-    async def act(self, requests: list[dict]) -> list[dict]:
+    async def _act_batch(self, requests: list[dict]) -> list[dict]:
         await self._wait()
         return await asyncio.to_thread(self._act, requests)
 
     def _act(self, requests: list[dict]) -> list[dict]:
         import torch
 
-        out: list[dict | None] = [None] * len(requests)
+        out: list[dict] = [{"expired": "actor"} for _ in requests]
         by_k: dict[int, list[int]] = {}
-        for i, r in enumerate(requests):  # one sampler call per K in the batch
-            by_k.setdefault(r["k"], []).append(i)
+        for i in self._live(requests):  # one sampler call per K in the batch
+            by_k.setdefault(requests[i]["k"], []).append(i)
         for k, index in by_k.items():
             started = time.perf_counter()
             rows = [requests[i]["row"] for i in index]
             hidden = [torch.from_numpy(requests[i]["hidden"]) for i in index]
             states, joints, deployable = self.acting(rows, hidden, k, self.steps, self.cfg_scale,
                                                      [requests[i]["seed"] for i in index])
-            seconds = (time.perf_counter() - started) / len(index)
+            seconds = time.perf_counter() - started
+            self._count(compute_s=seconds)
             for j, i in enumerate(index):
                 out[i] = {"states": states[j], "joints": joints[j], "deployable": int(deployable[j]),
-                          "seconds": {"actor": seconds}, "batch": len(index)}
+                          "seconds": {"actor": seconds / len(index)}, "batch": len(index)}
         return out
 
 
-# FastAPI's own /docs and /redoc load their scripts and styles from a CDN (blank offline); these
-# serve them from the package, under /static-offline-docs/. No online validator either.
-app = FastAPIOffline(title="EMPIRE", version="1", swagger_ui_parameters={"validatorUrl": None},
-                     description="Egocentric two-hand motion forecasting: plan, then act (docs/SERVING.md).")
+def read_key(key_file: str | None = None) -> str | None:
+    """The API key: the environment's EMPIRE_API_KEY, else the file named by `key_file` or by
+    EMPIRE_API_KEY_FILE (surrounding whitespace dropped); None when none is set."""
+    key = os.environ.get(KEY_ENV, "").strip()
+    if key:
+        return key
+    path = key_file or os.environ.get(KEY_FILE_ENV)
+    if not path:
+        return None
+    try:
+        key = Path(path).expanduser().read_text().strip()
+    except OSError as e:
+        raise ValueError(f"serve: the API key file {path} cannot be read ({e.strerror or e})") from None
+    if not key:
+        raise ValueError(f"serve: the API key file {path} is empty")
+    return key
+
+
+class KeyGuard:
+    """ASGI middleware: every HTTP route but OPEN_PATHS needs `Authorization: Bearer <key>` or
+    `Authorization: Api-Key <key>` (openpi's client form); compared in constant time."""
+
+    def __init__(self, app, key: str, open_paths: frozenset[str] = OPEN_PATHS):
+        self.app, self.open = app, open_paths
+        self.digest = hashlib.sha256(key.encode()).digest()  # equal lengths: compare_digest leaks nothing
+
+    def allowed(self, headers) -> bool:
+        for name, value in headers:
+            if name.lower() == b"authorization":
+                scheme, _, token = value.strip().partition(b" ")
+                if scheme.lower() in (b"bearer", b"api-key") and \
+                        hmac.compare_digest(hashlib.sha256(token.strip()).digest(), self.digest):
+                    return True
+        return False
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        path, root = scope.get("path", ""), scope.get("root_path") or ""
+        if root and path.startswith(root):
+            path = path[len(root):] or "/"
+        if path in self.open or self.allowed(scope.get("headers", [])):
+            return await self.app(scope, receive, send)
+        given = any(name.lower() == b"authorization" for name, _ in scope.get("headers", []))
+        body = json.dumps({"error": "the API key is not valid" if given else
+                           "an API key is required: Authorization: Bearer <key> (or Api-Key <key>)",
+                           "field": "authorization"}).encode()
+        await send({"type": "http.response.start", "status": 401,
+                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                                (b"www-authenticate", b'Bearer realm="empire"')]})
+        await send({"type": "http.response.body", "body": body})
 
 
 @serve.deployment
-@serve.ingress(app)
+@serve.ingress()
 class Forecaster:
-    def __init__(self, planner, actor, limits: dict | None = None, info: dict | None = None):
+    """The ingress. Its FastAPI app is built per replica (`__serve_build_asgi_app__`), with this
+    replica's limits in the OpenAPI schema and its key in front of every route."""
+
+    async def __init__(self, planner, actor, limits: dict | None = None, info: dict | None = None,
+                       admission: dict | None = None, auth: dict | None = None, poll_s: float = 5.0):
         self.planner, self.actor = planner, actor
         self.limits = Limits(**(limits or {}))
-        self.info = info or {}
-        self.ready = False  # once both models are up they stay up: no status calls per request after that
+        self.admission = Admission(**(admission or {}))
+        self.bundles = info or {}
+        auth = auth or {}
+        self.key = read_key(auth.get("key_file"))
+        if auth.get("required") and not self.key:
+            raise RuntimeError(f"serve: this replica finds no API key ({KEY_ENV} or a key file), "
+                               "but the application was built with one; set it on every node")
+        self.statuses = [{"name": "planner", "state": "loading"}, {"name": "actor", "state": "loading"}]
+        self.ready = False  # once both models are up they stay up
+        self.poll_s, self.polled, self.poll_error = poll_s, None, None
+        self.in_flight = 0
+        self.counts = {"admitted": 0, "answered": 0, "refused_full": 0, "refused_planner_queue": 0,
+                       "refused_actor_queue": 0, "refused_loading": 0, "expired_planner": 0, "expired_actor": 0,
+                       "invalid": 0, "client_gone": 0}
+        self._watcher = asyncio.get_running_loop().create_task(self._watch())
 
-    async def _statuses(self) -> list[dict]:
-        statuses = list(await asyncio.gather(self.planner.status.remote(), self.actor.status.remote()))
-        self.ready = all(s["state"] == "ready" for s in statuses)
-        return statuses
+    # --- state the health routes answer from ---
 
-    @app.get("/healthz")
-    async def healthz(self):
-        statuses = await self._statuses()
-        waiting = [s for s in statuses if s["state"] != "ready"]
-        if waiting:
-            reason = "; ".join(s.get("reason") or f"{s['name']} is loading" for s in waiting)
-            return JSONResponse({"status": waiting[0]["state"], "reason": reason}, status_code=503)
-        return {"status": "ok"}
+    async def _watch(self) -> None:
+        """Polls the models' status: every 0.25 s while they load, then every `poll_s`. A poll
+        that does not come back in time (a busy replica) leaves the state as it was."""
+        while True:
+            try:
+                got = await asyncio.wait_for(asyncio.gather(self.planner.status.remote(), self.actor.status.remote()),
+                                             timeout=max(2.0, self.poll_s))
+                self.statuses, self.polled, self.poll_error = list(got), time.time(), None
+                self.ready = all(s["state"] == "ready" for s in self.statuses)
+            except asyncio.CancelledError:
+                raise
+            except Exception as e:  # noqa: BLE001 - a busy or restarting replica; the next poll tells
+                self.poll_error = f"{type(e).__name__}: {e}"[:300]
+            await asyncio.sleep(self.poll_s if self.ready else 0.25)
 
-    @app.get("/v1/info")
-    async def info(self):
-        return {"models": await self._statuses(), "limits": self.limits.__dict__, **self.info}
+    def _health(self, ready_only: bool) -> JSONResponse:
+        """Liveness (`/healthz`): 200 while the models load or serve, 503 once one failed to load.
+        Readiness (`/healthz/ready`): 200 only when both are ready."""
+        waiting = [s for s in self.statuses if s["state"] != "ready"]
+        if not waiting:
+            return JSONResponse({"status": "ok"})
+        failed = [s for s in waiting if s["state"] == "failed"]
+        reason = "; ".join(s.get("reason") or f"{s['name']} is loading" for s in (failed or waiting))
+        status = 503 if failed or ready_only else 200
+        return JSONResponse({"status": "failed" if failed else "loading", "reason": reason}, status_code=status,
+                            headers={"Retry-After": self.admission.retry_after} if status == 503 else None)
 
-    @app.get("/", response_class=HTMLResponse)
-    async def page(self):
-        return HTMLResponse(PAGE.read_text())
+    def _unavailable(self, reason: str) -> JSONResponse:
+        return JSONResponse({"error": reason, "field": None}, status_code=503,
+                            headers={"Retry-After": self.admission.retry_after})
 
-    @app.post("/v1/forecast")
-    async def forecast(self, request: Request):
-        started = time.perf_counter()
+    # --- the routes ---
+
+    async def _info(self) -> JSONResponse:
+        return JSONResponse({"models": self.statuses, "limits": self.limits.__dict__,
+                             "admission": {**self.admission.__dict__, "min_deadline_s": self.admission.min_deadline_s},
+                             "bundles": self.bundles, "key_required": self.key is not None})
+
+    async def _stats(self) -> JSONResponse:
+        async def one(handle, name):
+            try:
+                return await asyncio.wait_for(handle.stats.remote(), timeout=30)
+            except Exception as e:  # noqa: BLE001 - a full queue or a restarting replica
+                return {"error": f"{name}: {type(e).__name__}: {e}"[:300]}
+
+        planner, actor = await asyncio.gather(one(self.planner, "planner"), one(self.actor, "actor"))
+        return JSONResponse({"ingress": {**self.counts, "in_flight": self.in_flight, "ready": self.ready,
+                                         "polled": self.polled, "poll_error": self.poll_error},
+                             "planner": planner, "actor": actor})
+
+    async def _forecast(self, request: Request) -> Response:
+        started, arrived = time.perf_counter(), time.time()
+        if not self.ready:
+            self.counts["refused_loading"] += 1
+            return self._unavailable("; ".join(s.get("reason") or f"{s['name']} is loading" for s in self.statuses
+                                               if s["state"] != "ready") or "the models are loading")
+        if self.in_flight >= self.admission.max_forecasts:  # refused before reading the body
+            self.counts["refused_full"] += 1
+            return self._unavailable(f"the service is at its limit of {self.admission.max_forecasts} forecasts in "
+                                     "flight; retry later")
+        self.in_flight += 1
+        try:
+            return await self._admitted(request, started, arrived)
+        except asyncio.CancelledError:  # the client went away: Serve cancels the handle calls too
+            self.counts["client_gone"] += 1
+            raise
+        finally:
+            self.in_flight -= 1
+
+    async def _admitted(self, request: Request, started: float, arrived: float) -> Response:
+        self.counts["admitted"] += 1
         try:
             body = await self._body(request)
-            row, options = parse_forecast(body, self.limits)
+            row, options = await asyncio.to_thread(parse_forecast, body, self.limits, self.admission)
         except ApiError as e:
+            self.counts["invalid"] += 1
             return JSONResponse(e.body(), status_code=e.status)
-        statuses = [] if self.ready else await self._statuses()
-        if not self.ready:
-            return JSONResponse({"error": "; ".join(s.get("reason") or f"{s['name']} is loading" for s in statuses
-                                                     if s["state"] != "ready"), "field": None}, status_code=503)
+        deadline = arrived + options["deadline_s"]
         parsed = time.perf_counter()
-        planned = await self.planner.plan.remote(row)
-        acted = await self.actor.act.remote({"row": {**row, "depth_features": planned["depth_features"]},
-                                             "hidden": planned["hidden"], "k": options["num_samples"],
-                                             "seed": options["seed"]})
+        try:
+            planned = await self.planner.plan.remote({"row": row, "deadline": deadline})
+        except BackPressureError:
+            self.counts["refused_planner_queue"] += 1
+            return self._unavailable("the planner's queue is full; retry later")
+        except DeploymentUnavailableError:
+            return self._unavailable("the planner is unavailable; retry later")
+        if "expired" in planned:
+            self.counts["expired_planner"] += 1
+            return self._unavailable(f"the request's deadline ({options['deadline_s']:g} s) passed before the planner "
+                                     "started it; retry later")
+        try:
+            acted = await self.actor.act.remote({"row": {**row, "depth_features": planned["depth_features"]},
+                                                 "hidden": planned["hidden"], "k": options["num_samples"],
+                                                 "seed": options["seed"], "deadline": deadline})
+        except BackPressureError:
+            self.counts["refused_actor_queue"] += 1
+            return self._unavailable("the actor's queue is full; retry later")
+        except DeploymentUnavailableError:
+            return self._unavailable("the actor is unavailable; retry later")
+        if "expired" in acted:
+            self.counts["expired_actor"] += 1
+            return self._unavailable(f"the request's deadline ({options['deadline_s']:g} s) passed before the actor "
+                                     "started it; retry later")
         seconds = {"validate": parsed - started, **planned["seconds"], **acted["seconds"]}
 
         def encode() -> bytes:  # json.dumps directly: FastAPI's encoder walks 100k floats 3x slower
@@ -212,7 +446,9 @@ class Forecaster:
                                      options["arrays"])
             return json.dumps(answer).encode()
 
-        return Response(await asyncio.to_thread(encode), media_type="application/json")
+        answer = Response(await asyncio.to_thread(encode), media_type="application/json")
+        self.counts["answered"] += 1
+        return answer
 
     async def _body(self, request: Request) -> bytes:
         """The body, read up to the limit (a longer one is refused without reading the rest)."""
@@ -228,6 +464,81 @@ class Forecaster:
             chunks.append(chunk)
         return b"".join(chunks)
 
+    # --- the FastAPI app of this replica ---
+
+    def __serve_build_asgi_app__(self):
+        # FastAPI's own /docs and /redoc load their scripts and styles from a CDN (blank offline); these
+        # serve them from the package, under /static-offline-docs/. No online validator either.
+        app = FastAPIOffline(title=TITLE, version="1", swagger_ui_parameters={"validatorUrl": None},
+                             description=DESCRIPTION)
+        retry = {"Retry-After": {"description": "seconds to wait before retrying", "schema": {"type": "integer"}}}
+        keyed = {401: {"model": ErrorBody, "description": "a missing or wrong API key"}} if self.key else {}
+
+        @app.get("/healthz", response_model=Health, tags=["health"], summary="Liveness, answered without the key",
+                 responses={503: {"model": Health, "description": "a model failed to load", "headers": retry}})
+        async def healthz():
+            return self._health(ready_only=False)
+
+        @app.get("/healthz/ready", response_model=Health, tags=["health"],
+                 summary="Readiness: both models loaded, answered without the key",
+                 responses={503: {"model": Health, "description": "the models are loading, or one failed",
+                                  "headers": retry}})
+        async def ready():
+            return self._health(ready_only=True)
+
+        @app.get("/v1/info", response_model=Info, responses=keyed, summary="The models, limits and admission")
+        async def info():
+            return await self._info()
+
+        @app.get("/v1/stats", response_model=Stats, responses=keyed,
+                 summary="Counters: admitted, refused, expired; per replica what reached the models and what not")
+        async def stats():
+            return await self._stats()
+
+        @app.get("/", response_class=HTMLResponse, responses=keyed, summary="The viewer page")
+        async def page():
+            return HTMLResponse(PAGE.read_text())
+
+        request_body, _ = request_schema(self.limits, self.admission)
+
+        @app.post("/v1/forecast", summary="Plan, then act: K trajectories of both hands for the next 5 s",
+                  responses={200: {"model": ForecastAnswer, "description": "the forecast"},
+                             400: {"model": ErrorBody, "description": "the body is not JSON"},
+                             **keyed,
+                             413: {"model": ErrorBody, "description": "the body or the image is over its limit"},
+                             422: {"model": ErrorBody, "description": "a field is missing, unknown or invalid"},
+                             503: {"model": ErrorBody, "headers": retry,
+                                   "description": "refused at once (the models load, the queue is full) or dropped "
+                                                  "(the deadline passed before the planner or the actor started)"}},
+                  openapi_extra={"requestBody": {"required": True, "content": {"application/json": {
+                      "schema": {"$ref": "#/components/schemas/ForecastRequest"},
+                      "example": request_body["examples"][0]}}}})
+        async def forecast(request: Request):
+            return await self._forecast(request)
+
+        def openapi() -> dict:
+            if app.openapi_schema is None:
+                schema = get_openapi(title=TITLE, version="1", description=DESCRIPTION, routes=app.routes)
+                body, defs = request_schema(self.limits, self.admission)
+                components = schema.setdefault("components", {}).setdefault("schemas", {})
+                components.update({**defs, "ForecastRequest": body})
+                if self.key:
+                    schema["components"]["securitySchemes"] = {
+                        "bearer": {"type": "http", "scheme": "bearer", "description": "Authorization: Bearer <key>"},
+                        "api_key": {"type": "apiKey", "in": "header", "name": "Authorization",
+                                    "description": "Authorization: Api-Key <key> (openpi's client form)"}}
+                    schema["security"] = [{"bearer": []}, {"api_key": []}]
+                    for path in OPEN_PATHS:
+                        for operation in schema["paths"].get(path, {}).values():
+                            operation["security"] = []
+                app.openapi_schema = schema
+            return app.openapi_schema
+
+        app.openapi = openapi
+        if self.key:
+            app.add_middleware(KeyGuard, key=self.key)
+        return app
+
 
 def _resolve(path: str | None) -> str | None:
     """A local path, made absolute (the replicas run elsewhere); a hub id or a filesystem URI (each
@@ -240,10 +551,51 @@ def _resolve(path: str | None) -> str | None:
     return str(local.resolve()) if local.exists() or local.is_absolute() or path.startswith(".") else path
 
 
+def _http_host() -> str | None:
+    """The host Serve's HTTP proxies listen on (http_options.host); None when it cannot be told."""
+    try:
+        from ray.serve.context import _get_global_client
+
+        return _get_global_client().http_config.host
+    except Exception:  # noqa: BLE001 - not in a Serve cluster: unknown, treated as not loopback
+        return None
+
+
+def _is_loopback(host: str | None) -> bool:
+    if not host:
+        return False
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def check_auth(auth: dict, host: str | None) -> dict:
+    """The `auth` args -> what the ingress is built with ({"key_file", "required"}: never the key).
+    Without a key on a host that is not loopback it refuses, in one line, unless
+    `allow_unauthenticated: true`."""
+    auth = dict(auth or {})
+    if "api_key" in auth or "key" in auth:
+        raise ValueError(f"serve config: args.auth may not hold the key itself; set {KEY_ENV} in the environment, "
+                         "or name a file in args.auth.api_key_file")
+    unknown = sorted(set(auth) - {"api_key_file", "allow_unauthenticated"})
+    if unknown:
+        raise ValueError(f"serve config: args.auth.{unknown[0]} is not a setting (api_key_file, allow_unauthenticated)")
+    key_file = _resolve(auth.get("api_key_file"))
+    has_key = read_key(key_file) is not None
+    if not has_key and not _is_loopback(host) and auth.get("allow_unauthenticated") is not True:
+        raise ValueError(f"serve: refusing to serve {host or 'a host that is not loopback'} without an API key: set "
+                         f"{KEY_ENV} (or args.auth.api_key_file), or args.auth.allow_unauthenticated: true")
+    return {"key_file": key_file, "required": has_key}
+
+
 def build_app(args: dict) -> serve.Application:
     """The application from the `args` of a Serve config (serve/config.yaml):
     planner, actor, mano_dir, depth_model; per deployment replicas, batch size, batch wait,
-    CPUs and GPUs per replica; request limits; the sampler's steps and guidance."""
+    CPUs and GPUs per replica, and its queue bounds; admission (deadline, Retry-After, forecasts
+    in flight); auth; request limits; the sampler's steps and guidance."""
     args = dict(args)
     for name in ("planner", "actor", "mano_dir"):
         if not args.get(name):
@@ -257,24 +609,43 @@ def build_app(args: dict) -> serve.Application:
             found = False
         if not found:
             raise ValueError(f"serve config: args.{name} {path} does not exist")
+    auth = check_auth(args.get("auth") or {}, _http_host())
     limits = {"observation_width": observation_width(planner_bundle), **args.get("limits", {})}
+    admission = Admission(**(args.get("admission") or {}))
+    backpressure = {"status_code": 503, "retry_after_s": admission.retry_after_s}
 
-    def options(name: str) -> dict:
+    def options(name: str, ongoing: int, queued: int) -> dict:
         part = args.get(name, {})
         return {"num_replicas": part.get("replicas", 1),
-                "ray_actor_options": {"num_cpus": part.get("cpus", 1), "num_gpus": part.get("gpus", 0)}}
+                "ray_actor_options": {"num_cpus": part.get("cpus", 1), "num_gpus": part.get("gpus", 0)},
+                "max_ongoing_requests": part.get("max_ongoing_requests", ongoing),
+                "max_queued_requests": part.get("max_queued_requests", queued),
+                "backpressure_config": backpressure}
 
     def batching(name: str) -> dict:
         part = args.get(name, {})
         return {"max_batch_size": part.get("max_batch_size", 8), "batch_wait_timeout_s": part.get("batch_wait_s", 0.01),
                 "threads": part.get("threads", 0)}
 
-    planner = Planner.options(**options("planner_deployment")).bind(
-        planner_bundle, actor_bundle, depth_model, args.get("bf16", True), **batching("planner_deployment"))
-    actor = Actor.options(**options("actor_deployment")).bind(
-        actor_bundle, mano_dir, args.get("euler_steps"), args.get("cfg_scale"), **batching("actor_deployment"))
+    def model_options(name: str) -> dict:  # default: a batch computing and the next one filling
+        batch = batching(name)["max_batch_size"]
+        return options(name, 2 * batch, 2 * batch)
+
     ingress = args.get("ingress", {})
-    return Forecaster.options(num_replicas=ingress.get("replicas", 1),
-                              ray_actor_options={"num_cpus": ingress.get("cpus", 0.1)}).bind(
-        planner, actor, limits, {"planner": planner_bundle, "actor": actor_bundle, "mano_dir": mano_dir,
-                                 "depth_model": depth_model})
+    ingress_options = options("ingress", admission.max_forecasts + 32, 64)
+    if ingress_options["max_ongoing_requests"] <= admission.max_forecasts:
+        raise ValueError(f"serve config: args.ingress.max_ongoing_requests ({ingress_options['max_ongoing_requests']}) "
+                         f"must be more than args.admission.max_forecasts ({admission.max_forecasts}): the rest is "
+                         "room for the health probes")
+    ingress_options["ray_actor_options"] = {"num_cpus": ingress.get("cpus", 0.1)}
+    planner = Planner.options(**model_options("planner_deployment")).bind(
+        planner_bundle, actor_bundle, depth_model, args.get("bf16", True), **batching("planner_deployment"))
+    actor = Actor.options(**model_options("actor_deployment")).bind(
+        actor_bundle, mano_dir, args.get("euler_steps"), args.get("cfg_scale"), **batching("actor_deployment"))
+    bundles = {"planner": {"name": bundle_name(planner_bundle)}, "actor": {"name": bundle_name(actor_bundle)},
+               "mano": {"name": bundle_name(mano_dir)}, "depth_model": {"name": bundle_name(depth_model)}}
+    for name, path in (("actor", actor_bundle), ("mano", mano_dir), ("depth_model", depth_model)):
+        bundles[name]["fingerprint"] = fingerprint(path)
+    bundles["planner"]["fingerprint"] = planner_fingerprint(planner_bundle)  # what the actor bundle names
+    return Forecaster.options(**ingress_options).bind(
+        planner, actor, limits, bundles, admission.__dict__, auth, float(args.get("health_poll_s", 5.0)))

@@ -1,7 +1,7 @@
 """A small client of the EMPIRE HTTP API (docs/SERVING.md), standard library only.
 
     python serve/client.py --url http://127.0.0.1:8000 --image frame.jpg --caption "Open the box." \
-        --fov 80 50 [--num-samples 8] [--hands state.json]
+        --fov 80 50 [--num-samples 8] [--hands state.json]      # EMPIRE_API_KEY: the key, when one is set
 
     from serve.client import Client
     answer = Client("http://127.0.0.1:8000").forecast("frame.jpg", "Open the box.", fov_deg=(80, 50))
@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import base64
 import json
+import os
 import sys
 import time
 import urllib.error
@@ -20,9 +21,10 @@ from pathlib import Path
 
 
 class ServiceError(RuntimeError):
-    def __init__(self, status: int, body: dict):
-        super().__init__(f"HTTP {status}: {body.get('field') or ''} {body.get('error') or body.get('reason') or body}")
-        self.status, self.body = status, body
+    def __init__(self, status: int, body: dict, retry_after: str | None = None):
+        super().__init__(f"HTTP {status}: {body.get('field') or ''} {body.get('error') or body.get('reason') or body}"
+                         + (f" (retry after {retry_after} s)" if retry_after else ""))
+        self.status, self.body, self.retry_after = status, body, retry_after
 
 
 def encode_image(image) -> str:
@@ -43,31 +45,46 @@ def encode_image(image) -> str:
 
 
 class Client:
-    def __init__(self, url: str = "http://127.0.0.1:8000", timeout: float = 300.0):
+    def __init__(self, url: str = "http://127.0.0.1:8000", timeout: float = 300.0, api_key: str | None = None):
+        """`api_key`: sent as `Authorization: Bearer <key>` (default: the environment's EMPIRE_API_KEY)."""
         self.url, self.timeout = url.rstrip("/"), timeout
+        self.api_key = api_key if api_key is not None else os.environ.get("EMPIRE_API_KEY") or None
+        self.last_headers: dict = {}  # the headers of the last answer (Retry-After of a 503)
 
-    def request(self, method: str, path: str, body: bytes | None = None) -> tuple[int, dict | str]:
-        request = urllib.request.Request(self.url + path, data=body, method=method,
-                                         headers={"Content-Type": "application/json"} if body is not None else {})
+    def request(self, method: str, path: str, body: bytes | None = None,
+                headers: dict | None = None) -> tuple[int, dict | str]:
+        sent = {"Content-Type": "application/json"} if body is not None else {}
+        if self.api_key:
+            sent["Authorization"] = f"Bearer {self.api_key}"
+        request = urllib.request.Request(self.url + path, data=body, method=method, headers={**sent, **(headers or {})})
         try:
             with urllib.request.urlopen(request, timeout=self.timeout) as response:
-                status, raw, kind = response.status, response.read(), response.headers.get_content_type()
+                status, raw, got = response.status, response.read(), response.headers
         except urllib.error.HTTPError as e:
-            status, raw, kind = e.code, e.read(), e.headers.get_content_type()
-        return status, (json.loads(raw) if kind == "application/json" else raw.decode())
+            status, raw, got = e.code, e.read(), e.headers
+        self.last_headers = dict(got.items())
+        return status, (json.loads(raw) if got.get_content_type() == "application/json" else raw.decode())
 
     def health(self) -> tuple[int, dict]:
+        """Liveness: 200 while the models load or serve, 503 when one failed to load."""
         return self.request("GET", "/healthz")
+
+    def ready(self) -> tuple[int, dict]:
+        """Readiness: 200 once both models are loaded."""
+        return self.request("GET", "/healthz/ready")
 
     def info(self) -> dict:
         return self.request("GET", "/v1/info")[1]
 
+    def stats(self) -> dict:
+        return self.request("GET", "/v1/stats")[1]
+
     def wait_ready(self, timeout: float = 600.0, interval: float = 1.0) -> dict:
-        """Poll /healthz until 200; the last answer is in the error when it never comes."""
+        """Poll /healthz/ready until 200; the last answer is in the error when it never comes."""
         deadline, last = time.monotonic() + timeout, None
         while time.monotonic() < deadline:
             try:
-                status, body = self.health()
+                status, body = self.ready()
                 if status == 200:
                     return body
                 last = body
@@ -91,7 +108,8 @@ class Client:
             body["hand_state"] = hand_state
         status, answer = self.forecast_raw(body)
         if status != 200:
-            raise ServiceError(status, answer if isinstance(answer, dict) else {"error": answer})
+            raise ServiceError(status, answer if isinstance(answer, dict) else {"error": answer},
+                               self.last_headers.get("Retry-After"))
         return answer
 
 

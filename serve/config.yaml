@@ -2,7 +2,7 @@
 # Relative paths are resolved against the directory `serve run` is started in. Formats: docs/SERVING.md.
 proxy_location: HeadOnly
 http_options:
-  host: 127.0.0.1          # loopback only; set 0.0.0.0 to serve other machines
+  host: 127.0.0.1          # loopback only; another host needs EMPIRE_API_KEY (docs/SERVING.md, "Keys")
   port: 8000
 applications:
   - name: empire
@@ -14,7 +14,15 @@ applications:
       mano_dir: runs/demo/mano
       depth_model: runs/demo/depth_encoder
       bf16: true                 # on GPU replicas only
-      planner_deployment: {replicas: 1, cpus: 0.5, gpus: 0, max_batch_size: 8, batch_wait_s: 0.01, threads: 1}
-      actor_deployment: {replicas: 1, cpus: 0.5, gpus: 0, max_batch_size: 8, batch_wait_s: 0.01, threads: 1}
-      ingress: {replicas: 1, cpus: 0.1}
+      # Queues: max_ongoing_requests per replica, max_queued_requests per caller; past them, 503 + Retry-After.
+      planner_deployment: {replicas: 1, cpus: 0.5, gpus: 0, max_batch_size: 8, batch_wait_s: 0.01, threads: 1,
+                           max_ongoing_requests: 16, max_queued_requests: 16}
+      actor_deployment: {replicas: 1, cpus: 0.5, gpus: 0, max_batch_size: 8, batch_wait_s: 0.01, threads: 1,
+                         max_ongoing_requests: 16, max_queued_requests: 16}
+      ingress: {replicas: 1, cpus: 0.1, max_ongoing_requests: 64, max_queued_requests: 64}
+      # Sized from bench_serve.py's measured throughput (docs/SERVING.md, "Admission control").
+      admission: {max_forecasts: 32, deadline_s: 20, retry_after_s: 1}
+      # The key is never in the config: EMPIRE_API_KEY, or a file (api_key_file). allow_unauthenticated: true
+      # serves a host that is not loopback without one.
+      auth: {api_key_file: null, allow_unauthenticated: false}
       limits: {max_body_bytes: 16777216, max_image_side: 4096, max_caption_chars: 2000, max_samples: 32}
