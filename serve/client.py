@@ -53,6 +53,13 @@ class Client:
 
     def request(self, method: str, path: str, body: bytes | None = None,
                 headers: dict | None = None) -> tuple[int, dict | str]:
+        """(status, the JSON answer or its text); the answer's headers in `last_headers` (one thread)."""
+        status, answer, self.last_headers = self.exchange(method, path, body, headers)
+        return status, answer
+
+    def exchange(self, method: str, path: str, body: bytes | None = None,
+                 headers: dict | None = None) -> tuple[int, dict | str, dict]:
+        """(status, the JSON answer or its text, the answer's headers); safe from many threads."""
         sent = {"Content-Type": "application/json"} if body is not None else {}
         if self.api_key:
             sent["Authorization"] = f"Bearer {self.api_key}"
@@ -62,8 +69,8 @@ class Client:
                 status, raw, got = response.status, response.read(), response.headers
         except urllib.error.HTTPError as e:
             status, raw, got = e.code, e.read(), e.headers
-        self.last_headers = dict(got.items())
-        return status, (json.loads(raw) if got.get_content_type() == "application/json" else raw.decode())
+        return status, (json.loads(raw) if got.get_content_type() == "application/json" else raw.decode()), \
+            dict(got.items())
 
     def health(self) -> tuple[int, dict]:
         """Liveness: 200 while the models load or serve, 503 when one failed to load."""

@@ -28,23 +28,28 @@ def free_port() -> int:
 
 
 class LocalService:
-    def __init__(self, args: dict, folder: Path, name: str = "serve", timeout_s: float = 600.0):
-        """`args` update the application's args of serve/config.yaml (a dict value is merged)."""
-        self.folder, self.name, self.timeout_s = Path(folder), name, timeout_s
+    def __init__(self, args: dict, folder: Path, name: str = "serve", timeout_s: float = 600.0,
+                 env: dict | None = None):
+        """`args` update the application's args of serve/config.yaml (a dict value is merged);
+        `env` is added to the environment of `serve run` (EMPIRE_API_KEY: the client sends it too)."""
+        self.folder, self.name, self.timeout_s, self.env = Path(folder), name, timeout_s, dict(env or {})
         self.port = free_port()
         config = yaml.safe_load((REPO / "serve" / "config.yaml").read_text())
         config["http_options"]["port"] = self.port
         base = config["applications"][0]["args"]
         for key, value in args.items():
-            base[key] = {**base.get(key, {}), **value} if isinstance(value, dict) else str(value)
+            base[key] = {**(base.get(key) or {}), **value} if isinstance(value, dict) else str(value)
         self.config = self.folder / f"{name}.yaml"
         self.config.write_text(yaml.safe_dump(config))
         self.log = self.folder / f"{name}.log"
-        self.client = Client(f"http://127.0.0.1:{self.port}", timeout=120)
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.client = Client(self.url, timeout=120, api_key=self.env.get("EMPIRE_API_KEY", ""))
 
     def __enter__(self) -> Client:
         self._log = open(self.log, "w")
-        env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}  # its own local cluster
+        env = {k: v for k, v in os.environ.items()  # its own local cluster; a key only when given
+               if k not in ("RAY_ADDRESS", "EMPIRE_API_KEY", "EMPIRE_API_KEY_FILE")}
+        env.update(self.env)
         self.process = subprocess.Popen([str(Path(sys.executable).with_name("serve")), "run", str(self.config)],
                                         cwd=REPO, stdout=self._log, stderr=subprocess.STDOUT,
                                         start_new_session=True, env=env)
