@@ -362,3 +362,12 @@ def test_a_job_refused_at_its_checks_leaves_no_folder(tmp_path, script, args):
     assert not out.exists()
     if script in ("plan_cache.py", "evaluate.py"):  # more than one input is wrong: each named
         assert len(lines) >= 2, lines
+
+
+def test_what_readme_commands_write_is_ignored_by_git():
+    """The folders README commands create at the repository's root (the human audit, the MLflow
+    server's store, the demo's runs) are git-ignored, so `ray job submit --working-dir .` does not
+    upload them and `git status` stays clean."""
+    paths = ["audit/sheet.csv", "mlflow/server.db", "mlflow/artifacts/1/a.png", "mlartifacts/1/x", "runs/demo/x.json"]
+    done = subprocess.run(["git", "check-ignore", *paths], capture_output=True, text=True, cwd=REPO)
+    assert done.stdout.split() == paths, done.stdout + done.stderr
