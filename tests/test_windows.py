@@ -55,7 +55,28 @@ def test_without_video_requirement_every_long_recording_counts(sample_root, tiny
     assert starts == [0, 150, 300, 450]
 
 
-def test_the_public_codes_5_frame_grid_overlaps_windows(sample_root, tiny_config):
+def test_the_public_codes_grid_starts_on_the_12_fps_frames(sample_root, tiny_config):
+    """`data.window_grid=target_fps`: a window starts on every source frame of the 12 fps grid
+    rounded onto 30 fps, rint(2.5 k) (the public code's start-frame filter), not every 5th."""
+    data = dataclasses.replace(tiny_config.data, window_grid="target_fps")
+    assert window_starts((0, 170), data) == [0, 2, 5, 8, 10, 12, 15, 18]
+    assert window_starts((3, 176), data) == [5, 8, 10, 12, 15, 18, 20, 22, 25]  # the recording's grid, not e0's
+    assert window_starts((0, 150), data) == []  # 151 frames needed
+    counts = {}
+    for video in (True, False):
+        data = dataclasses.replace(tiny_config.data, require_video=video, window_grid="target_fps")
+        results = {r: windows_from_recording(sample_root / r, data) for r in SAMPLE_RECORDINGS}
+        counts[video] = sum(len(r.windows) for r in results.values())
+        for relative, (frames, _) in SAMPLE_RECORDINGS.items():
+            starts = [w.start_frame for w in results[relative].windows]
+            grid = [int(t) for t in np.rint(2.5 * np.arange(400)) if t < frames - 150]
+            assert starts == grid[:len(starts)], relative  # every grid frame, from the first
+    assert counts == {True: 13, False: 267}  # docs/WINDOWS.md's table
+    with pytest.raises(ValueError, match="data.window_grid 'every' is not one of"):
+        dataclasses.replace(tiny_config.data, window_grid="every")
+
+
+def test_a_5_frame_stride_overlaps_windows(sample_root, tiny_config):
     counts = {}
     for video in (True, False):
         data = dataclasses.replace(tiny_config.data, require_video=video, window_stride_frames=5)

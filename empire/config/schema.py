@@ -38,8 +38,12 @@ class DataConfig:
     # last future frame, sampled at target_fps into `future_frames` future poses.
     window_frames: int = 150
     future_frames: int = 60
-    # Frames between two window starts in an episode: 0 = window_frames (the paper's
-    # non-overlapping windows); 5 = the public code's 5-frame grid (docs/WINDOWS.md).
+    # Where windows start in an episode (docs/WINDOWS.md): `stride`, every
+    # `window_stride_frames` source frames from the episode's first (0 = window_frames: the
+    # paper's non-overlapping windows); `target_fps`, every source frame on the target_fps grid
+    # rounded onto the source frames, rint(2.5 k) = 0, 2, 5, 8, 10, ... (the public code's
+    # start-frame filter; window_stride_frames is then not used).
+    window_grid: str = "stride"
     window_stride_frames: int = 0
     # A hand is valid in a frame when its wrist confidence reaches this and its 21 joints are
     # finite. Files without a /confidences group are judged on finiteness alone.
@@ -85,6 +89,8 @@ class DataConfig:
             if low < 1 or (high and high < low):
                 raise ValueError(f"data.{name}_workers={low}, data.{name}_workers_max={high}: at least 1 actor, and "
                                  f"the maximum 0 (a fixed pool) or at least data.{name}_workers")
+        if self.window_grid not in ("stride", "target_fps"):
+            raise ValueError(f"data.window_grid '{self.window_grid}' is not one of ['stride', 'target_fps']")
         if self.window_stride_frames < 0:
             raise ValueError(f"data.window_stride_frames={self.window_stride_frames}: 0 (non-overlapping) or a "
                              f"positive number of source frames")

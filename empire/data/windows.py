@@ -185,10 +185,18 @@ def _uncovered(episodes: list[tuple[int, int]], num_frames: int) -> list[tuple[i
 
 
 def window_starts(episode: tuple[int, int], cfg: DataConfig) -> list[int]:
-    """Start frames of the windows of one episode [e0, e1): every `window_stride_frames`
-    (non-overlapping when 0), each with its `window_frames + 1` frames inside the episode."""
+    """Start frames of the windows of one episode [e0, e1), each with its `window_frames + 1`
+    frames inside the episode: with `data.window_grid=stride` every `window_stride_frames` from
+    e0 (non-overlapping when 0); with `target_fps` every frame of the recording's target_fps
+    grid rounded onto source frames, rint(k * 2.5) (numpy's rint: halves to even)."""
     e0, e1 = episode
-    return list(range(e0, e1 - cfg.window_frames, cfg.window_stride_frames or cfg.window_frames))
+    last = e1 - cfg.window_frames  # starts below this
+    if cfg.window_grid == "target_fps":
+        step = cfg.source_step
+        ks = np.arange(max(0, int(np.floor(e0 / step)) - 1), int(np.ceil(last / step)) + 1)
+        grid = np.unique(np.rint(ks * step).astype(int))
+        return [int(t) for t in grid if e0 <= t < last]
+    return list(range(e0, last, cfg.window_stride_frames or cfg.window_frames))
 
 
 # -- windows --------------------------------------------------------------------------------

@@ -5,7 +5,8 @@ data:
   target_fps: 12
   window_frames: 150        # 5 s at 30 fps
   future_frames: 60         # 5 s at 12 fps
-  window_stride_frames: 0   # 0: non-overlapping (the paper's text); 5: the public code's grid
+  window_grid: stride       # stride: every window_stride_frames; target_fps: the public code's rint(2.5 k) grid
+  window_stride_frames: 0   # 0: non-overlapping (the paper's text)
   min_hand_confidence: 0.5
   episode_gap_frames: 15
   max_camera_step_m: 0.25
