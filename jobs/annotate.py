@@ -15,7 +15,9 @@ The vllm and ray_http backends are Ray Data LLM processors: the three steps beco
 processors in the same execution, in place of the pool (empire.annotate.chain). At the end
 OUT/manifest.json (reconciled by window id), OUT/statistics.json (copied), OUT/config.yaml,
 and the counts in MLflow. A rerun leaves out every window a summary holds: a killed job
-resumes, each window once.
+resumes, each window once. A server that does not answer (openai, ray_http) stops the job with
+one line naming its URL, exit 3, and no window is rejected for it; a rerun asks again, also for
+windows an older version rejected as `request failed` (docs/ANNOTATIONS.md).
 """
 
 from __future__ import annotations

@@ -18,6 +18,7 @@ import base64
 import binascii
 import json
 import math
+import secrets
 from dataclasses import dataclass
 
 from typing import Annotated, Any, Literal
@@ -266,6 +267,25 @@ def encode_array(array: np.ndarray, arrays: str = "lists"):
     return np.round(array, 5).tolist()
 
 
+def answer_json(row: dict, plan: dict, acted: dict, seconds: dict, arrays: str = "lists") -> bytes:
+    """`json.dumps(forecast_answer(...)).encode()`, the same bytes, with the trajectories' lists
+    written one sample at a time: no single call holds the interpreter for long (K = 32 as one
+    `json.dumps` holds it for most of a second), so the ingress answers its health probes between."""
+    if arrays != "lists":
+        return json.dumps(forecast_answer(row, plan, acted, seconds, arrays)).encode()
+    parts: dict[str, str] = {}
+
+    def later(array: np.ndarray, _arrays: str) -> str:
+        mark = f"\x00{secrets.token_hex(8)}\x00"  # no text of a request or a plan holds it
+        parts[json.dumps(mark)] = "[" + ", ".join(json.dumps(np.round(a, 5).tolist()) for a in array) + "]"
+        return mark
+
+    text = json.dumps(forecast_answer(row, plan, acted, seconds, arrays, encode=later))
+    for mark, encoded in parts.items():
+        text = text.replace(mark, encoded, 1)
+    return text.encode()
+
+
 def decode_array(value) -> np.ndarray:
     """The inverse of `encode_array` (either form)."""
     if isinstance(value, dict):
@@ -273,16 +293,16 @@ def decode_array(value) -> np.ndarray:
     return np.asarray(value, np.float64)
 
 
-def forecast_answer(row: dict, plan: dict, acted: dict, seconds: dict, arrays: str = "lists") -> dict:
-    """The JSON answer of /v1/forecast."""
+def forecast_answer(row: dict, plan: dict, acted: dict, seconds: dict, arrays: str = "lists",
+                    encode=encode_array) -> dict:
+    """The JSON answer of /v1/forecast (`encode(array, arrays)` writes each trajectory array)."""
     k = acted["joints"].shape[0]
     best = int(acted["deployable"])
     return {
         "plan": plan["plan"], "plan_closed": bool(plan["closed"]), "condition": plan["condition"],
         "num_samples": k, "deployable": best,
         "hands_given": {side: bool(v) for side, v in zip(HANDS, row["state_valid"])},
-        "trajectories": {"states": encode_array(acted["states"], arrays),
-                         "joints": encode_array(acted["joints"], arrays)},
+        "trajectories": {"states": encode(acted["states"], arrays), "joints": encode(acted["joints"], arrays)},
         "deployable_pixels": project(acted["joints"][best], row["intrinsics"]),
         "image_size": [int(row["image_jpeg"].shape[1]), int(row["image_jpeg"].shape[0])],
         "seconds": {name: round(float(v), 6) for name, v in seconds.items()},

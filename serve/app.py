@@ -51,7 +51,7 @@ from ray.serve.exceptions import BackPressureError, DeploymentUnavailableError
 
 from empire.models.bundle import planner_fingerprint
 from empire.storage import is_uri, local_copy
-from serve.api import (Admission, ApiError, ErrorBody, ForecastAnswer, Health, Info, Limits, Stats, forecast_answer,
+from serve.api import (Admission, ApiError, ErrorBody, ForecastAnswer, Health, Info, Limits, Stats, answer_json,
                        observation_width, parse_forecast, request_schema)
 
 PAGE = Path(__file__).with_name("page.html")
@@ -442,9 +442,8 @@ class Forecaster:
         seconds = {"validate": parsed - started, **planned["seconds"], **acted["seconds"]}
 
         def encode() -> bytes:  # json.dumps directly: FastAPI's encoder walks 100k floats 3x slower
-            answer = forecast_answer(row, planned, acted, {**seconds, "total": time.perf_counter() - started},
-                                     options["arrays"])
-            return json.dumps(answer).encode()
+            return answer_json(row, planned, acted, {**seconds, "total": time.perf_counter() - started},
+                               options["arrays"])
 
         answer = Response(await asyncio.to_thread(encode), media_type="application/json")
         self.counts["answered"] += 1
