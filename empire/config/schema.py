@@ -257,6 +257,9 @@ class StageConfig:
     # (the same on any placement) and runs later epochs from memory, instead of one Ray Data
     # execution (seconds of start-up) per epoch.
     cache_shard: bool = False
+    # AdamW without weight decay on biases and 1-D weights (norms, scales): the public code's
+    # parameter groups, in both stages.
+    no_decay_1d: bool = False
     resources: Resources = field(default_factory=Resources)
 
     def __post_init__(self) -> None:
@@ -269,10 +272,8 @@ class StageConfig:
 class Stage1Config(StageConfig):
     """Stage I, Learn to Plan (jobs/stage1.py)."""
 
-    # Parameter groups: the depth mapper and FoV encoder at adapter_lr (0 = lr), and with
-    # no_decay_1d no weight decay on biases and 1-D weights (the public code does both).
+    # Parameter groups: the depth mapper and FoV encoder at adapter_lr (0 = lr), as the public code.
     adapter_lr: float = 0.0
-    no_decay_1d: bool = False
     # At the end the workers decode this many held-out windows (0 = all) for eval.json.
     final_eval_windows: int = 256
 

@@ -270,7 +270,7 @@ class Stage2Task(Task):
         model = Stage2Model(actor, planner, self.stage.condition, self.stage.plan_loss_weight)
         special = {"planner.": self.stage.planner_lr} if self.trainable else None
         return model, parameter_groups(list(model.named_parameters()), self.stage.lr, self.cfg.train.weight_decay,
-                                       no_decay_1d=False, special=special)
+                                       no_decay_1d=self.stage.no_decay_1d, special=special)
 
     def setup(self, ctx: WorkerContext, engine) -> None:
         if self.planner is None and not self.cached_hidden:  # frozen: eval mode, no gradient, no optimizer

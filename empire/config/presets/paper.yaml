@@ -48,7 +48,7 @@ actor:                      # DiT-B
   depth: 12
   width: 768
   heads: 12
-  condition_dropout: 0.1    # to the learned null token (public code: 0.1, per window)
+  condition_dropout: 0.1    # to the learned null token (public code: 0.1, drawn per repeated row)
   representation: delta_euler   # the public code's (docs/STAGE2.md); absolute and rot6d are options
   euler_steps: 4            # the paper; the public evaluation script: 10 steps, cfg_scale 5
   cfg_scale: 0.0
@@ -94,6 +94,7 @@ stage2:                     # Learn to Act: 4 epochs, lr 1e-4, 64 = 4 x 2 x 8, p
   loss_weighting: component # public code
   state_mask_prob: 0.1      # public code
   flip_prob: 0.5            # public code (needs the re-encoded condition: plan_cache.keep_hidden false)
+  no_decay_1d: true         # no weight decay on biases and 1-D weights (public code, every stage)
   resources: {workers: 8, cpus: 1.0, gpus: 1}
 plan_cache:                # the frozen planner's plan for every training window (Stage II's condition)
   splits: []               # = data.train_splits
