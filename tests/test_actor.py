@@ -268,3 +268,20 @@ def test_the_actor_receives_the_same_tensors_in_training_and_at_inference(tmp_pa
         torch.testing.assert_close(trained[key], held_out[key], rtol=0, atol=0, msg=key)
     assert seen["state_mask"][1, :actor.action_dim // 2].eq(0).all()  # the untracked hand: masked
     assert seen["state_mask"][1, actor.action_dim // 2:].eq(1).all()
+
+
+def test_stage2_gives_biases_and_1d_weights_no_weight_decay(tmp_path):
+    """The public code's parameter groups in Stage II too (stage2.no_decay_1d)."""
+    from empire.hands.representation import representation
+    from empire.train.engine import WorkerContext
+    from empire.train.stage2 import Stage2Task
+
+    cfg = load_config("tiny")
+    assert cfg.stage2.no_decay_1d
+    statistics = representation("absolute").statistics([(np.zeros((1, 61, 2, 51)), np.ones((1, 61, 2), bool))])
+    task = Stage2Task(cfg, tmp_path, "", None, statistics, True, [], None, 16)
+    model, groups = task.build(WorkerContext(rank=0, world=1, local_rank=0, device=torch.device("cpu"), dtype=None))
+    decayed = {id(p) for g in groups if g["weight_decay"] for p in g["params"]}
+    assert all(g["weight_decay"] in (0.0, cfg.train.weight_decay) for g in groups)
+    for name, p in model.named_parameters():
+        assert (id(p) in decayed) == (p.ndim >= 2 and not name.endswith(".bias")), name
