@@ -206,6 +206,9 @@ def test_plan_targets_are_uncut_and_captions_enter_in_their_template(planner, tm
     assert processor.caption_ids(caption) == [tok.bos_token_id, *tok.encode(caption + "\n", add_special_tokens=False)]
     templated = PlannerProcessor(tok, processor.image_size, 96, templates=caption_templates("instruction"), seed=3)
     assert templated.caption_text(caption) == INSTRUCTION_TEMPLATES[0].format(caption)  # inference: the first
+    # Token for token the public code's prefix: its template, then the "\n" PaliGemma's processor adds.
+    assert all(t.endswith("\nResponse:\n\n") for t in INSTRUCTION_TEMPLATES)
+    assert templated.caption_text(caption).startswith(f"Below is a task instruction.\nTask: {caption}\n\n")
     assert templated.caption_text(caption).startswith("Below is a task instruction.\nTask: Left hand: None.")
     drawn = [templated.caption_text(caption, randomize=True) for _ in range(200)]
     assert {d.replace(caption, "{}") for d in drawn} == set(INSTRUCTION_TEMPLATES)  # all five, at random

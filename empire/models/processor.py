@@ -30,7 +30,7 @@ SIGLIP_MEAN = SIGLIP_STD = (0.5, 0.5, 0.5)  # PaliGemma's image normalisation
 IMAGE_TOKEN = "<image>"  # PaliGemma's image placeholder token (the planner never emits it)
 
 PLAIN_TEMPLATES = ("{}\n",)
-INSTRUCTION_TEMPLATES = (  # the public code's COT_PROMPT_TEMPLATES, verbatim
+COT_PROMPT_TEMPLATES = (  # the public code's (empire/datasets/dataset_utils.py), verbatim
     "Below is a task instruction.\nTask: {}\n\nRewrite it as a detailed step-by-step description of what the "
     "hands are doing.\nResponse:\n",
     "You are given a high-level task instruction.\nInstruction: {}\n\nDescribe the hand actions in fine-grained "
@@ -42,6 +42,9 @@ INSTRUCTION_TEMPLATES = (  # the public code's COT_PROMPT_TEMPLATES, verbatim
     "Instruction:\n{}\n\nProduce a refined step-by-step description of the hands' actions in natural language.\n"
     "The final answer should be plain natural language.\nResponse:\n",
 )
+# ... each followed by the "\n" that PaliGemma's processor puts after every prefix (the public
+# code passes the template as `text`), as `plain` is the caption and that "\n": "Response:\n\n".
+INSTRUCTION_TEMPLATES = tuple(t + "\n" for t in COT_PROMPT_TEMPLATES)
 CAPTION_TEMPLATES = {"plain": PLAIN_TEMPLATES, "instruction": INSTRUCTION_TEMPLATES}
 
 

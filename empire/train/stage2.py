@@ -297,14 +297,16 @@ class Stage2Task(Task):
     def planner_inputs(self, rows: list[dict], randomize: bool = False) -> tuple[dict, list | None]:
         """The planner's batch (with the annotated plans when L_plan is trained) and the plan ids
         whose span conditions the actor (None for the caption-only prefix). `randomize`: random
-        caption templates (a planner trained here); a frozen planner sees inference's first."""
+        caption templates (training batches, as the public code); held-out ones see inference's first."""
         batch = self.processor(rows, with_plans=bool(self.stage.plan_loss_weight), randomize=randomize)
         batch = {k: v.to(self.device) for k, v in batch.items()}
         ids = None if self.stage.condition == "prefix" else [t.to(self.device) for t in self.plan_ids(rows)]
         return batch, ids
 
-    def condition(self, rows: list[dict]):
-        """H (B, L, d) and its validity (B, L): cached, or computed by the planner without gradient."""
+    def condition(self, rows: list[dict], randomize: bool = False):
+        """H (B, L, d) and its validity (B, L): cached, or computed by the planner without gradient
+        (`randomize`: a random caption template per row, as the public code's Stage II draws in
+        training; held-out batches take the first, as inference does)."""
         import torch
 
         if self.cached_hidden:
@@ -312,7 +314,7 @@ class Stage2Task(Task):
                      for r in rows]
         else:
             with torch.no_grad():
-                batch, ids = self.planner_inputs(rows)
+                batch, ids = self.planner_inputs(rows, randomize=randomize)
                 batch.pop("plan_ids", None), batch.pop("plan_lengths", None)
                 spans = self.planner.encode_prefix(batch) if ids is None else self.planner.encode_plan(batch, ids)
         return self.actor_inputs.condition(spans, self.plan_dim)
@@ -327,7 +329,7 @@ class Stage2Task(Task):
         if train and stage.state_mask_prob > 0:  # the whole current state hidden (public code)
             batch["state_mask"][torch.from_numpy(self.rng.random(len(rows)) < stage.state_mask_prob)] = 0.0
         if not (train and self.trainable):
-            batch["plan_hidden"], batch["plan_mask"] = self.condition(rows)
+            batch["plan_hidden"], batch["plan_mask"] = self.condition(rows, randomize=train)
         batch = {k: v.to(self.device) for k, v in batch.items()}
         if train and self.trainable:  # H is computed inside the model, with gradients
             batch["planner_batch"], batch["plan_ids"] = self.planner_inputs(rows, randomize=True)
