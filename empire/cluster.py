@@ -114,9 +114,12 @@ def _nodes() -> list[dict[str, float]]:
             import torch
 
             return [{"CPU": float(get_num_cpus()), "GPU": float(torch.cuda.device_count())}]
-        from empire.cli import start_ray
-
-        start_ray()
+        # Connected only to ask: the job connects again with its own options (log_to_driver).
+        ray.init(log_to_driver=False)
+        try:
+            return [n["Resources"] for n in ray.nodes() if n.get("Alive")]
+        finally:
+            ray.shutdown()
     return [n["Resources"] for n in ray.nodes() if n.get("Alive")]
 
 
