@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from conftest import REPO, kill_after_first_part, windows_in_parts
+from empire.errors import UserError
 from empire.config import load_config
 from empire.data.schema import load_windows
 
@@ -138,8 +139,9 @@ def test_refusals(tmp_path, planner_bundle, actor_bundle, mano_dir, annotated_da
         evaluate(cfg, annotated_dataset, planner_bundle, tmp_path, str(mano_dir), tmp_path / "a")
     with pytest.raises(Refused, match="no windows of splits \\['test'\\].*found: \\['part1'\\].*eval.splits"):
         evaluate(load_config("tiny"), annotated_dataset, planner_bundle, actor_bundle, str(mano_dir), tmp_path / "b")
-    with pytest.raises(Refused, match="--mano-dir"):
+    with pytest.raises(UserError, match="--mano-dir"):  # empire.hands.mano.check_mano_dir, as every job's
         evaluate(cfg, annotated_dataset, planner_bundle, actor_bundle, str(tmp_path), tmp_path / "c")
+    assert not any((tmp_path / d).exists() for d in "abc")  # refused before any write
 
 
 def test_another_methods_predictions_are_scored_with_the_same_code(tmp_path, annotated_dataset):

@@ -5,9 +5,11 @@ job then stopped, resubmitted, resumed to the same step count in the same MLflow
 actor bundle that loads alone."""
 
 import json
+import re
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -115,10 +117,12 @@ def test_refusals_name_the_input_and_the_fix(tmp_path, annotated_dataset, plan_c
     table = pq.read_table(shard)
     dropped = table.column("window_id")[0].as_py()
     write_table(table.slice(1), shard)
-    with pytest.raises(Refused, match=r"only \d+ of \d+ training windows .* have a plan"):
+    with pytest.raises(Refused, match=r"only \d+ of \d+ training windows .* have a plan") as refused:
         stage2(load_config("tiny", ["stage2.min_plan_coverage=1.0"]), annotated_dataset, planner_bundle,
                tmp_path / "c", partial)
-    assert json.loads((tmp_path / "c" / "coverage.json").read_text())["missing"] == [dropped]
+    listing = re.search(r"missing ones in (\S+\.json)", str(refused.value)).group(1)  # beside, not in OUT
+    assert json.loads(Path(listing).read_text())["missing"] == [dropped]
+    assert not (tmp_path / "c").exists()  # a refused run writes nothing into OUT
     with pytest.raises(Refused, match="needs --plans"):
         stage2(cfg, annotated_dataset, planner_bundle, tmp_path / "d")
     # From the command line: one line naming the problem, exit 2, no traceback.
