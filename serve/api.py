@@ -18,7 +18,6 @@ import base64
 import binascii
 import json
 import math
-import secrets
 from dataclasses import dataclass
 
 from typing import Annotated, Any, Literal
@@ -49,7 +48,7 @@ class Admission:
     """What the ingress admits (docs/SERVING.md, "Admission control")."""
     deadline_s: float = 20.0  # a request whose planner or actor has not started by then is dropped (503)
     retry_after_s: float = 1.0  # the Retry-After of every 503
-    max_forecasts: int = 32  # forecasts in flight per ingress replica; one more gets 503 before its body is read
+    max_forecasts: int = 16  # forecasts in flight per ingress replica; one more gets 503 before its body is read
 
     def __post_init__(self):
         for name in ("deadline_s", "retry_after_s", "max_forecasts"):
@@ -268,22 +267,16 @@ def encode_array(array: np.ndarray, arrays: str = "lists"):
 
 
 def answer_json(row: dict, plan: dict, acted: dict, seconds: dict, arrays: str = "lists") -> bytes:
-    """`json.dumps(forecast_answer(...)).encode()`, the same bytes, with the trajectories' lists
-    written one sample at a time: no single call holds the interpreter for long (K = 32 as one
-    `json.dumps` holds it for most of a second), so the ingress answers its health probes between."""
-    if arrays != "lists":
-        return json.dumps(forecast_answer(row, plan, acted, seconds, arrays)).encode()
-    parts: dict[str, str] = {}
+    """The JSON answer of /v1/forecast as bytes, by orjson, which writes the trajectories' numpy
+    arrays directly: K = 32 as lists in some 25 ms where `json.dumps` of the nested lists takes
+    most of a second, holding the ingress's interpreter (and its health probes) all along."""
+    import orjson
 
-    def later(array: np.ndarray, _arrays: str) -> str:
-        mark = f"\x00{secrets.token_hex(8)}\x00"  # no text of a request or a plan holds it
-        parts[json.dumps(mark)] = "[" + ", ".join(json.dumps(np.round(a, 5).tolist()) for a in array) + "]"
-        return mark
+    def direct(array: np.ndarray, how: str):
+        return encode_array(array, how) if how == "base64" else np.ascontiguousarray(np.round(array, 5))
 
-    text = json.dumps(forecast_answer(row, plan, acted, seconds, arrays, encode=later))
-    for mark, encoded in parts.items():
-        text = text.replace(mark, encoded, 1)
-    return text.encode()
+    return orjson.dumps(forecast_answer(row, plan, acted, seconds, arrays, encode=direct),
+                        option=orjson.OPT_SERIALIZE_NUMPY)
 
 
 def decode_array(value) -> np.ndarray:

@@ -40,6 +40,7 @@ import json
 import os
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from fastapi import Request
@@ -47,6 +48,7 @@ from fastapi.openapi.utils import get_openapi
 from fastapi.responses import HTMLResponse, JSONResponse, Response
 from fastapi_offline import FastAPIOffline
 from ray import serve
+from ray.exceptions import ActorUnavailableError, RayActorError
 from ray.serve.exceptions import BackPressureError, DeploymentUnavailableError
 
 from empire.models.bundle import planner_fingerprint
@@ -87,17 +89,33 @@ def fingerprint(path: str | None) -> str | None:
     return digest.hexdigest()[:16]
 
 
+COMPUTE_NICENESS = 4  # the models' threads yield the CPU to the ingress and the proxy (health under load)
+
+
+def _yield_cpu() -> None:
+    """Lowers this thread's priority (Linux: per thread; threads it starts, torch's included,
+    inherit it). Raising niceness needs no privilege."""
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + COMPUTE_NICENESS))
+    except (AttributeError, OSError):  # not Linux: the threads keep the replica's priority
+        pass
+
+
 class _Loading:
     """Loads the models in a thread; `status()` says loading, ready, or the error. Counts what
-    reached the model and what was dropped before it (`stats()`)."""
+    reached the model and what was dropped before it (`stats()`). The models compute in one
+    thread of lower priority than the replica's (COMPUTE_NICENESS)."""
 
     def _start(self, load, name: str) -> None:
         self._name, self._ready, self._error = name, threading.Event(), None
         self._lock = threading.Lock()
+        self._compute = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"{name}-compute", initializer=_yield_cpu)
         self.counts = {"computed": 0, "expired": 0, "cancelled_waiting": 0, "cancelled_computed": 0, "batches": 0,
                        "compute_s": 0.0}
 
         def run():
+            _yield_cpu()
             try:
                 load()
             except Exception as e:  # noqa: BLE001 - reported by /healthz, the replica stays up to say so
@@ -130,6 +148,9 @@ class _Loading:
         await asyncio.to_thread(self._ready.wait)
         if self._error:
             raise RuntimeError(self._error)
+
+    async def _run(self, fn, requests: list[dict]) -> list[dict]:
+        return await asyncio.get_running_loop().run_in_executor(self._compute, fn, requests)
 
     async def _admit(self, batched, request: dict) -> dict:
         """One request through the batch; a cancellation (its client went away) is counted as
@@ -179,7 +200,7 @@ class Planner(_Loading):
     @serve.batch
     async def _plan_batch(self, requests: list[dict]) -> list[dict]:
         await self._wait()
-        return await asyncio.to_thread(self._plan, requests)
+        return await self._run(self._plan, requests)
 
     def _plan(self, requests: list[dict]) -> list[dict]:
         out: list[dict] = [{"expired": "planner"} for _ in requests]
@@ -232,7 +253,7 @@ class Actor(_Loading):
     @serve.batch
     async def _act_batch(self, requests: list[dict]) -> list[dict]:
         await self._wait()
-        return await asyncio.to_thread(self._act, requests)
+        return await self._run(self._act, requests)
 
     def _act(self, requests: list[dict]) -> list[dict]:
         import torch
@@ -376,10 +397,16 @@ class Forecaster:
 
     async def _stats(self) -> JSONResponse:
         async def one(handle, name):
-            try:
-                return await asyncio.wait_for(handle.stats.remote(), timeout=30)
-            except Exception as e:  # noqa: BLE001 - a full queue or a restarting replica
-                return {"error": f"{name}: {type(e).__name__}: {e}"[:300]}
+            for _ in range(20):  # a full queue (or a handle's lagging count of it) empties soon
+                try:
+                    return await asyncio.wait_for(handle.stats.remote(), timeout=30)
+                except BackPressureError as e:
+                    error = e
+                    await asyncio.sleep(0.25)
+                except Exception as e:  # noqa: BLE001 - a restarting replica
+                    error = e
+                    break
+            return {"error": f"{name}: {type(error).__name__}: {error}"[:300]}
 
         planner, actor = await asyncio.gather(one(self.planner, "planner"), one(self.actor, "actor"))
         return JSONResponse({"ingress": {**self.counts, "in_flight": self.in_flight, "ready": self.ready,
@@ -420,7 +447,7 @@ class Forecaster:
         except BackPressureError:
             self.counts["refused_planner_queue"] += 1
             return self._unavailable("the planner's queue is full; retry later")
-        except DeploymentUnavailableError:
+        except (DeploymentUnavailableError, RayActorError, ActorUnavailableError):  # a replica died or restarts
             return self._unavailable("the planner is unavailable; retry later")
         if "expired" in planned:
             self.counts["expired_planner"] += 1
@@ -433,7 +460,7 @@ class Forecaster:
         except BackPressureError:
             self.counts["refused_actor_queue"] += 1
             return self._unavailable("the actor's queue is full; retry later")
-        except DeploymentUnavailableError:
+        except (DeploymentUnavailableError, RayActorError, ActorUnavailableError):
             return self._unavailable("the actor is unavailable; retry later")
         if "expired" in acted:
             self.counts["expired_actor"] += 1
@@ -441,7 +468,7 @@ class Forecaster:
                                      "started it; retry later")
         seconds = {"validate": parsed - started, **planned["seconds"], **acted["seconds"]}
 
-        def encode() -> bytes:  # json.dumps directly: FastAPI's encoder walks 100k floats 3x slower
+        def encode() -> bytes:  # orjson directly: FastAPI's encoder walks 100k floats 30x slower
             return answer_json(row, planned, acted, {**seconds, "total": time.perf_counter() - started},
                                options["arrays"])
 

@@ -17,6 +17,7 @@ import sys
 import time
 import urllib.error
 import urllib.request
+from email.message import Message
 from pathlib import Path
 
 
@@ -49,7 +50,7 @@ class Client:
         """`api_key`: sent as `Authorization: Bearer <key>` (default: the environment's EMPIRE_API_KEY)."""
         self.url, self.timeout = url.rstrip("/"), timeout
         self.api_key = api_key if api_key is not None else os.environ.get("EMPIRE_API_KEY") or None
-        self.last_headers: dict = {}  # the headers of the last answer (Retry-After of a 503)
+        self.last_headers: Message = Message()  # the headers of the last answer (Retry-After of a 503)
 
     def request(self, method: str, path: str, body: bytes | None = None,
                 headers: dict | None = None) -> tuple[int, dict | str]:
@@ -58,8 +59,9 @@ class Client:
         return status, answer
 
     def exchange(self, method: str, path: str, body: bytes | None = None,
-                 headers: dict | None = None) -> tuple[int, dict | str, dict]:
-        """(status, the JSON answer or its text, the answer's headers); safe from many threads."""
+                 headers: dict | None = None) -> tuple[int, dict | str, Message]:
+        """(status, the JSON answer or its text, the answer's headers (`.get` ignores case)); safe
+        from many threads."""
         sent = {"Content-Type": "application/json"} if body is not None else {}
         if self.api_key:
             sent["Authorization"] = f"Bearer {self.api_key}"
@@ -69,8 +71,7 @@ class Client:
                 status, raw, got = response.status, response.read(), response.headers
         except urllib.error.HTTPError as e:
             status, raw, got = e.code, e.read(), e.headers
-        return status, (json.loads(raw) if got.get_content_type() == "application/json" else raw.decode()), \
-            dict(got.items())
+        return status, (json.loads(raw) if got.get_content_type() == "application/json" else raw.decode()), got
 
     def health(self) -> tuple[int, dict]:
         """Liveness: 200 while the models load or serve, 503 when one failed to load."""

@@ -16,12 +16,12 @@ applications:
       bf16: true                 # on GPU replicas only
       # Queues: max_ongoing_requests per replica, max_queued_requests per caller; past them, 503 + Retry-After.
       planner_deployment: {replicas: 1, cpus: 0.5, gpus: 0, max_batch_size: 8, batch_wait_s: 0.01, threads: 1,
-                           max_ongoing_requests: 16, max_queued_requests: 16}
+                           max_ongoing_requests: 16, max_queued_requests: 48}
       actor_deployment: {replicas: 1, cpus: 0.5, gpus: 0, max_batch_size: 8, batch_wait_s: 0.01, threads: 1,
-                         max_ongoing_requests: 16, max_queued_requests: 16}
+                         max_ongoing_requests: 16, max_queued_requests: 48}
       ingress: {replicas: 1, cpus: 0.1, max_ongoing_requests: 64, max_queued_requests: 64}
       # Sized from bench_serve.py's measured throughput (docs/SERVING.md, "Admission control").
-      admission: {max_forecasts: 32, deadline_s: 20, retry_after_s: 1}
+      admission: {max_forecasts: 16, deadline_s: 20, retry_after_s: 1}
       # The key is never in the config: EMPIRE_API_KEY, or a file (api_key_file). allow_unauthenticated: true
       # serves a host that is not loopback without one.
       auth: {api_key_file: null, allow_unauthenticated: false}

@@ -27,6 +27,12 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def _default_sigint() -> None:
+    """In the child: SIGINT as Python's default (a shell's background job inherits it ignored),
+    so that `serve run` shuts Serve and its cluster down when __exit__ sends it."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 class LocalService:
     def __init__(self, args: dict, folder: Path, name: str = "serve", timeout_s: float = 600.0,
                  env: dict | None = None):
@@ -47,12 +53,12 @@ class LocalService:
 
     def __enter__(self) -> Client:
         self._log = open(self.log, "w")
-        env = {k: v for k, v in os.environ.items()  # its own local cluster; a key only when given
-               if k not in ("RAY_ADDRESS", "EMPIRE_API_KEY", "EMPIRE_API_KEY_FILE")}
-        env.update(self.env)
+        env = {k: v for k, v in os.environ.items() if k not in ("EMPIRE_API_KEY", "EMPIRE_API_KEY_FILE")}
+        env["RAY_ADDRESS"] = "local"  # its own local cluster, never one `ray start` left running here
+        env.update(self.env)  # a key only when given
         self.process = subprocess.Popen([str(Path(sys.executable).with_name("serve")), "run", str(self.config)],
                                         cwd=REPO, stdout=self._log, stderr=subprocess.STDOUT,
-                                        start_new_session=True, env=env)
+                                        start_new_session=True, env=env, preexec_fn=_default_sigint)
         try:
             self.client.wait_ready(timeout=self.timeout_s)
         except BaseException:

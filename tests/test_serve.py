@@ -1,6 +1,9 @@
 """Ray Serve for real: `serve run` on a generated config (a local Ray in its own process), called
 over HTTP with good and malformed requests; the answer equals PlanThenAct's for the same input
-and seed; the page is driven in headless Chromium and screenshotted; then the service stops."""
+and seed; the page is driven in headless Chromium and screenshotted; schemathesis fuzzes the
+served OpenAPI schema; a flood of clients is shed with 503 while the health probes answer
+within a second; then the service stops. One more app, with a key and tiny queues, shows the
+key on every route, the Serve queue bound and a deadline that passed (class TestGuarded)."""
 
 import base64
 import json
@@ -19,8 +22,10 @@ import pytest
 from conftest import REPO
 
 sys.path.insert(0, str(REPO))
-from serve.api import Limits, observation_width, parse_forecast  # noqa: E402
+from serve.api import FIELDS, Admission, Limits, observation_width, parse_forecast, request_model  # noqa: E402
 from serve.local import LocalService, free_port  # noqa: E402
+
+KEY = "test-key-0123456789"
 
 def _observation(dataset: Path) -> dict:
     from empire.data.schema import load_windows
@@ -48,16 +53,190 @@ def _body(window: dict, **extra) -> dict:
             "intrinsics": np.asarray(window["intrinsics"]).tolist(), "num_samples": 4, "seed": 7, **extra}
 
 
-def test_health_and_info_name_the_models(service, planner_bundle):
+def _bundles(planner_bundle, actor_bundle, mano_dir, depth_model) -> dict:
+    return {"planner": planner_bundle, "actor": actor_bundle, "mano_dir": mano_dir, "depth_model": depth_model}
+
+
+@pytest.fixture(scope="class")
+def guarded(tmp_path_factory, planner_bundle, actor_bundle, mano_dir, depth_model, annotated_dataset):
+    """TestGuarded's app: a key (EMPIRE_API_KEY in its environment) and tiny bounds: one planner
+    request at a time, one queued, a 2 s batch wait. Class scope: it stops after the class's
+    tests, before the module's `service` starts, so the two never share the machine's 2 cores."""
+    folder = tmp_path_factory.mktemp("guarded")
+    service = LocalService({**_bundles(planner_bundle, actor_bundle, mano_dir, depth_model),
+                            "planner_deployment": {"batch_wait_s": 2.0, "max_ongoing_requests": 1,
+                                                   "max_queued_requests": 1},
+                            "admission": {"max_forecasts": 16}, "ingress": {"max_ongoing_requests": 24}},
+                           folder, name="guarded", env={"EMPIRE_API_KEY": KEY})
+    try:
+        with service as client:
+            yield client, _body(_observation(annotated_dataset), num_samples=2, arrays="base64")
+    finally:
+        print(service.log.read_text()[-3000:])
+
+
+class TestGuarded:
+    """One more served app (the `guarded` fixture), for what needs another config: the key on
+    every route, Serve's queue bound, a deadline that passes in a queue."""
+
+    def test_a_key_guards_every_route_but_health_in_both_header_forms(self, guarded):
+        from serve.client import Client
+
+        client, body = guarded
+        anonymous, wrong = Client(client.url, api_key=""), Client(client.url, api_key="not-the-key")
+        for path in ("/v1/info", "/v1/stats", "/", "/docs", "/openapi.json", "/static-offline-docs/swagger-ui.css"):
+            for who in (anonymous, wrong):
+                status, answer, headers = who.exchange("GET", path)
+                assert status == 401 and answer["field"] == "authorization", (path, status, answer)
+                assert headers.get("WWW-Authenticate", "").startswith("Bearer")
+        assert anonymous.exchange("POST", "/v1/forecast", json.dumps(body).encode())[0] == 401
+        assert anonymous.exchange("GET", "/v1/info", headers={"Authorization": f"Basic {KEY}"})[0] == 401
+        assert anonymous.health() == (200, {"status": "ok"}) and anonymous.ready() == (200, {"status": "ok"})
+        for form in (f"Bearer {KEY}", f"Api-Key {KEY}", f"api-key {KEY}"):  # openpi's client sends Api-Key
+            status, info = anonymous.request("GET", "/v1/info", headers={"Authorization": form})
+            assert status == 200 and info["key_required"] is True, (form, status, info)
+        status, schema = client.request("GET", "/openapi.json")
+        assert status == 200 and set(schema["components"]["securitySchemes"]) == {"bearer", "api_key"}
+        assert schema["paths"]["/healthz"]["get"]["security"] == []
+        assert "401" in schema["paths"]["/v1/forecast"]["post"]["responses"]
+        status, answer = client.forecast_raw(body)
+        assert status == 200, answer
+
+    def test_past_the_planner_queue_bound_requests_get_503_with_retry_after_at_once(self, guarded):
+        """10 at once: one computes, one waits in the planner's handle queue (max_queued_requests:
+        1); Serve refuses the others with BackPressureError, answered 503 + Retry-After at once."""
+        import threading
+
+        client, body = guarded
+        data, results = json.dumps(body).encode(), []
+
+        def send():
+            started = time.perf_counter()
+            status, answer, headers = client.exchange("POST", "/v1/forecast", data)
+            results.append((status, time.perf_counter() - started, headers.get("Retry-After"), answer))
+
+        before = client.stats()["ingress"]
+        threads = [threading.Thread(target=send) for _ in range(10)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=120)
+        refused = [r for r in results if r[0] == 503]
+        assert len(results) == 10 and {r[0] for r in results} <= {200, 503}, results
+        assert len(refused) >= 5 and any(r[0] == 200 for r in results), [r[:3] for r in results]
+        assert all(r[2] == "1" and r[1] < 1.5 and "queue is full" in r[3]["error"] for r in refused), \
+            [r[:3] for r in refused]
+        after = client.stats()["ingress"]
+        assert after["refused_planner_queue"] - before["refused_planner_queue"] == len(refused)
+        assert after["refused_full"] == before["refused_full"]  # 10 < max_forecasts: Serve's bound refused them
+
+    def test_a_request_past_its_deadline_does_no_model_work(self, guarded):
+        """deadline_s 1: the planner's 2 s batch wait outlasts it; the planner drops it before
+        computing (its counters say so) and the actor never sees it."""
+        client, body = guarded
+        before = client.stats()
+        status, answer, headers = client.exchange("POST", "/v1/forecast", json.dumps({**body, "deadline_s": 1}).encode())
+        assert status == 503 and headers.get("Retry-After") == "1" and "deadline" in answer["error"], answer
+        after = client.stats()
+        assert after["planner"]["replica"] == before["planner"]["replica"]
+        delta = {d: {k: after[d][k] - before[d][k] for k in ("computed", "expired")} for d in ("planner", "actor")}
+        assert delta == {"planner": {"computed": 0, "expired": 1}, "actor": {"computed": 0, "expired": 0}}, delta
+        assert after["ingress"]["expired_planner"] == before["ingress"]["expired_planner"] + 1
+
+
+def test_a_host_that_is_not_loopback_needs_a_key_or_an_explicit_opt_out(monkeypatch, tmp_path, planner_bundle,
+                                                                        actor_bundle, mano_dir, depth_model):
+    """build_app (what `serve run` / `serve deploy` calls) refuses in one line; a key in the
+    environment or a file, or allow_unauthenticated, lets it build; the key is never config."""
+    import serve.app as app
+
+    args = {k: str(v) for k, v in _bundles(planner_bundle, actor_bundle, mano_dir, depth_model).items()}
+    for name in ("EMPIRE_API_KEY", "EMPIRE_API_KEY_FILE"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setattr(app, "_http_host", lambda: "0.0.0.0")
+    with pytest.raises(ValueError) as refused:
+        app.build_app(args)
+    message = str(refused.value)
+    assert "\n" not in message and "0.0.0.0" in message and "EMPIRE_API_KEY" in message, message
+    assert app.build_app({**args, "auth": {"allow_unauthenticated": True}})
+    key_file = tmp_path / "key"
+    key_file.write_text(KEY + "\n")
+    assert app.build_app({**args, "auth": {"api_key_file": str(key_file)}})
+    with pytest.raises(ValueError, match="may not hold the key"):
+        app.build_app({**args, "auth": {"api_key": KEY}})
+    monkeypatch.setenv("EMPIRE_API_KEY", KEY)
+    assert app.build_app(args)
+    monkeypatch.delenv("EMPIRE_API_KEY")
+    monkeypatch.setattr(app, "_http_host", lambda: "127.0.0.1")
+    assert app.build_app(args)  # loopback: no key needed
+    monkeypatch.setattr(app, "_http_host", lambda: None)  # not told: treated as not loopback
+    with pytest.raises(ValueError, match="refusing to serve"):
+        app.build_app(args)
+    # The key's check: constant time over equal-length digests, both header forms.
+    guard = app.KeyGuard(None, KEY)
+    assert guard.allowed([(b"authorization", f"Bearer {KEY}".encode())])
+    assert guard.allowed([(b"Authorization", f"Api-Key {KEY}".encode())])
+    assert not guard.allowed([(b"authorization", f"Bearer {KEY}x".encode())]) and not guard.allowed([])
+
+
+def _strings(value):
+    if isinstance(value, dict):
+        for k, v in value.items():
+            yield k
+            yield from _strings(v)
+    elif isinstance(value, list):
+        for v in value:
+            yield from _strings(v)
+    elif isinstance(value, str):
+        yield value
+
+
+def test_health_and_info_name_the_models(service, planner_bundle, actor_bundle, mano_dir, depth_model):
     from empire.models.bundle import planner_fingerprint
 
     status, body = service.health()
     assert status == 200 and body == {"status": "ok"}
+    assert service.ready() == (200, {"status": "ok"})
     info = service.info()
     planner = next(m for m in info["models"] if m["name"] == "planner")
     assert planner["planner_fingerprint"] == planner_fingerprint(planner_bundle) and planner["condition"] == "plan"
     assert info["limits"]["max_body_bytes"] == 2 * 2**20
+    # Bundles by name and fingerprint; no path of this machine, absolute or not.
+    assert info["bundles"]["planner"] == {"name": "planner", "fingerprint": planner_fingerprint(planner_bundle)}
+    assert info["bundles"]["actor"]["name"] == "actor" and len(info["bundles"]["actor"]["fingerprint"]) == 16
+    paths = [str(p) for p in (planner_bundle, actor_bundle, mano_dir, depth_model)]
+    leaked = [t for t in _strings(info) if t.startswith(("/", "~")) or any(p in t or Path(p).parent.name in t
+                                                                            for p in paths)]
+    assert not leaked, leaked
+    assert info["admission"]["max_forecasts"] == 16 and info["key_required"] is False
     _docs_work_offline(service.url)
+    _the_schema_describes_the_api(service.url)
+
+
+def _the_schema_describes_the_api(url: str) -> None:
+    """The request and the answer are typed models in /openapi.json, with the service's ranges."""
+    import urllib.request
+
+    with urllib.request.urlopen(url + "/openapi.json", timeout=60) as r:
+        schema = json.loads(r.read())
+    operation = schema["paths"]["/v1/forecast"]["post"]
+    body = operation["requestBody"]["content"]["application/json"]
+    assert body["schema"] == {"$ref": "#/components/schemas/ForecastRequest"} and body["example"]["image"]
+    request = schema["components"]["schemas"]["ForecastRequest"]
+    assert set(request["properties"]) == set(FIELDS) and request["additionalProperties"] is False
+    assert request["required"] == ["image", "caption"]
+    assert request["properties"]["num_samples"]["maximum"] == 32 and request["properties"]["caption"]["maxLength"] == 2000
+    assert request["properties"]["deadline_s"]["maximum"] == 20 and request["properties"]["deadline_s"]["minimum"] == 1
+    assert {"HandState", "HandMano", "HandJoints", "ForecastAnswer", "ErrorBody"} <= set(schema["components"]["schemas"])
+    assert set(operation["responses"]) == {"200", "400", "413", "422", "503"}
+    assert operation["responses"]["200"]["content"]["application/json"]["schema"]["$ref"].endswith("/ForecastAnswer")
+    assert "Retry-After" in operation["responses"]["503"]["headers"]
+    assert "security" not in schema  # no key set: none asked for
+
+
+def test_the_request_model_names_the_fields_parse_forecast_reads():
+    model = request_model(Limits(), Admission())
+    assert tuple(model.model_fields) == FIELDS
 
 
 def _docs_work_offline(url: str) -> None:
@@ -153,6 +332,13 @@ def test_malformed_requests_get_a_4xx_naming_the_field_and_the_service_keeps_ans
         (json.dumps({**good, "num_samples": 1000}).encode(), 422, "num_samples"),
         (json.dumps({**good, "caption": "x" * 3000}).encode(), 422, "caption"),
         (json.dumps({**good, "image": "A" * (3 * 2**20)}).encode(), 413, "body"),
+        # What the schema says is not a number is refused too (numpy would read "80" and true).
+        (json.dumps({k: v for k, v in good.items() if k != "intrinsics"} | {"fov_deg": ["80", 50]}).encode(), 422,
+         "fov_deg"),
+        (json.dumps({**good, "hand_state": {"left": {"mano": [True] * 51}}}).encode(), 422, "hand_state.left.mano"),
+        (json.dumps({**good, "deadline_s": 0.5}).encode(), 422, "deadline_s"),
+        (json.dumps({**good, "deadline_s": 1000}).encode(), 422, "deadline_s"),
+        (json.dumps({**good, "deadline_s": "soon"}).encode(), 422, "deadline_s"),
     ]
     for body, status, field in cases:
         got, answer = service.forecast_raw(body)
@@ -160,6 +346,100 @@ def test_malformed_requests_get_a_4xx_naming_the_field_and_the_service_keeps_ans
         assert answer["error"]
     assert service.health()[0] == 200
     assert service.forecast_raw(good)[0] == 200
+
+
+def test_the_served_schema_holds_under_schemathesis(service, tmp_path):
+    """schemathesis (examples, coverage, fuzzing) against /openapi.json: no 5xx, every status
+    and body as the schema says, and what the schema forbids is refused."""
+    checks = ["not_a_server_error", "status_code_conformance", "content_type_conformance",
+              "response_schema_conformance", "negative_data_rejection"]
+    cli = Path(sys.executable).with_name("schemathesis")
+    done = subprocess.run([str(cli), "run", f"{service.url}/openapi.json", "--checks", ",".join(checks),
+                           "--max-examples", "25", "--seed", "7", "--workers", "1", "--request-timeout", "60",
+                           "--no-color"],
+                          capture_output=True, text=True, timeout=400, cwd=tmp_path)
+    assert done.returncode == 0, done.stdout[-6000:] + done.stderr[-2000:]
+    import re
+
+    generated = re.search(r"(\d+) generated, (\d+) passed", done.stdout)  # the image is rarely valid: a warning
+    assert generated and generated[1] == generated[2] and "6 selected" in done.stdout, done.stdout[-3000:]
+
+
+PROBE = """
+import json, sys, time, urllib.request
+url, seconds, out = sys.argv[1], float(sys.argv[2]), []
+end = time.monotonic() + seconds
+while time.monotonic() < end:
+    started = time.perf_counter()
+    try:
+        with urllib.request.urlopen(url + "/healthz", timeout=10) as r:
+            status = r.status
+            r.read()
+    except Exception as e:
+        status = repr(e)
+    out.append([status, time.perf_counter() - started])
+    time.sleep(0.1)
+print(json.dumps(out))
+"""
+
+
+def test_a_flood_is_shed_with_503_while_health_answers_within_a_second(service, annotated_dataset):
+    """64 clients at once, K = 32 (as the issue's flood): past admission.max_forecasts (16) the
+    ingress answers 503 + Retry-After before reading the body, the admitted ones are answered,
+    `GET /healthz` (polled by another process, as a kubelet would) answers every probe within
+    1 s, and no model work goes on an answer nobody receives."""
+    import threading
+    import urllib.error
+    import urllib.request
+
+    window = _observation(annotated_dataset)
+    data = json.dumps(_body(window, num_samples=32)).encode()
+    before = service.stats()
+    probe = subprocess.Popen([sys.executable, "-c", PROBE, service.url, "14"], stdout=subprocess.PIPE, text=True)
+    results, lock, started = [], threading.Lock(), time.monotonic()
+
+    def client():
+        for _ in range(3):  # bounded: 3 each, none started after 10 s
+            if time.monotonic() - started > 10:
+                return
+            request = urllib.request.Request(service.url + "/v1/forecast", data=data, method="POST",
+                                             headers={"Content-Type": "application/json"})
+            t = time.perf_counter()
+            try:
+                with urllib.request.urlopen(request, timeout=60) as r:
+                    status, retry = r.status, None
+                    r.read()
+            except urllib.error.HTTPError as e:
+                status, retry = e.code, e.headers.get("Retry-After")
+                e.read()
+            with lock:
+                results.append((status, time.perf_counter() - t, retry))
+
+    threads = [threading.Thread(target=client) for _ in range(64)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=180)
+    probes = json.loads(probe.communicate(timeout=60)[0])
+    after = service.stats()
+    answered = [r for r in results if r[0] == 200]
+    refused = [r for r in results if r[0] == 503]
+    assert len(answered) + len(refused) == len(results), sorted({r[0] for r in results})
+    assert answered and len(refused) >= 16, (len(answered), len(refused))
+    assert all(r[2] == "1" for r in refused)
+    assert max(r[1] for r in refused) < 5 and np.median([r[1] for r in refused]) < 1, sorted(r[1] for r in refused)
+    assert len(probes) >= 20 and all(p[0] == 200 for p in probes), probes
+    assert max(p[1] for p in probes) < 1.0, sorted(p[1] for p in probes)[-5:]
+    # The replicas' counters: the actor computed exactly the answers the clients received; the
+    # planner those, and any the actor dropped at their deadline.
+    count = {d: {k: after[d][k] - before[d][k] for k in ("computed", "expired", "cancelled_computed")}
+             for d in ("planner", "actor")}
+    ingress = {k: after["ingress"][k] - before["ingress"][k] for k in ("answered", "refused_full", "expired_actor",
+                                                                        "refused_actor_queue", "client_gone")}
+    assert ingress["answered"] == len(answered) and ingress["refused_full"] >= 1 and ingress["client_gone"] == 0
+    assert count["actor"]["computed"] == len(answered) and count["actor"]["cancelled_computed"] == 0, count
+    assert count["planner"]["computed"] == len(answered) + ingress["expired_actor"] + ingress["refused_actor_queue"]
+    assert service.forecast_raw(_body(window))[0] == 200
 
 
 def _chromium() -> str:
