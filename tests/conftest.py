@@ -43,6 +43,14 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.slow)
 
 
+NEEDS_RAY = pytest.StashKey[bool]()
+
+
+def pytest_collection_finish(session):
+    """The session's Ray cluster is started only where a selected test is `slow`."""
+    session.config.stash[NEEDS_RAY] = any(item.get_closest_marker("slow") for item in session.items)
+
+
 @pytest.fixture(autouse=True)
 def _no_leaked_tracking_uri():
     """`mlflow.set_tracking_uri` in a test also sets MLFLOW_TRACKING_URI for every later child
@@ -292,6 +300,19 @@ def kill_a_worker(ray_cli: str, address: str, started, snapshot: Path, timeout: 
     return job_id, killed_after, resumed[0]
 
 
+def submit(cluster, script: str, *args: str, wait: bool = True, working_dir: bool = True, env=None,
+           timeout: float = 900):
+    """`ray job submit` of a job script as the README writes it, to `cluster` ((ray CLI, dashboard
+    address)): `--working-dir` the checkout and `python jobs/x.py ...`, or (`working_dir=False`)
+    the script by its path in the checkout every node has. Returns the finished `ray job submit`."""
+    import subprocess
+
+    ray_cli, address = cluster[:2]
+    entry = ["--working-dir", str(REPO), "--", "python", script] if working_dir else ["--", "python", str(REPO / script)]
+    return subprocess.run([ray_cli, "job", "submit", "--address", address, *([] if wait else ["--no-wait"]), *entry,
+                           *args], capture_output=True, text=True, timeout=timeout, cwd=REPO, env=env, check=False)
+
+
 def job_logs(ray_cli: str, address: str, job_id: str) -> str:
     import subprocess
 
@@ -332,9 +353,10 @@ def job_status(ray_cli: str, address: str, submission_id: str, timeout: float = 
 
 
 def kill_after_first_part(cmd: list[str], out: Path, finished: str, timeout: float = 600) -> dict[Path, int]:
-    """A batch job (its own local Ray) started in a new session and killed with its Ray
-    (SIGKILL to the process group) as soon as its first part summary exists. Asserts it was
-    killed mid-run (no `finished` file in OUT yet); returns the summaries left, with their mtimes."""
+    """A batch job (a driver on the session's cluster) started in a new session and killed
+    (SIGKILL to its process group) as soon as its first part summary exists: its cluster ends
+    the job and its workers, as when a driver's machine dies. Asserts it was killed mid-run (no
+    `finished` file in OUT yet); returns the summaries left, with their mtimes."""
     import signal
     import subprocess
     import time
@@ -346,9 +368,9 @@ def kill_after_first_part(cmd: list[str], out: Path, finished: str, timeout: flo
         time.sleep(0.02)
     os.killpg(started.pid, signal.SIGKILL)
     started.wait()
-    # Ray's worker processes are not in that process group: they exit once they see their raylet
-    # gone, and a writer may finish the part it was writing first. The parts left are those
-    # present once no more appear.
+    # Ray's worker processes are not in that process group: they are ended once the cluster sees
+    # their driver gone, and a writer may finish the part it was writing first. The parts left
+    # are those present once no more appear.
     parts: dict[Path, int] = {}
     for _ in range(30):
         time.sleep(2)
@@ -376,51 +398,132 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+_clusters = iter(range(1, 1_000_000))
+
+
+def _own_ports(head: bool, index: int) -> list[str]:
+    """Every port a node listens on, chosen free, and a worker-port range of its own: two clusters
+    on one machine (the session's and a test's own, or a job's local one) would otherwise both
+    take Ray's defaults, and the second one's dashboard agent (52365) never answers a job."""
+    ports = ["--node-manager-port", "--object-manager-port", "--runtime-env-agent-port",
+             "--dashboard-agent-grpc-port", "--dashboard-agent-listen-port", "--metrics-export-port"]
+    if head:
+        ports.append("--ray-client-server-port")
+    low = 20000 + 500 * (index % 80)  # local `ray.init()` clusters keep Ray's 10002-19999
+    return [arg for option in ports for arg in (option, str(_free_port()))] + \
+        ["--min-worker-port", str(low), "--max-worker-port", str(low + 499)]
+
+
+def _ray_processes(temp_dir: str, gcs_port: int) -> list:
+    """The processes of one cluster: those naming its temp folder or its GCS port, and their
+    children (the workers, whose command lines are their titles)."""
+    import re
+
+    import psutil
+
+    mine = re.compile(rf"(gcs[-_]address[= ]\S*:{gcs_port}|gcs_server_port[= ]{gcs_port})\b")
+    found = {}
+    for process in psutil.process_iter(["pid", "cmdline"]):
+        command = " ".join(process.info["cmdline"] or ())
+        if temp_dir in command or mine.search(command):
+            found[process.pid] = process
+            with contextlib.suppress(psutil.Error):
+                found.update({child.pid: child for child in process.children(recursive=True)})
+    found.pop(os.getpid(), None)
+    return list(found.values())
+
+
+def stop_cluster(temp_dir: str, gcs_port: int) -> None:
+    """What `ray stop --force` does, for this cluster only (`ray stop` stops every cluster on
+    the machine, the pytest session's too)."""
+    import psutil
+
+    processes = _ray_processes(temp_dir, gcs_port)
+    for process in processes:
+        with contextlib.suppress(psutil.Error):
+            process.kill()
+    psutil.wait_procs(processes, timeout=30)
+    shutil.rmtree(temp_dir, ignore_errors=True)
+
+
 @contextlib.contextmanager
-def ray_cluster(cpus_per_node: list[float], node_args: dict[int, list[str]] | None = None):
+def ray_cluster(cpus_per_node: list[float], node_args: dict[int, list[str]] | None = None,
+                node_env: dict[str, str] | None = None):
     """A real Ray cluster started as a user would: `ray start --head`, then `ray start --address`
     for every further node (separate processes with their own CPUs, on this machine; `node_args`
-    adds options to node i's `ray start`). Yields (ray CLI, dashboard address, the environment
-    the CLI ran with) once the job agent answers; `ray stop --force` at the end."""
+    adds options to node i's `ray start`; `node_env`, the environment every node carries, as a
+    cluster's nodes carry their credentials). Every port and the temp folder are its own, so it
+    runs beside the session's cluster and stops alone. Yields (ray CLI, dashboard address, the
+    environment the CLI ran with) once the job agent answers; the environment's RAY_ADDRESS
+    names this cluster's GCS, for a job run as a driver on it."""
+    import re
     import subprocess
     import sys
+    import tempfile
     import time
 
     ray_cli = os.path.join(os.path.dirname(sys.executable), "ray")
+    index = next(_clusters)
     port, dashboard = _free_port(), _free_port()
+    # Short: Ray's Unix sockets live under it (a path of at most 107 bytes).
+    temp_dir = tempfile.mkdtemp(prefix=f"ray{index}_", dir="/tmp")
     # As with an activated virtual environment: `python` in a job's entrypoint is this one.
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0",
            "PATH": os.path.dirname(sys.executable) + os.pathsep + os.environ.get("PATH", "")}
     env.pop("MLFLOW_TRACKING_URI", None)  # jobs on this cluster keep their runs in their own --out
+    env.pop("RAY_ADDRESS", None)  # `ray start` itself joins nothing
+    env.update(node_env or {})
     head, *others = cpus_per_node
-    subprocess.run([ray_cli, "start", "--head", "--port", str(port), "--dashboard-port", str(dashboard),
-                    "--num-cpus", f"{head:g}", "--include-dashboard", "true", "--disable-usage-stats"],
-                   check=True, capture_output=True, timeout=180, env=env)
-    for i, cpus in enumerate(others, start=1):
-        subprocess.run([ray_cli, "start", "--address", f"127.0.0.1:{port}", "--num-cpus", f"{cpus:g}",
-                        "--disable-usage-stats", *(node_args or {}).get(i, [])], check=True, capture_output=True,
-                       timeout=180, env=env)
-    address = f"http://127.0.0.1:{dashboard}"
-    # `ray start` returns before the job agent answers; a submission then fails with "No available
-    # agent to submit job". Wait until a no-op job is accepted (a user would simply retry).
-    deadline, accepted = time.time() + 180, None
-    while time.time() < deadline:
-        accepted = subprocess.run([ray_cli, "job", "submit", "--address", address, "--no-wait", "--", "true"],
-                                  capture_output=True, text=True, timeout=60, env=env, check=False)
-        if accepted.returncode == 0:
-            break
-        time.sleep(1)
-    if accepted is None or accepted.returncode != 0:
-        subprocess.run([ray_cli, "stop", "--force"], capture_output=True, timeout=120, env=env, check=False)
-        raise AssertionError(f"the cluster's job agent did not accept a job in 180 s: {accepted and accepted.stderr}")
     try:
-        yield ray_cli, address, env
+        started = subprocess.run([ray_cli, "start", "--head", "--port", str(port), "--dashboard-port", str(dashboard),
+                                  "--num-cpus", f"{head:g}", "--include-dashboard", "true", "--disable-usage-stats",
+                                  "--temp-dir", temp_dir, *_own_ports(True, index)],
+                                 check=True, capture_output=True, text=True, timeout=180, env=env)
+        # The GCS address as the head registered it (its node's IP): what a driver joins.
+        gcs = re.search(r"ray start --address='([^']+)'", started.stdout).group(1)
+        for i, cpus in enumerate(others, start=1):
+            subprocess.run([ray_cli, "start", "--address", f"127.0.0.1:{port}", "--num-cpus", f"{cpus:g}",
+                            "--disable-usage-stats", *_own_ports(False, index * 10 + i),
+                            *(node_args or {}).get(i, [])], check=True, capture_output=True, timeout=180, env=env)
+        address = f"http://127.0.0.1:{dashboard}"
+        # `ray start` returns before the job agent answers; a submission then fails with "No
+        # available agent to submit job". Wait until a no-op job is accepted (a user would retry).
+        deadline, accepted = time.time() + 180, None
+        while time.time() < deadline:
+            accepted = subprocess.run([ray_cli, "job", "submit", "--address", address, "--no-wait", "--", "true"],
+                                      capture_output=True, text=True, timeout=60, env=env, check=False)
+            if accepted.returncode == 0:
+                break
+            time.sleep(1)
+        if accepted is None or accepted.returncode != 0:
+            raise AssertionError(f"the cluster's job agent did not accept a job in 180 s: {accepted and accepted.stderr}")
+        yield ray_cli, address, {**env, "RAY_ADDRESS": gcs}
     finally:
-        subprocess.run([ray_cli, "stop", "--force"], capture_output=True, timeout=120, env=env, check=False)
+        stop_cluster(temp_dir, port)
 
 
-@pytest.fixture(scope="module")
-def ray_head():
-    """A real single-node Ray cluster (2 CPUs) started with `ray start --head`, per module."""
-    with ray_cluster([2]) as (ray_cli, address, _):
-        yield ray_cli, address
+@pytest.fixture(scope="session", autouse=True)
+def ray_session(request):
+    """The pytest session's one Ray cluster (2 CPUs, `ray start --head`), started when the
+    session holds a `slow` test: every job subprocess joins it through RAY_ADDRESS, as a job joins
+    a user's cluster, instead of starting a local Ray of its own (seconds of both cores each);
+    tests that submit with `ray job submit` submit to it. A test that takes a cluster down (node
+    loss) starts its own with `ray_cluster`; one that needs its jobs' workers to see its own
+    environment (test_storage's credentials) drops RAY_ADDRESS so each job starts a local Ray."""
+    if not request.config.stash.get(NEEDS_RAY, False):
+        yield None
+        return
+    with ray_cluster([2]) as session:
+        os.environ["RAY_ADDRESS"] = session[2]["RAY_ADDRESS"]
+        try:
+            yield session
+        finally:
+            os.environ.pop("RAY_ADDRESS", None)
+
+
+@pytest.fixture(scope="session")
+def ray_head(ray_session):
+    """(ray CLI, dashboard address) of the session's cluster, for `ray job submit`."""
+    assert ray_session, "the session's cluster starts only for `slow` tests (conftest.py marks them)"
+    ray_cli, address, _ = ray_session
+    yield ray_cli, address

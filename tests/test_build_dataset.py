@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import REPO, SAMPLE_RECORDINGS, kill_after_first_part, ray_cluster
+from conftest import REPO, SAMPLE_RECORDINGS, kill_after_first_part
 from empire.config import SyntheticConfig, load_config
 from empire.data.schema import COLUMNS, load_windows
 from empire.data.synthetic import generate, load_annotations
@@ -45,15 +45,15 @@ def _build(data_root, out, mano_dir, depth_model, *extra, runner=None):
     return done
 
 
-def test_build_counts_schema_statistics_and_resume(tmp_path, data_root, mano_dir, depth_model):
-    """Submitted with `ray job submit` to a real `ray start --head`, then rerun locally (each
-    rerun its own local Ray, once the head is stopped)."""
+def test_build_counts_schema_statistics_and_resume(tmp_path, data_root, mano_dir, depth_model, ray_head):
+    """Submitted with `ray job submit` to a real `ray start --head` (the session's), then rerun
+    as a driver joining it."""
     root, annotations = data_root
     out = tmp_path / "dataset"
-    with ray_cluster([2]) as (ray_cli, address, _):
-        runner = [ray_cli, "job", "submit", "--address", address, "--working-dir", str(REPO), "--",
-                  "python", "jobs/build_dataset.py"]
-        done = _build(root, out, mano_dir, depth_model, runner=runner)
+    ray_cli, address = ray_head
+    runner = [ray_cli, "job", "submit", "--address", address, "--working-dir", str(REPO), "--",
+              "python", "jobs/build_dataset.py"]
+    done = _build(root, out, mano_dir, depth_model, runner=runner)
     assert "succeeded" in (done.stdout + done.stderr).lower()
     manifest = json.loads((out / "manifest.json").read_text())
     counts = manifest["counts"]

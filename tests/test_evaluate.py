@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import REPO, kill_after_first_part, windows_in_parts
+from conftest import REPO, kill_after_first_part, submit, windows_in_parts
 from empire.errors import UserError
 from empire.config import load_config
 from empire.data.schema import load_windows
@@ -51,11 +51,10 @@ def test_plan_then_act_on_a_batch(planner_bundle, actor_bundle, mano_dir, annota
         PlanThenAct.load(planner_bundle, other, mano_dir)
 
 
-def _submit(ray_cli, address, dataset, planner, actor, mano_dir, out, *extra):
-    cmd = [ray_cli, "job", "submit", "--address", address, "--working-dir", str(REPO), "--", "python",
-           "jobs/evaluate.py", "--config", "tiny", "--dataset", str(dataset), "--planner", str(planner), "--actor",
-           str(actor), "--mano-dir", str(mano_dir), "--out", str(out), "eval.splits=[part1]", *extra]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
+def _submit(cluster, dataset, planner, actor, mano_dir, out, *extra):
+    return submit(cluster, "jobs/evaluate.py", "--config", "tiny", "--dataset", str(dataset), "--planner",
+                  str(planner), "--actor", str(actor), "--mano-dir", str(mano_dir), "--out", str(out),
+                  "eval.splits=[part1]", *extra)
 
 
 def test_evaluate_job(tmp_path, ray_head, planner_bundle, actor_bundle, mano_dir, dataset_with_a_corrupt_window):
@@ -64,7 +63,7 @@ def test_evaluate_job(tmp_path, ray_head, planner_bundle, actor_bundle, mano_dir
     ray_cli, address = ray_head
     dataset, corrupt_id = dataset_with_a_corrupt_window
     out = tmp_path / "eval"
-    done = _submit(ray_cli, address, dataset, planner_bundle, actor_bundle, mano_dir, out)
+    done = _submit(ray_head, dataset, planner_bundle, actor_bundle, mano_dir, out)
     log = done.stdout + done.stderr
     assert done.returncode == 0 and "succeeded" in log.lower(), log[-4000:]
     assert "MPJPE best-of-K (oracle)" in log
@@ -97,10 +96,10 @@ def test_evaluate_job(tmp_path, ray_head, planner_bundle, actor_bundle, mano_dir
 
     # A rerun redoes nothing; another protocol in the same folder is refused.
     files = {p: p.stat().st_mtime_ns for p in (out / "predictions.parquet").glob("*.parquet")}
-    again = _submit(ray_cli, address, dataset, planner_bundle, actor_bundle, mano_dir, out)
+    again = _submit(ray_head, dataset, planner_bundle, actor_bundle, mano_dir, out)
     assert again.returncode == 0 and "already evaluated" in again.stdout + again.stderr
     assert {p: p.stat().st_mtime_ns for p in (out / "predictions.parquet").glob("*.parquet")} == files
-    refused = _submit(ray_cli, address, dataset, planner_bundle, actor_bundle, mano_dir, out, "eval.euler_steps=10")
+    refused = _submit(ray_head, dataset, planner_bundle, actor_bundle, mano_dir, out, "eval.euler_steps=10")
     assert refused.returncode != 0 and "use a new --out" in refused.stdout + refused.stderr
     import mlflow
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import REPO, STAGE1_ARGS, _free_port, job_status, ray_cluster
+from conftest import REPO, STAGE1_ARGS, _free_port, job_status, ray_cluster, submit
 from empire.data.schema import load_windows
 
 
@@ -56,8 +56,7 @@ def _submit(ray_cli, address, env, script, *args, wait: bool = True):
     # No --working-dir: nodes on one machine share Ray's runtime-resources folder, and another
     # node's agent deletes a working_dir package its tasks no longer use, under the driver's
     # feet. Each node has the checkout installed instead, as on a real cluster.
-    done = _ray(ray_cli, "job", "submit", "--address", address, *([] if wait else ["--no-wait"]), "--", "python",
-                str(REPO / script), *args, env=env, timeout=1200, check=False)
+    done = submit((ray_cli, address), script, *args, wait=wait, working_dir=False, env=env, timeout=1200)
     log = done.stdout + done.stderr
     assert done.returncode == 0 and (not wait or "succeeded" in log.lower()), log[-4000:]
     return re.search(r"raysubmit_\w+", log).group(0)

@@ -10,17 +10,15 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
-from conftest import REPO, kill_after_first_part, windows_in_parts
+from conftest import REPO, kill_after_first_part, submit, windows_in_parts
 from empire.data.plan_cache import INPUT_COLUMNS, load_plans
 from empire.inference import PlanStage
 from empire.data.schema import load_windows
 
 
-def _submit(ray_cli, address, dataset, bundle, out):
-    cmd = [ray_cli, "job", "submit", "--address", address, "--working-dir", str(REPO), "--",
-           "python", "jobs/plan_cache.py", "--config", "tiny", "--dataset", str(dataset), "--planner", str(bundle),
-           "--out", str(out)]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
+def _submit(cluster, dataset, bundle, out):
+    return submit(cluster, "jobs/plan_cache.py", "--config", "tiny", "--dataset", str(dataset), "--planner",
+                  str(bundle), "--out", str(out))
 
 
 def test_plan_cache_job_caches_the_planners_own_plans(tmp_path, ray_head, planner_bundle,
@@ -28,7 +26,7 @@ def test_plan_cache_job_caches_the_planners_own_plans(tmp_path, ray_head, planne
     ray_cli, address = ray_head
     dataset, corrupt_id = dataset_with_a_corrupt_window
     out = tmp_path / "plans"
-    done = _submit(ray_cli, address, dataset, planner_bundle, out)
+    done = _submit(ray_head, dataset, planner_bundle, out)
     log = done.stdout + done.stderr
     assert done.returncode == 0 and "succeeded" in log.lower(), log[-4000:]
 
@@ -56,7 +54,7 @@ def test_plan_cache_job_caches_the_planners_own_plans(tmp_path, ray_head, planne
 
     # A rerun finds every shard cached and rewrites nothing.
     files = {p: p.stat().st_mtime_ns for p in (out / "plans").rglob("*.parquet")}
-    again = _submit(ray_cli, address, dataset, planner_bundle, out)
+    again = _submit(ray_head, dataset, planner_bundle, out)
     assert again.returncode == 0 and "already cached" in again.stdout + again.stderr
     assert {p: p.stat().st_mtime_ns for p in (out / "plans").rglob("*.parquet")} == files
 
@@ -67,7 +65,7 @@ def test_plan_cache_job_caches_the_planners_own_plans(tmp_path, ray_head, planne
     with torch.no_grad():
         planner.fov_encoder.mlp[0].weight.add_(1.0)
     other = planner.save_pretrained(tmp_path / "other", processor, statistics)
-    refused = _submit(ray_cli, address, dataset, other, out)
+    refused = _submit(ray_head, dataset, other, out)
     assert refused.returncode != 0 and "use a new --out" in refused.stdout + refused.stderr
 
 

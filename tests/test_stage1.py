@@ -4,11 +4,10 @@ within the job; the job then stopped with `ray job stop`, resubmitted, resumed f
 checkpoint, and ended at its step count."""
 
 import json
-import subprocess
 
 import pytest
 
-from conftest import REPO, job_logs, job_status, kill_a_worker
+from conftest import job_logs, job_status, kill_a_worker, submit
 from empire.config import load_config
 from empire.train.deepspeed import deepspeed_config, gradient_accumulation
 
@@ -50,14 +49,11 @@ def test_each_rank_trains_on_windows_fixed_by_their_ids():
     assert windows_of_rank([], 0, 2) == []
 
 
-def _submit(ray_cli, address, out, dataset, *extra, wait=True):
-    cmd = [ray_cli, "job", "submit", "--address", address, "--working-dir", str(REPO)]
-    cmd += [] if wait else ["--no-wait"]
-    cmd += ["--", "python", "jobs/stage1.py", "--config", "tiny", "--dataset", str(dataset), "--out", str(out),
-            "train.zero_stage=3", "train.max_failures=1", "stage1.max_steps=16", "stage1.checkpoint_every_steps=4",
-            "stage1.eval_every_steps=8",
-            "stage1.final_eval_windows=4", "stage1.log_every_steps=2", "data.test_splits=[part1]", *extra]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
+def _submit(cluster, out, dataset, *extra, wait=True):
+    return submit(cluster, "jobs/stage1.py", "--config", "tiny", "--dataset", str(dataset), "--out", str(out),
+                  "train.zero_stage=3", "train.max_failures=1", "stage1.max_steps=16", "stage1.checkpoint_every_steps=4",
+                  "stage1.eval_every_steps=8", "stage1.final_eval_windows=4", "stage1.log_every_steps=2",
+                  "data.test_splits=[part1]", *extra, wait=wait)
 
 
 def test_stage1_survives_a_killed_worker(tmp_path, annotated_dataset, ray_head):
@@ -67,7 +63,7 @@ def test_stage1_survives_a_killed_worker(tmp_path, annotated_dataset, ray_head):
     Stage II, through the same engine.)"""
     ray_cli, address = ray_head
     out = tmp_path / "stage1"
-    started = _submit(ray_cli, address, out, annotated_dataset, wait=False)
+    started = _submit(ray_head, out, annotated_dataset, wait=False)
     snapshot = out / "ray" / "stage1" / "checkpoint_manager_snapshot.json"
     job_id, killed_after, resumed_at = kill_a_worker(ray_cli, address, started, snapshot)
     assert 4 <= killed_after <= resumed_at < 16

@@ -16,7 +16,7 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from conftest import REPO, kill_a_worker_then_stop
+from conftest import REPO, kill_a_worker_then_stop, submit
 from empire.config import load_config
 from empire.models.bundle import planner_fingerprint
 from empire.data.schema import write_table
@@ -134,15 +134,11 @@ def test_refusals_name_the_input_and_the_fix(tmp_path, annotated_dataset, plan_c
 
 
 # --------------------------------------------------------------------------- the job
-def _submit(ray_cli, address, out, dataset, plans, planner, mano_dir, *extra, wait=True):
-    cmd = [ray_cli, "job", "submit", "--address", address, "--working-dir", str(REPO)]
-    cmd += [] if wait else ["--no-wait"]
-    cmd += ["--", "python", "jobs/stage2.py", "--config", "tiny", "--dataset", str(dataset), "--plans", str(plans),
-            "--planner", str(planner), "--out", str(out), "--mano-dir", str(mano_dir), "train.max_failures=1",
-            "stage2.max_steps=60",
-            "stage2.checkpoint_every_steps=10", "stage2.eval_every_steps=10", "stage2.log_every_steps=5",
-            "data.test_splits=[part1]", *extra]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
+def _submit(cluster, out, dataset, plans, planner, mano_dir, *extra, wait=True):
+    return submit(cluster, "jobs/stage2.py", "--config", "tiny", "--dataset", str(dataset), "--plans", str(plans),
+                  "--planner", str(planner), "--out", str(out), "--mano-dir", str(mano_dir), "train.max_failures=1",
+                  "stage2.max_steps=60", "stage2.checkpoint_every_steps=10", "stage2.eval_every_steps=10",
+                  "stage2.log_every_steps=5", "data.test_splits=[part1]", *extra, wait=wait)
 
 
 def test_stage2_survives_a_killed_worker_and_a_stopped_job(tmp_path, annotated_dataset, plan_cache, planner_bundle,
@@ -152,13 +148,13 @@ def test_stage2_survives_a_killed_worker_and_a_stopped_job(tmp_path, annotated_d
     ray_cli, address = ray_head
     out = tmp_path / "stage2"
     args = (annotated_dataset, plan_cache, planner_bundle, mano_dir)
-    started = _submit(ray_cli, address, out, *args, wait=False)
+    started = _submit(ray_head, out, *args, wait=False)
     snapshot = out / "ray" / "stage2" / "checkpoint_manager_snapshot.json"
     killed_after, interrupted = kill_a_worker_then_stop(ray_cli, address, started, snapshot)
     assert 10 <= killed_after <= interrupted < 60
     assert not (out / "actor").exists()
 
-    done = _submit(ray_cli, address, out, *args)
+    done = _submit(ray_head, out, *args)
     log = done.stdout + done.stderr
     assert done.returncode == 0 and "succeeded" in log.lower(), log[-4000:]
     assert f"at step {interrupted}" in log  # the workers loaded the checkpoint, not step 0

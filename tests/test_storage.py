@@ -19,7 +19,7 @@ import sys
 
 import pytest
 
-from conftest import REPO, _free_port
+from conftest import REPO, _free_port, ray_cluster
 
 BUCKET = "empire"
 CREDENTIALS = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1",
@@ -135,6 +135,17 @@ def test_models_are_copied_to_a_node_once_and_folders_sync(tmp_path, monkeypatch
 def test_the_jobs_use_the_bucket_and_the_tracking_server(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root,
                                                          mano_dir, depth_model, built_dataset, planner_bundle,
                                                          plan_cache):
+    url, _ = mlflow_server
+    node_env = {**CREDENTIALS, "EMPIRE_RUN_CACHE": str(tmp_path / "runs"), "EMPIRE_MODEL_CACHE": str(tmp_path / "models")}
+    # A cluster whose nodes carry the store's credentials and caches (the session's cluster was
+    # started without them); each job joins it as a driver with the tracking server's URI.
+    with ray_cluster([2], node_env=node_env) as (_, _, cluster_env):
+        _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, mano_dir, depth_model,
+                         built_dataset, planner_bundle, plan_cache, {**cluster_env, "MLFLOW_TRACKING_URI": url})
+
+
+def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, mano_dir, depth_model, built_dataset,
+                     planner_bundle, plan_cache, env):
     import shutil
     import signal
     import time
@@ -148,8 +159,6 @@ def test_the_jobs_use_the_bucket_and_the_tracking_server(tmp_path, monkeypatch, 
 
     endpoint, fs = s3
     url, server_folder = mlflow_server
-    env = {**os.environ, **CREDENTIALS, "EMPIRE_RUN_CACHE": str(tmp_path / "runs"), "MLFLOW_TRACKING_URI": url,
-           "EMPIRE_MODEL_CACHE": str(tmp_path / "models")}
     # The recordings (the read tasks copy each, HDF5 and MP4, to local scratch to decode it) and the
     # models (each process that loads one copies it to its node once: empire.storage.local_copy).
     for local, key in ((synthetic_root, "egodex"), (mano_dir, "models/mano"), (depth_model, "models/depth"),
@@ -205,7 +214,7 @@ def test_the_jobs_use_the_bucket_and_the_tracking_server(tmp_path, monkeypatch, 
     while fs.get_file_info(snapshot).type != pafs.FileType.File and started.poll() is None \
             and time.monotonic() < deadline:
         time.sleep(0.5)
-    os.killpg(started.pid, signal.SIGKILL)  # the job and the local Ray it started
+    os.killpg(started.pid, signal.SIGKILL)  # the job's driver: the cluster ends its workers
     started.wait()
     with fs.open_input_stream(snapshot) as f:
         interrupted = json.loads(f.read())["latest_checkpoint_result"]["metrics"]["step"]
