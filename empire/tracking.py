@@ -2,7 +2,7 @@
 
 Precedence for the tracking URI: the `MLFLOW_TRACKING_URI` environment variable (a server),
 then `tracking.tracking_uri` in the config, then `sqlite:///<run_dir>/mlflow.db`. MLflow 3
-refuses the plain file store, so the local default is SQLite (REFERENCE.md section 5). With a
+refuses the plain file store (unless MLFLOW_ALLOW_FILE_STORE=true), so the local default is SQLite. With a
 SQLite store MLflow would put artifacts in `./mlruns` of whatever the working directory is; an
 experiment created here keeps them beside its database instead (`<db folder>/mlartifacts`).
 """

@@ -1,6 +1,6 @@
 """EgoDex recordings on disk: `<split>/<task>/<i>.hdf5` with a sibling `<i>.mp4`.
 
-Facts this reader relies on (REFERENCE.md section 1): row t of every dataset is video frame t;
+Facts this reader relies on (docs/EGODEX.md): row t of every dataset is video frame t;
 `/transforms/<name>` holds (T, 4, 4) world-frame rigid transforms in metres; `camera` is
 camera-to-world with an OpenCV-style camera frame (x right, y down, z forward), so a joint in
 the camera frame of frame t is `inv(T_camera[t]) @ T_joint[t]`; `/confidences/<name>` is

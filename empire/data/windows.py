@@ -78,16 +78,8 @@ class Window:
     has_video: bool = True
 
     @property
-    def observation_frame(self) -> int:
-        return self.start_frame
-
-    @property
     def future_joints(self) -> np.ndarray:
         return self.joints[1:]
-
-    @property
-    def current_joints(self) -> np.ndarray:
-        return self.joints[0]
 
 
 @dataclass

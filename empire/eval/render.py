@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-# OpenPose order (REFERENCE.md section 1): 0 wrist; thumb 1-4, index 5-8, middle 9-12, ring 13-16, little 17-20.
+# OpenPose order (docs/EGODEX.md): 0 wrist; thumb 1-4, index 5-8, middle 9-12, ring 13-16, little 17-20.
 BONES = [(0, 1), (1, 2), (2, 3), (3, 4)] + [(0, s) for s in (5, 9, 13, 17)] + \
     [(s + i, s + i + 1) for s in (5, 9, 13, 17) for i in range(3)]
 COLOURS = {"pred": ((40, 60, 255), (255, 60, 40)), "truth": ((170, 190, 255), (255, 190, 170))}  # RGB: left blue, right red

@@ -3,7 +3,7 @@
     Z_state = E_state([s_0 * m_0, m_0]),   Z_plan = G_psi(H_plan)
     L_act   = E || V_theta(A_tau, tau, Z_state, Z_plan) - (A* - eps) ||^2      (empire.models.flow_matching)
 
-Architecture (REFERENCE.md section 3, the public implementation): every future frame is a token
+Architecture (the public implementation, github wangwen-banban/EMPIRE; docs/STAGE2.md): every future frame is a token
 made from its noisy action concatenated with its validity mask (an MLP); the current state is
 one token prepended, made from the state times its mask next to the mask, so that a hand not
 tracked at the observation is a zero with "unknown" rather than a pose at the camera origin;

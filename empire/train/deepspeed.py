@@ -4,7 +4,7 @@ Global batch = micro batch x gradient accumulation x workers (the paper's Stage 
 64); a global batch the product cannot reach is an error, not a silent change. bf16 on GPU,
 fp32 on CPU (CPU bf16 matmuls are slow and gloo is the backend there). The optimizer is a
 torch AdamW built by the caller: DeepSpeed's fused/CPU Adam would compile an extension op at
-start-up and adds nothing at this scale (REFERENCE.md section 5).
+start-up (about a minute on 2 cores, g++ and ninja) and adds nothing at this scale.
 """
 
 from __future__ import annotations
