@@ -174,6 +174,10 @@ def evaluate(cfg, dataset: Store | Path | str, planner: Path | str, actor: Path 
              "k": cfg.eval.num_samples, "steps": cfg.eval.euler_steps, "cfg_scale": cfg.eval.cfg_scale,
              "seed": cfg.eval.seed, "use_gpu": resources.use_gpu, "bf16": cfg.eval.bf16,
              "threads": 0 if resources.use_gpu else max(1, int(resources.cpus))}
+    if cfg.eval.rerun:  # the recordings show all K samples, which the predictions table does not keep
+        from empire.viz.rerun import rendered_ids
+
+        stage.update(record=rendered_ids(shards, cfg.eval.renders), samples_out=folder.store)
     logger.info("%d window shard%s to evaluate, %d already evaluated (of %d)%s", len(todo),
                 "" if len(todo) == 1 else "s", len(shards) - len(todo), len(shards),
                 f"; {len(skip)} windows of those to evaluate were scored by an earlier run" if skip else "")
@@ -202,8 +206,8 @@ def track(cfg, folder: RunFolder, metrics: dict) -> None:
                    if isinstance(v, (int, float)) and not isinstance(v, bool)}
         mlflow.log_metrics(numbers)
         for path in [out / "metrics.json", out / "per_task.csv", *sorted((out / "plots").glob("*.png")),
-                     *sorted((out / "renders").glob("*.png"))]:
-            mlflow.log_artifact(str(path), artifact_path=path.parent.name if path.suffix == ".png" else None)
+                     *sorted((out / "renders").glob("*.png")), *sorted((out / "rerun").glob("*.rrd"))]:
+            mlflow.log_artifact(str(path), artifact_path=path.parent.name if path.suffix in (".png", ".rrd") else None)
         run_file.write_text(json.dumps({"run_id": run.info.run_id}))
     folder.push()
 
@@ -319,7 +323,12 @@ def report(cfg, dataset: Store, folder: RunFolder, windows_in: int, wanted: dict
                              m["fde_mm"], m["deployable"]["mpjpe_mm"], m["constant_pose"]["mpjpe_mm"]])
     if rows:
         plots(rows, per_task, out / "plots")
-        renders(rows[: cfg.eval.renders], dataset, out / "renders")
+        rendered = sorted(rows, key=lambda r: r["window_id"])[: cfg.eval.renders]  # empire.viz.rerun.rendered_ids
+        renders(rendered, dataset, out / "renders")
+        if cfg.eval.rerun:
+            from empire.viz.rerun import record_windows
+
+            record_windows(rendered, dataset, source_root(dataset), out / "rerun", folder.store)
     return {**metrics, "per_task": per_task}
 
 
@@ -451,6 +460,10 @@ def main(argv: list[str] | None = None) -> dict:
                            args.reference)
     print(summary_line(metrics))
     print(f"metrics: {as_store(args.out).file_uri('metrics.json')}")
+    if cfg.eval.rerun:
+        from empire.viz.rerun import opening_line
+
+        print(opening_line(as_store(args.out)))
     return metrics
 
 

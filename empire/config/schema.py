@@ -346,6 +346,9 @@ class EvalConfig:
     # Windows per written part (one summary each; a killed evaluation loses at most the parts in flight).
     part_windows: int = 256
     renders: int = 4  # windows drawn as PNG (observation and later video frames)
+    # Also a Rerun recording (OUT/rerun/<window>.rrd, docs/RERUN.md) of each rendered window;
+    # its inference actors then keep those windows' K samples (OUT/rerun/samples/).
+    rerun: bool = False
     seed: int = 0
     # Another method's predictions (jobs/evaluate.py --predictions): the paper's Being-H0 options.
     anchor_wrist: bool = False  # move each hand's first valid wrist onto the ground truth

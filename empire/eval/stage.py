@@ -27,10 +27,13 @@ INPUT_COLUMNS = ["window_id", "split", "task", "image_jpeg", "fov", "depth_featu
 class EvaluateStage:
     def __init__(self, planner: str, actor: str, mano_dir: str, depth_model: str | None = None, k: int = 8,
                  steps: int | None = None, cfg_scale: float | None = None, seed: int = 0, use_gpu: bool = False,
-                 bf16: bool = True, threads: int = 0, carry: tuple[str, ...] = ()):
+                 bf16: bool = True, threads: int = 0, carry: tuple[str, ...] = (), record: tuple[str, ...] = (),
+                 samples_out=None):
         import torch
 
         self.carry = tuple(carry)  # input columns passed through to the output (the job's bookkeeping)
+        # Windows whose K samples are kept for their Rerun recording (eval.rerun), under samples_out (OUT).
+        self.record, self.samples_out = frozenset(record), samples_out
         if threads:
             torch.set_num_threads(threads)
         device = "cuda" if use_gpu and torch.cuda.is_available() else "cpu"
@@ -41,6 +44,11 @@ class EvaluateStage:
         forecast = self.model(rows, k=self.k, steps=self.steps, cfg_scale=self.cfg_scale,
                               seeds=[window_seed(self.seed, r["window_id"]) for r in rows])
         seconds = [forecast.seconds.get(stage, 0.0) / len(rows) for stage in STAGES]
+        for i, row in enumerate(rows):
+            if row["window_id"] in self.record:
+                from empire.viz.rerun import save_samples
+
+                save_samples(as_store(self.samples_out), row["window_id"], forecast.joints[i])
         return [{**window_record(row, forecast.plans[i], forecast.closed[i], forecast.joints[i],
                                  int(forecast.deployable[i]), seconds), "error": ""}
                 for i, row in enumerate(rows)]
