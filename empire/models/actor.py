@@ -336,6 +336,9 @@ def save_actor(actor: Actor, out: Path | str, statistics: dict, config: dict | N
             "representation": actor.cfg.representation, "plan_dim": actor.plan_dim, "depth_dim": actor.depth_dim, "horizon": actor.horizon,
             "action_dim": actor.action_dim, "config": config or {}, **(extra or {})}
     (out / "actor.json").write_text(json.dumps(meta, indent=2))
+    from empire.models.card import write_card  # README.md; Stage II rewrites it with eval.json's numbers
+
+    write_card(out)
     return out
 
 

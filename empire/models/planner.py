@@ -359,6 +359,9 @@ class Planner(nn.Module):
         meta = {"format": BUNDLE_FORMAT, "version": BUNDLE_VERSION, "planner": config_to_dict(self.cfg),
                 "config": config or {}, **(extra or {})}
         (out / "planner.json").write_text(json.dumps(meta, indent=2))
+        from empire.models.card import write_card  # README.md; Stage I rewrites it with eval.json's numbers
+
+        write_card(out)
         return out
 
     @classmethod

@@ -15,6 +15,7 @@ from empire.config import config_to_dict
 from empire.data.schema import load_windows
 from empire.data.synthetic import plan_catalogue
 from empire.eval.plans import chance_plans, plan_scores
+from empire.models.card import write_card
 from empire.models.planner import Planner
 from empire.storage import Store, as_store
 from empire.train.engine import Task, WorkerContext, parameter_groups
@@ -159,4 +160,5 @@ class Stage1Task(Task):
         if ctx.rank == 0:  # written even when there is nothing held out: it also marks the run finished
             result = score_plans(predicted, rows, self.dataset, self.cfg) if rows else {}
             (self.out / "eval.json").write_text(json.dumps(result, indent=2))
+            write_card(self.bundle_path(), result)  # the bundle's README.md with its held-out numbers
 

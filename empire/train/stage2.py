@@ -43,6 +43,7 @@ from empire.images import as_rgb
 from empire.models.actor import Actor, Normaliser, pad_spans, save_actor
 from empire.models.actor_processor import ActorProcessor
 from empire.models.bundle import planner_fingerprint
+from empire.models.card import write_card
 from empire.models.planner import Planner
 from empire.storage import as_store, parquet_file, read_table
 from empire.train.engine import Task, WorkerContext, parameter_groups
@@ -398,6 +399,7 @@ class Stage2Task(Task):
         result = self.final_evaluation(engine.module) if self.final_rows else {}
         if ctx.rank == 0:  # written even when nothing is held out: it also marks the run finished
             (self.out / "eval.json").write_text(json.dumps(result, indent=2))
+            write_card(self.bundle_path(), result)  # the bundle's README.md with its held-out numbers
 
     def final_evaluation(self, module) -> dict:
         """Held-out flow loss (trained, untrained, null condition) and K-sample MPJPE."""
