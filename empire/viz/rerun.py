@@ -72,7 +72,7 @@ def video_frames(data_root, window: dict, size: tuple[int, int]) -> VideoFrames 
     with staged_recording(data_root, name) as (_, recording), read_recording(recording) as rec:
         wanted = [min(int(round(start + 2.5 * (f + 1))), rec.num_frames - 1) for f in range(HORIZON)]
         decoded = {}
-        for t in range(start + 1, max(wanted) + 1):  # one sequential pass: a seek per frame is slower
+        for t in range(min(wanted), max(wanted) + 1):  # one sequential pass: a seek per frame is slower
             frame = rec.frame(t)
             if t in wanted:
                 decoded[t] = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
