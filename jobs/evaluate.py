@@ -13,7 +13,8 @@ each: OUT/predictions.parquet/part-<id>.parquet, then OUT/parts/<id>.json (which
 windows done). A rerun leaves out every window a summary holds, so a killed evaluation resumes,
 each window once; another planner, actor or protocol in the same OUT is refused. Then, from the
 predictions alone (empire.eval.predictions): OUT/metrics.json, OUT/per_task.csv, OUT/plots/*.png
-and OUT/renders/*.png (docs/EVALUATION.md), all logged to MLflow.
+and OUT/renders/*.png (docs/EVALUATION.md), with eval.rerun=true also OUT/rerun/*.rrd (a Rerun
+recording of each rendered window, empire.viz.rerun: docs/RERUN.md), all logged to MLflow.
 """
 
 from __future__ import annotations

@@ -10,7 +10,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from conftest import REPO
 from empire.eval.predictions import HORIZON, load_predictions, records_to_table
@@ -133,6 +132,13 @@ def test_a_recording_holds_the_predictions_joints_frames_and_texts(tmp_path):
                                   row["current_joints"][0])
     assert positions(got["/world/hands/current/right"]["static"]["Points3D:positions"]).shape == (0, 3)
 
+    # Without the kept samples: the ground truth and the deployable sample, and the file says so.
+    alone = read_rrd(viz.write_recording(tmp_path / "alone.rrd", row, window))
+    assert not [e for e in alone if e.startswith("/world/hands/sample_")]
+    assert "not in this recording" in one(alone["/description"]["static"]["TextDocument:text"])
+    np.testing.assert_array_equal(positions(alone["/world/hands/deployable/right"]["frames"][7]["Points3D:positions"]),
+                                  row["deployable_joints"][6, 1])
+
 
 def test_a_recording_follows_the_video_and_its_camera(tmp_path, sample_root):
     """The real EgoDex sample: 60 video frames at the forecast's steps, each camera placed at its
@@ -193,7 +199,6 @@ def test_the_evaluation_writes_a_recording_per_rendered_window(tmp_path, planner
         if row["oracle"] != row["deployable"]:  # the best of K is one of the other samples, as in the table
             oracle = got[f"/world/hands/sample_{row['oracle']}/left"]["frames"]
             np.testing.assert_array_equal(positions(oracle[HORIZON]["Points3D:positions"]), row["pred_joints"][-1, 0])
-        assert one(got["/plan"]["static"]["TextDocument:text"]) == (row["plan"] or
-                                                               "(no plan: the actor was conditioned on the prefix)")
+        assert one(got["/plan"]["static"]["TextDocument:text"]) == (row["plan"] or viz.NO_PLAN)
         # The synthetic recordings have videos: the image follows them.
         assert sorted(got["/world/camera/image"]["frames"]) == list(range(HORIZON + 1))

@@ -39,6 +39,7 @@ CAMERA = f"{WORLD}/camera"
 IMAGE = f"{CAMERA}/image"
 HANDS = f"{WORLD}/hands"
 DESCRIPTION, CAPTION, PLAN = "description", "caption", "plan"
+NO_PLAN = "(no plan text: an empty plan, or the caption-only baseline, which decodes none)"
 
 
 def hand_entity(kind: str, hand: int) -> str:
@@ -113,7 +114,8 @@ def description(row: dict, window: dict, k: int | None, video: VideoFrames | Non
                   f"sample {row['oracle']}) {mpjpe[row['oracle']]:.1f} mm\n")
     samples = (f"`{HANDS}/sample_<k>/...`: the other {k - 1} of the K = {k} samples, fainter (k = the sample's index; "
                f"sample {row['oracle']} is the best of K against the ground truth, an oracle)"
-               if k else "the other samples: not kept for this window (the evaluation ran without `eval.rerun`)")
+               if k else "the other samples: not in this recording (the evaluation kept none for this window that match its "
+                      "predictions row, e.g. a window scored by an earlier run without `eval.rerun`; docs/RERUN.md)")
     images = ("the recording's video frame at each step, the camera placed at that frame's pose"
               if video is not None else "the observation image only (the recording has no video)")
     return f"""# EMPIRE forecast: {window['window_id']}
@@ -168,8 +170,7 @@ def write_recording(path: Path | str, row: dict, window: dict, samples: np.ndarr
     rec.log(DESCRIPTION, rr.TextDocument(description(row, window, k, video), media_type=rr.MediaType.MARKDOWN),
             static=True)
     rec.log(CAPTION, rr.TextDocument(window.get("caption", "") or ""), static=True)
-    rec.log(PLAN, rr.TextDocument(row.get("plan", "") or "(no plan: the actor was conditioned on the prefix)"),
-            static=True)
+    rec.log(PLAN, rr.TextDocument(row.get("plan", "") or NO_PLAN), static=True)
     for hand in range(2):
         _log_hand(rec, "current", hand, row["current_joints"][hand] if row["current_valid"][hand] else None,
                   COLOURS["truth"][hand], RADII["current"], static=True)
@@ -262,8 +263,11 @@ def record_windows(rows: list[dict], dataset, data_root, folder: Path, samples_s
         video = video_frames(data_root, window, (width, height))
         samples = load_samples(samples_store, window["window_id"])
         if samples is not None and not np.array_equal(samples[row["deployable"]], row["deployable_joints"]):
-            raise RuntimeError(f"{samples_store}/{SAMPLES_DIR}: the samples kept for {window['window_id']} are not "
-                               f"the ones its predictions row was chosen from (another evaluation's?)")
+            # Never shown beside a forecast they did not produce; the recording is still worth writing.
+            logger.warning("%s/%s: the samples kept for %s are not the ones its predictions row was chosen from; "
+                           "its recording shows the ground truth and the deployable sample only", samples_store,
+                           SAMPLES_DIR, window["window_id"])
+            samples = None
         written.append(write_recording(folder / f"{file_name(window['window_id'])}.rrd", row, window, samples,
                                        video))
     names = {p.stem for p in written}
