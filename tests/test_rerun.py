@@ -178,6 +178,7 @@ def test_the_evaluation_writes_a_recording_per_rendered_window(tmp_path, planner
            str(out), "eval.splits=[part1]", "eval.renders=2", "eval.rerun=true"]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    print(done.stdout)  # what a user sees (pytest -rP shows it)
     rows = sorted(load_predictions(out / "predictions.parquet"), key=lambda r: r["window_id"])
     recordings = sorted((out / "rerun").glob("*.rrd"))
     assert [p.stem for p in recordings] == [viz.file_name(r["window_id"]) for r in rows[:2]]

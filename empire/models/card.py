@@ -143,9 +143,9 @@ def _planner(bundle: Path, meta: dict, statistics: dict, evaluation: dict) -> tu
 # EMPIRE planner ({heading})
 
 The planner of EMPIRE's plan-then-act model for egocentric two-hand motion forecasting: a
-PaliGemma-2 vision-language model that reads the current egocentric image, its depth features, the
-task caption and the camera's field of view, and writes a manipulation plan (numbered steps in one
-`<cot>...</cot>` tag). The hidden states of the plan's tokens (H_plan) condition the Stage II actor,
+PaliGemma-2 vision-language model that reads a prefix of the current egocentric image and, as this
+bundle's `prefix` says, its depth features, the task caption and the camera's field of view, and
+writes a manipulation plan (numbered steps in one `<cot>...</cot>` tag). The hidden states of the plan's tokens (H_plan) condition the Stage II actor,
 which turns them into 5 s of two-hand motion.
 
 - Prefix: {', '.join(facts['prefix']) or 'image, depth, caption, fov'} (in that order); the prefix attends
