@@ -187,7 +187,7 @@ def _planner_table(evaluation: dict) -> str:
     rows = "\n".join(f"| {m} | {v:.3f} | {chance.get(m, float('nan')):.3f} |" for m, v in scores.items() if m != "windows")
     return (f"Decoded plans of {scores.get('windows')} held-out windows against the annotated plans (the Stage I job's "
             f"`eval.json`), beside a chance baseline (each window gets a random training plan). "
-            f"{evaluation.get('measures', '')}\n\n| measure | planner | chance |\n|---|---|---|\n{rows}")
+            f"Measures: {evaluation.get('measures', '')}.\n\n| measure | planner | chance |\n|---|---|---|\n{rows}")
 
 
 # --------------------------------------------------------------------------- the actor
