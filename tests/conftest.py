@@ -451,7 +451,7 @@ def ray_cluster(cpus_per_node: list[float], node_args: dict[int, list[str]] | No
                 node_env: dict[str, str] | None = None):
     """A real Ray cluster started as a user would: `ray start --head`, then `ray start --address`
     for every further node (separate processes with their own CPUs, on this machine; `node_args`
-    adds options to node i's `ray start`; `node_env`, the environment every node carries, as a
+    adds options to node i's `ray start`, 0 being the head; `node_env`, the environment every node carries, as a
     cluster's nodes carry their credentials). Every port and the temp folder are its own, so it
     runs beside the session's cluster and stops alone. Yields (ray CLI, dashboard address, the
     environment the CLI ran with) once the job agent answers; the environment's RAY_ADDRESS
@@ -477,7 +477,7 @@ def ray_cluster(cpus_per_node: list[float], node_args: dict[int, list[str]] | No
     try:
         started = subprocess.run([ray_cli, "start", "--head", "--port", str(port), "--dashboard-port", str(dashboard),
                                   "--num-cpus", f"{head:g}", "--include-dashboard", "true", "--disable-usage-stats",
-                                  "--temp-dir", temp_dir, *_own_ports(True, index)],
+                                  "--temp-dir", temp_dir, *_own_ports(True, index), *(node_args or {}).get(0, [])],
                                  check=True, capture_output=True, text=True, timeout=180, env=env)
         # The GCS address as the head registered it (its node's IP): what a driver joins.
         gcs = re.search(r"ray start --address='([^']+)'", started.stdout).group(1)

@@ -66,15 +66,12 @@ def test_scores_follow_the_paper(tmp_path):
         read_sheet(sheet)
 
 
-def test_sample_and_score_commands(tmp_path, built_dataset, synthetic_root):
-    annotated = tmp_path / "annotated"
-    for cmd in ([REPO / "jobs" / "annotate.py", "--dataset", built_dataset, "--out", annotated,
-                 f"annotate.sidecar_path={synthetic_root}"],
-                [REPO / "jobs" / "audit.py", "sample", "--annotated", annotated, "--data-root", synthetic_root,
-                 "--out", tmp_path / "audit", "--per-part", "2", "data.train_splits=[part1]"]):  # an override picks the parts
-        done = subprocess.run([sys.executable, *map(str, cmd)], capture_output=True, text=True, timeout=600,
-                              cwd=REPO, check=False)
-        assert done.returncode == 0, done.stderr[-3000:]
+def test_sample_and_score_commands(tmp_path, annotated_dataset, synthetic_root):
+    cmd = [REPO / "jobs" / "audit.py", "sample", "--annotated", annotated_dataset, "--data-root", synthetic_root,
+           "--out", tmp_path / "audit", "--per-part", "2", "data.train_splits=[part1]"]  # an override picks the parts
+    done = subprocess.run([sys.executable, *map(str, cmd)], capture_output=True, text=True, timeout=600, cwd=REPO,
+                          check=False)
+    assert done.returncode == 0, done.stderr[-3000:]
     assert "2 cases {'part1': 2}" in done.stdout  # the parts named by the override only (the preset has five)
     pages = sorted((tmp_path / "audit" / "cases").glob("*.html"))
     assert len(pages) == 2

@@ -37,7 +37,12 @@ def three_nodes():
     """(ray CLI, address, env, the doomed node's raylet port) of a three-node cluster; the third
     node carries a `doomed` resource so that the test can find it."""
     port = _free_port()
-    with ray_cluster([1, 1, 1], {2: ["--node-manager-port", str(port), "--resources", '{"doomed": 1}']}) as \
+    # The head declares a node dead after 3 missed health checks 1 s apart (Ray's defaults: 5, 3 s
+    # apart, after a 10 s timeout each): the same failure path, sooner.
+    health = json.dumps({"health_check_period_ms": 1000, "health_check_timeout_ms": 1000,
+                         "health_check_failure_threshold": 3})
+    with ray_cluster([1, 1, 1], {0: ["--system-config", health],
+                                 2: ["--node-manager-port", str(port), "--resources", '{"doomed": 1}']}) as \
             (ray_cli, address, env):
         nodes = _list(ray_cli, address, env, "nodes")
         assert len([n for n in nodes if n["state"] == "ALIVE"]) == 3, nodes

@@ -101,6 +101,11 @@ class TestGuarded:
         assert "401" in schema["paths"]["/v1/forecast"]["post"]["responses"]
         status, answer = client.forecast_raw(body)
         assert status == 200, answer
+        from serve.api import decode_array  # the body asked for arrays=base64: what a client decodes
+
+        joints = decode_array(answer["trajectories"]["joints"])
+        assert joints.dtype == np.float32 and joints.shape == (2, 60, 2, 21, 3) and np.isfinite(joints).all()
+        assert decode_array(answer["trajectories"]["states"]).shape == (2, 60, 2, 51)
 
     def test_past_the_planner_queue_bound_requests_get_503_with_retry_after_at_once(self, guarded):
         """10 at once: one computes, one waits in the planner's handle queue (max_queued_requests:

@@ -5,9 +5,10 @@ the dataset build reads the recordings, the MANO folder and the depth encoder fr
 its windows there (equal to the local build's), the annotation reads them from it and writes the
 annotated dataset there, the plan cache loads the planner bundle from it and writes its plans
 there (equal to the local cache's), Stage I trains into an --out in the bucket (its checkpoints
-under it), is killed after the first, and a rerun with no local trace of the first (another
+under it; each worker fed by Ray Data from the bucket, as the paper preset's `cache_shard:
+false` does), is killed after the first, and a rerun with no local trace of the first (another
 node) resumes from the bucket and leaves its bundle there; Stage II trains on the planner and
-plans in the bucket into an --out there; the evaluation loads that actor, the planner it names
+plans in the bucket into an --out there (Ray Data-fed too); the evaluation loads that actor, the planner it names
 and the MANO folder from the bucket and writes its report there. Every job's run
 (params, metrics, artifacts) is on the tracking server, none in a local SQLite file."""
 
@@ -206,7 +207,7 @@ def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, m
     cmd = [sys.executable, str(REPO / "jobs" / "stage1.py"), "--config", "tiny", "--dataset", annotated,
            "--out", stage1_out, "stage1.max_steps=8", "stage1.checkpoint_every_steps=2",
            "stage1.eval_every_steps=0", "stage1.log_every_steps=2", "stage1.final_eval_windows=2",
-           "data.test_splits=[part1]"]
+           "data.test_splits=[part1]", "stage1.cache_shard=false"]  # each worker fed by Ray Data, as at paper scale
     snapshot = f"{BUCKET}/stage1/ray/stage1/checkpoint_manager_snapshot.json"  # the checkpoints under OUT
     started = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                start_new_session=True)
@@ -243,7 +244,7 @@ def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, m
     _run([sys.executable, str(REPO / "jobs" / "stage2.py"), "--config", "tiny", "--dataset", annotated, "--plans", plans,
           "--planner", planner, "--mano-dir", mano, "--out", stage2_out, "stage2.max_steps=4",
           "stage2.checkpoint_every_steps=2", "stage2.eval_every_steps=0", "stage2.log_every_steps=2",
-          "data.test_splits=[part1]"], env)
+          "data.test_splits=[part1]", "stage2.cache_shard=false"], env)
     acted = Store(stage2_out)
     assert acted.read_json("actor/actor.json")["planner"] == planner and acted.is_file("actor/actor.safetensors")
     assert all(acted.is_file(f) for f in ("eval.json", "statistics.json", "coverage.json", "config.yaml"))
@@ -275,6 +276,8 @@ def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, m
     assert found["annotate"].data.metrics["consistent"] > 0 and found["annotate"].data.params["preset"] == "tiny"
     assert found["plan_cache"].data.metrics["plans_written"] == len(local)
     assert max(m.step for m in client.get_metric_history(found["stage1"].info.run_id, "loss")) == 8
+    assert found["stage1"].data.params["stage1.cache_shard"] == found["stage2"].data.params["stage2.cache_shard"] \
+        == "False"  # the runs above were Ray Data-fed
     artifacts = {a.path for a in client.list_artifacts(found["build_dataset"].info.run_id)}
     assert {"manifest.json", "config.yaml"} <= artifacts
     assert any((server_folder / "artifacts").rglob("manifest.json"))  # uploaded to the server's store
