@@ -1,0 +1,674 @@
+"""A built or annotated window dataset as a LeRobot dataset, format v3.0 (docs/LEROBOT.md).
+
+One LeRobot episode per EMPIRE window, 60 frames at the windows' 12 fps (`data.target_fps`):
+frame k holds the hand state s_k and the action s_{k+1}, both in the camera frame of the
+window's observation frame and in the declared action representation (`actor.representation`,
+empire.hands.representation), so that LeRobot's action chunk of 60 steps from frame 0
+(`delta_timestamps={"action": [k / 12 for k in range(60)]}`) is the window's forecasting
+target exactly, and frame 0 is EMPIRE's observation (its image, depth features, caption as the
+task and plan). docs/LEROBOT.md says why a window and not a recording is the episode.
+
+The export runs as the other batch jobs do: one streaming Ray Data execution over the window
+shards not yet exported (read tasks -> `episode_rows` tasks, which decode a window and read its
+60 frames from the source recording -> `EpisodeWriter`, one actor, which numbers episodes,
+frames and tasks in arrival order and writes a data Parquet file and an MP4 per part, then the
+part's summary `parts/<id>.json`), and a driver step that writes `meta/` from the summaries.
+A window that cannot be exported is quarantined with its reason; windows in = episodes +
+quarantined, by id.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+from contextlib import ExitStack
+
+import numpy as np
+import pyarrow as pa
+
+from empire.data.parts import PARTS_DIR, outcomes, write_summary
+from empire.data.schema import decode_row
+from empire.hands.representation import representation as get_representation
+from empire.storage import Store, as_store
+
+logger = logging.getLogger(__name__)
+
+CODEBASE_VERSION = "v3.0"  # LeRobot's dataset format (lerobot.datasets.dataset_metadata.CODEBASE_VERSION)
+LAYOUT_VERSION = 1  # of EMPIRE's own bookkeeping beside it (parts/, manifest.json)
+VIDEO_KEY = "observation.images.egocentric"
+ROBOT_TYPE = "human_hands_mano"
+CHUNK_SIZE = 1000  # files per chunk folder (LeRobot's DEFAULT_CHUNK_SIZE)
+EPISODES_PER_META_FILE = 100_000
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+EXPORT_FILES = ("data/*/*.parquet", f"videos/{VIDEO_KEY}/*/*.mp4")
+HANDS = ("left", "right")
+VIDEO_CODEC = "mpeg4"  # OpenCV's mp4v: what every OpenCV build writes, and FFmpeg (torchcodec, PyAV) decodes
+
+# The window columns the export reads (docs/DATA_SCHEMA.md); not the joints, which follow from the states.
+INPUT_COLUMNS = ["window_id", "split", "task", "recording", "start_frame", "description", "image_jpeg",
+                 "image_width", "image_height", "intrinsics", "fov", "states", "valid", "depth_features",
+                 "depth_shape", "caption", "plan"]
+DEFAULT_FEATURES = {  # lerobot.utils.constants.DEFAULT_FEATURES: every LeRobot frame has these
+    "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+    "frame_index": {"dtype": "int64", "shape": [1], "names": None},
+    "episode_index": {"dtype": "int64", "shape": [1], "names": None},
+    "index": {"dtype": "int64", "shape": [1], "names": None},
+    "task_index": {"dtype": "int64", "shape": [1], "names": None},
+}
+
+
+# --------------------------------------------------------------------------- names and features
+def state_names(name: str) -> list[str]:
+    """One name per number of `observation.state` and `action`: per hand (left first), the
+    wrist translation, the wrist rotation and the 15 finger joints in MANO's order, each
+    rotation as the representation writes it."""
+    rep = get_representation(name)
+    size = rep.rotation_size
+    kind = {"axis_angle": "aa", "six_d": "6d", "euler": "euler"}[rep.rotation]
+    wrist_t = "wrist_dt" if rep.relative_wrist else "wrist_t"
+    wrist_r = "wrist_dr" if rep.relative_wrist else "wrist_r"
+    names = []
+    for hand in HANDS:
+        names += [f"{hand}.{wrist_t}.{c}" for c in "xyz"]
+        names += [f"{hand}.{wrist_r}.{kind}{i}" for i in range(size)]
+        names += [f"{hand}.finger{j:02d}.{kind}{i}" for j in range(15) for i in range(size)]
+    assert len(names) == 2 * rep.dim
+    return names
+
+
+def features(name: str, size: tuple[int, int], depth_shape: tuple[int, int], fps: int) -> dict:
+    """meta/info.json's `features`: every column of the data files, and the video."""
+    width, height = size
+    names = state_names(name)
+    # The state is the representation's absolute form: delta_euler's state holds the wrist itself.
+    observation_names = [n.replace("wrist_dt", "wrist_t").replace("wrist_dr", "wrist_r") for n in names]
+    return {
+        "observation.state": {"dtype": "float32", "shape": [len(names)], "names": observation_names},
+        "action": {"dtype": "float32", "shape": [len(names)], "names": names},
+        "observation.hand_valid": {"dtype": "bool", "shape": [2], "names": list(HANDS)},
+        "next.hand_valid": {"dtype": "bool", "shape": [2], "names": list(HANDS)},
+        "observation.depth_features": {"dtype": "float16", "shape": list(depth_shape),
+                                       "names": ["tokens", "channels"]},
+        "observation.intrinsics": {"dtype": "float32", "shape": [3, 3], "names": None},
+        "observation.fov": {"dtype": "float32", "shape": [2], "names": ["horizontal", "vertical"]},
+        VIDEO_KEY: {"dtype": "video", "shape": [height, width, 3], "names": ["height", "width", "channels"],
+                    "info": {"video.height": height, "video.width": width, "video.codec": VIDEO_CODEC,
+                             "video.pix_fmt": "yuv420p", "video.is_depth_map": False, "video.fps": fps,
+                             "video.channels": 3, "has_audio": False}},
+        "window_id": {"dtype": "string", "shape": [1], "names": None},
+        "plan": {"dtype": "string", "shape": [1], "names": None},
+        **DEFAULT_FEATURES,
+    }
+
+
+def chunk_file(index: int) -> dict:
+    return {"chunk_index": index // CHUNK_SIZE, "file_index": index % CHUNK_SIZE}
+
+
+def task_text(row: dict) -> str:
+    """A window's LeRobot task: its caption (the annotation job's), else EgoDex's description."""
+    return row.get("caption") or row.get("description") or ""
+
+
+# --------------------------------------------------------------------------- stage: windows -> episodes
+EPISODE_SCHEMA = pa.schema([
+    ("window_id", pa.string()), ("path", pa.string()), ("error", pa.string()),
+    ("split", pa.string()), ("recording", pa.string()), ("start_frame", pa.int32()),
+    ("task", pa.string()), ("plan", pa.string()),
+    ("state", pa.list_(pa.float32())), ("action", pa.list_(pa.float32())), ("hand_valid", pa.list_(pa.bool_())),
+    ("depth", pa.list_(pa.float16())), ("depth_shape", pa.list_(pa.int32())),
+    ("intrinsics", pa.list_(pa.float32())), ("fov", pa.list_(pa.float32())), ("frames", pa.binary()),
+])
+
+
+def frame_times(start_frame: int, frames: int, source_fps: int, fps: int) -> np.ndarray:
+    """The source video frame of each LeRobot frame: the nearest one to `start + k * 30 / 12`
+    (numpy's rint, as the windows' 12 fps grid is rounded: docs/WINDOWS.md)."""
+    return np.rint(start_frame + np.arange(frames) * (source_fps / fps)).astype(np.int64)
+
+
+def window_episode(row: dict, recording, rep, frames: int, source_fps: int, fps: int, size: tuple[int, int]) -> dict:
+    """One decoded window -> its episode's arrays: states (frames, 2, d), actions (frames, 2, d),
+    validity (frames + 1, 2), the video frames (frames, H, W, 3) RGB uint8."""
+    from empire.images import decode_jpeg
+
+    import cv2
+
+    states, valid = row["states"], row["valid"]
+    if states.shape[0] < frames + 1:
+        raise ValueError(f"has {states.shape[0]} states, an episode of {frames} frames needs {frames + 1}")
+    if not np.isfinite(states).all():
+        raise ValueError("holds non-finite hand states")
+    _, actions = rep.encode(states[None, :frames + 1], valid[None, :frames + 1])
+    observation = rep.from_pose(states[:frames])  # s_0..s_59 in the representation's absolute form
+    first = decode_jpeg(row["image_jpeg"])  # EMPIRE's observation image, exactly as the models read it
+    if (first.shape[1], first.shape[0]) != tuple(size):
+        raise ValueError(f"image is {first.shape[1]}x{first.shape[0]}, the export's video is {size[0]}x{size[1]} "
+                         f"(every window of one export has one image size)")
+    video = [first]
+    for t in frame_times(int(row["start_frame"]), frames, source_fps, fps)[1:]:
+        image = recording.frame(int(t))
+        video.append(cv2.resize(image, tuple(size), interpolation=cv2.INTER_AREA))  # as the build resized frame 0
+    return {"state": observation.astype(np.float32), "action": actions[0].astype(np.float32),
+            "hand_valid": valid[:frames + 1].astype(bool), "frames": np.stack(video)}
+
+
+def episode_rows(batch: pa.Table, data_root: str, representation: str, frames: int, source_fps: int, fps: int,
+                 size: tuple[int, int]) -> pa.Table:
+    """Ray Data map: window rows -> one episode row each (`EPISODE_SCHEMA`), or the window's
+    quarantine (`error`, the reason) when it cannot be exported: a row that does not decode, an
+    image of another size, a source recording whose video is missing or short."""
+    from empire.data.egodex import read_recording, staged_recording
+
+    rep = get_representation(representation)
+    raw = batch.to_pylist()
+    out: list[dict] = []
+    with ExitStack() as stack:
+        opened: dict[str, object] = {}
+
+        def recording(name: str):
+            if name not in opened:
+                _, path = stack.enter_context(staged_recording(data_root, name))
+                opened[name] = stack.enter_context(read_recording(path))
+            return opened[name]
+
+        for r in raw:
+            record = {"window_id": r["window_id"], "path": r["path"], "error": ""}
+            try:
+                row = decode_row({k: v for k, v in r.items() if k != "path"})
+                episode = window_episode(row, recording(row["recording"]), rep, frames, source_fps, fps, size)
+            except Exception as e:  # noqa: BLE001 - quarantined with its reason; the others go on
+                record["error"] = f"{type(e).__name__}: {e}"
+                out.append(record)
+                continue
+            record.update({
+                "split": row["split"], "recording": row["recording"], "start_frame": int(row["start_frame"]),
+                "task": task_text(row), "plan": row.get("plan") or "",
+                "state": episode["state"].reshape(-1), "action": episode["action"].reshape(-1),
+                "hand_valid": episode["hand_valid"].reshape(-1),
+                "depth": np.asarray(row["depth_features"], np.float16).reshape(-1),
+                "depth_shape": np.asarray(row["depth_shape"], np.int32),
+                "intrinsics": np.asarray(row["intrinsics"], np.float32).reshape(-1),
+                "fov": np.asarray(row["fov"], np.float32).reshape(-1),
+                "frames": np.ascontiguousarray(episode["frames"]).tobytes(),
+            })
+            out.append(record)
+    columns = {f.name: [rec.get(f.name) for rec in out] for f in EPISODE_SCHEMA}
+    return pa.table({name: pa.array(values, type=EPISODE_SCHEMA.field(name).type)
+                     for name, values in columns.items()}, schema=EPISODE_SCHEMA)
+
+
+# --------------------------------------------------------------------------- statistics
+class Moments:
+    """Streaming sums of one feature (count, sum, sum of squares, min, max per element), merged
+    across parts into meta/stats.json's mean, std, min, max and count."""
+
+    def __init__(self, shape: tuple[int, ...]):
+        self.count = np.zeros(shape)
+        self.sum = np.zeros(shape)
+        self.sum_sq = np.zeros(shape)
+        self.min = np.full(shape, np.inf)
+        self.max = np.full(shape, -np.inf)
+
+    def add(self, x: np.ndarray, mask: np.ndarray | None = None, axis=0) -> Moments:
+        """x (..., *shape) reduced over `axis`; `mask` (broadcastable to x) leaves elements out."""
+        if mask is None:  # the common case, without the masked copies
+            self.count += np.prod([x.shape[a] for a in np.atleast_1d(axis)])
+            self.sum += x.sum(axis, dtype=np.float64)
+            self.sum_sq += np.square(x, dtype=np.float64).sum(axis)
+            self.min = np.minimum(self.min, x.min(axis))
+            self.max = np.maximum(self.max, x.max(axis))
+            return self
+        x = np.asarray(x, np.float64)
+        m = np.broadcast_to(mask, x.shape)
+        self.count += m.sum(axis)
+        self.sum += np.where(m, x, 0.0).sum(axis)
+        self.sum_sq += np.where(m, x * x, 0.0).sum(axis)
+        self.min = np.minimum(self.min, np.where(m, x, np.inf).min(axis))
+        self.max = np.maximum(self.max, np.where(m, x, -np.inf).max(axis))
+        return self
+
+    def to_json(self) -> dict:
+        def finite(a):
+            return np.where(np.isfinite(a), a, 0.0).tolist()
+
+        return {"count": self.count.tolist(), "sum": self.sum.tolist(), "sum_sq": self.sum_sq.tolist(),
+                "min": finite(self.min), "max": finite(self.max)}
+
+    @classmethod
+    def merged(cls, sums: list[dict]) -> dict:
+        """The parts' `to_json` sums -> LeRobot's stats of the feature."""
+        count = sum(np.asarray(s["count"]) for s in sums)
+        total = sum(np.asarray(s["sum"]) for s in sums)
+        squares = sum(np.asarray(s["sum_sq"]) for s in sums)
+        seen = [s for s in sums if np.asarray(s["count"]).sum() > 0]
+        n = np.maximum(count, 1)
+        mean = total / n
+        std = np.sqrt(np.maximum(squares / n - mean ** 2, 0.0))
+        low = np.min([np.where(np.asarray(s["count"]) > 0, s["min"], np.inf) for s in seen], axis=0) if seen else 0 * mean
+        high = np.max([np.where(np.asarray(s["count"]) > 0, s["max"], -np.inf) for s in seen], axis=0) if seen else 0 * mean
+        return {"mean": mean.tolist(), "std": std.tolist(), "min": np.where(count > 0, low, 0.0).tolist(),
+                "max": np.where(count > 0, high, 0.0).tolist(), "count": count.tolist()}
+
+
+# --------------------------------------------------------------------------- writer: episodes -> parts
+def _lists(values: np.ndarray, type_: pa.DataType, mask: np.ndarray | None = None) -> pa.Array:
+    """(n, m) values -> a list<type_> array of n rows (LeRobot's Sequence columns)."""
+    n = values.shape[0]
+    m = int(np.prod(values.shape[1:])) if values.ndim > 1 else 1
+    offsets = pa.array(np.arange(n + 1, dtype=np.int32) * m)
+    return pa.ListArray.from_arrays(offsets, pa.array(values.reshape(-1), type=type_))
+
+
+def _nested(values: np.ndarray, type_: pa.DataType) -> pa.Array:
+    """(n, a, b) values -> list<list<type_>> (LeRobot's 2-D features, as HF's Array2D stores them)."""
+    n, a, b = values.shape
+    inner = _lists(values.reshape(n * a, b), type_)
+    return pa.ListArray.from_arrays(pa.array(np.arange(n + 1, dtype=np.int32) * a), inner)
+
+
+def encode_video(frames: np.ndarray, fps: int) -> bytes:
+    """RGB uint8 (N, H, W, 3) -> MP4 bytes, frame i at i / fps s."""
+    import cv2
+
+    n, height, width, _ = frames.shape
+    with tempfile.TemporaryDirectory(prefix="empire-lerobot-") as tmp:
+        path = os.path.join(tmp, "video.mp4")
+        writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (width, height))
+        if not writer.isOpened():
+            raise RuntimeError(f"OpenCV cannot write {VIDEO_CODEC} MP4 of {width}x{height}")
+        for frame in frames:
+            writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+        writer.release()
+        with open(path, "rb") as f:
+            return f.read()
+
+
+def existing_state(store: Store) -> dict:
+    """What earlier parts hold: the next episode, frame and file index, and the tasks numbered."""
+    parts = [store.read_json(p) for p in store.list(PARTS_DIR, ".json")]
+    episodes = [e for p in parts for e in p["episodes"]]
+    tasks: dict[str, int] = {}
+    for p in parts:
+        tasks.update(p["tasks"])
+    files = [p["file_index"] for p in parts if p.get("file_index") is not None]
+    # Past the highest index, not the count: were a part ever missing, write_meta finds the gap.
+    return {"episodes": max((e["episode_index"] + 1 for e in episodes), default=0),
+            "frames": max((e["dataset_to_index"] for e in episodes), default=0),
+            "file": max(files) + 1 if files else 0, "tasks": tasks}
+
+
+class EpisodeWriter:
+    """The export's last stage (Ray Data, one actor): a batch of `episode_rows` -> one part:
+    `data/chunk-XXX/file-YYY.parquet` (60 LeRobot frames per episode) and the MP4 of their
+    frames under `videos/<key>/...` with the same file index, then `parts/<id>.json` (episodes
+    with their global indices, the tasks it numbered, the windows exported and quarantined per
+    shard, the statistics' sums). One actor, so that episode, frame and task indices are numbered
+    once, in arrival order, with no gap; it reads where earlier parts stopped when it starts
+    (a restarted actor too). Returns one small row per part."""
+
+    def __init__(self, out, fps: int, frames: int, size: tuple[int, int], dim: int, depth_shape: tuple[int, int]):
+        self.out = as_store(out)
+        self.fps, self.frames, self.size, self.dim, self.depth_shape = fps, frames, tuple(size), dim, tuple(depth_shape)
+        state = existing_state(self.out)
+        self.next_episode, self.next_frame, self.next_file, self.tasks = (
+            state["episodes"], state["frames"], state["file"], state["tasks"])
+
+    def __call__(self, table: pa.Table) -> pa.Table:
+        done = outcomes(table)
+        ok = done.ok
+        summary = {"part": done.part, "files": {}, "file_index": None, "windows": done.windows,
+                   "quarantined": done.quarantined, "episodes": [], "tasks": {}, "stats": {}}
+        if ok:
+            summary.update(self._write(table.take(pa.array(ok, pa.int64()))))
+        write_summary(self.out, summary)
+        return pa.table({"part": [done.part], "episodes": [len(ok)], "quarantined": [len(done.quarantined)]})
+
+    def _write(self, table: pa.Table) -> dict:
+        n, f, d = table.num_rows, self.frames, self.dim
+        width, height = self.size
+        rows = table.select(["window_id", "split", "recording", "start_frame", "task", "plan"]).to_pylist()
+        state = np.stack([np.asarray(v, np.float32) for v in table.column("state").to_numpy(zero_copy_only=False)])
+        state = state.reshape(n, f, 2 * d)
+        action = np.stack([np.asarray(v, np.float32) for v in table.column("action").to_numpy(zero_copy_only=False)])
+        action = action.reshape(n, f, 2 * d)
+        valid = np.stack([np.asarray(v, bool) for v in table.column("hand_valid").to_numpy(zero_copy_only=False)])
+        valid = valid.reshape(n, f + 1, 2)
+        depth = np.stack([np.asarray(v, np.float16) for v in table.column("depth").to_numpy(zero_copy_only=False)])
+        depth = depth.reshape(n, *self.depth_shape)
+        intrinsics = np.stack([np.asarray(v, np.float32) for v in table.column("intrinsics").to_pylist()])
+        fov = np.stack([np.asarray(v, np.float32) for v in table.column("fov").to_pylist()])
+        video = np.concatenate([np.frombuffer(b, np.uint8).reshape(f, height, width, 3)
+                                for b in table.column("frames").to_pylist()])
+
+        new_tasks: dict[str, int] = {}
+        task_index = []
+        for r in rows:
+            if r["task"] not in self.tasks:
+                self.tasks[r["task"]] = new_tasks[r["task"]] = len(self.tasks)
+            task_index.append(self.tasks[r["task"]])
+        file_index = self.next_file
+        names = {"data": DATA_PATH.format(**chunk_file(file_index)),
+                 "video": VIDEO_PATH.format(video_key=VIDEO_KEY, **chunk_file(file_index))}
+
+        frame_index = np.tile(np.arange(f, dtype=np.int64), n)
+        episode_index = np.repeat(np.arange(self.next_episode, self.next_episode + n, dtype=np.int64), f)
+        index = np.arange(self.next_frame, self.next_frame + n * f, dtype=np.int64)
+        timestamp = (frame_index / self.fps).astype(np.float32)
+        first = frame_index == 0
+        tokens, channels = self.depth_shape
+        # Depth features exist at the observation (frame 0) only: null on the other frames.
+        depth_offsets = np.concatenate([[0], np.cumsum(np.where(first, tokens, 0))]).astype(np.int32)
+        depth_inner = _lists(depth.reshape(n * tokens, channels), pa.float16())
+        depth_column = pa.ListArray.from_arrays(pa.array(depth_offsets), depth_inner, mask=pa.array(~first))
+        hand_valid = valid[:, :f].reshape(n * f, 2)
+        next_valid = valid[:, 1:].reshape(n * f, 2)
+        data = pa.table({
+            "observation.state": _lists(state.reshape(n * f, 2 * d), pa.float32()),
+            "action": _lists(action.reshape(n * f, 2 * d), pa.float32()),
+            "observation.hand_valid": _lists(hand_valid, pa.bool_()),
+            "next.hand_valid": _lists(next_valid, pa.bool_()),
+            "observation.depth_features": depth_column,
+            "observation.intrinsics": _nested(np.repeat(intrinsics.reshape(n, 3, 3), f, axis=0), pa.float32()),
+            "observation.fov": _lists(np.repeat(fov, f, axis=0), pa.float32()),
+            "window_id": pa.array(np.repeat([r["window_id"] for r in rows], f).tolist(), pa.string()),
+            "plan": pa.array(np.repeat([r["plan"] for r in rows], f).tolist(), pa.string()),
+            "timestamp": pa.array(timestamp, pa.float32()),
+            "frame_index": pa.array(frame_index),
+            "episode_index": pa.array(episode_index),
+            "index": pa.array(index),
+            "task_index": pa.array(np.repeat(np.asarray(task_index, np.int64), f)),
+        })
+        # Video first, data second, the summary last (by the caller): the summary marks the part done.
+        self.out.write_bytes(names["video"], encode_video(video, self.fps))
+        self.out.write_table(data, names["data"])
+
+        hand_mask = np.repeat(hand_valid, d, axis=1)  # (n f, 2 d): a hand's numbers count where it is tracked
+        next_mask = np.repeat(next_valid, d, axis=1)
+        # Every 10th frame, as LeRobot samples frames for its image statistics (compute_stats).
+        pixels = video[::10].reshape(-1, 3)
+        stats = {
+            "observation.state": Moments((2 * d,)).add(state.reshape(n * f, 2 * d), hand_mask).to_json(),
+            "action": Moments((2 * d,)).add(action.reshape(n * f, 2 * d), next_mask).to_json(),
+            "observation.hand_valid": Moments((2,)).add(hand_valid).to_json(),
+            "next.hand_valid": Moments((2,)).add(next_valid).to_json(),
+            "observation.depth_features": Moments((1, channels)).add(
+                depth.reshape(n * tokens, 1, channels).astype(np.float64)).to_json(),
+            "observation.intrinsics": Moments((3, 3)).add(np.repeat(intrinsics.reshape(n, 3, 3), f, axis=0)).to_json(),
+            "observation.fov": Moments((2,)).add(np.repeat(fov, f, axis=0)).to_json(),
+            VIDEO_KEY: Moments((3,)).add(pixels).to_json(),  # per channel in 0..255; write_meta scales to [0, 1]
+            **{k: Moments((1,)).add(np.asarray(v, np.float64)[:, None]).to_json()
+               for k, v in (("timestamp", timestamp), ("frame_index", frame_index), ("episode_index", episode_index),
+                            ("index", index), ("task_index", np.repeat(np.asarray(task_index), f)))},
+        }
+        episodes = []
+        for i, r in enumerate(rows):
+            episodes.append({
+                "episode_index": self.next_episode + i, "window_id": r["window_id"], "split": r["split"],
+                "recording": r["recording"], "start_frame": r["start_frame"], "task": r["task"], "length": f,
+                "dataset_from_index": self.next_frame + i * f, "dataset_to_index": self.next_frame + (i + 1) * f,
+                "file_index": file_index, "from_timestamp": i * f / self.fps, "to_timestamp": (i + 1) * f / self.fps,
+            })
+        self.next_episode, self.next_frame, self.next_file = self.next_episode + n, self.next_frame + n * f, file_index + 1
+        return {"files": names, "file_index": file_index, "episodes": episodes, "tasks": new_tasks, "stats": stats}
+
+
+# --------------------------------------------------------------------------- meta/ from the parts
+def split_ranges(episodes: list[dict]) -> dict[str, str]:
+    """info.json's `splits`: each EMPIRE split's episodes as LeRobot's "from:to" range (several,
+    comma-separated, where a resumed export interleaved them)."""
+    ranges: dict[str, list[list[int]]] = {}
+    for e in episodes:
+        spans = ranges.setdefault(e["split"], [])
+        if spans and spans[-1][1] == e["episode_index"]:
+            spans[-1][1] += 1
+        else:
+            spans.append([e["episode_index"], e["episode_index"] + 1])
+    return {split: ",".join(f"{a}:{b}" for a, b in spans) for split, spans in sorted(ranges.items())}
+
+
+def write_meta(out: Store, parts: list[dict], representation: str, fps: int, size: tuple[int, int],
+               depth_shape: tuple[int, int]) -> dict:
+    """meta/episodes, meta/tasks.parquet, meta/stats.json, then meta/info.json (last: a folder
+    with info.json is a complete LeRobot dataset). Returns info.json's content."""
+    import pandas as pd
+
+    episodes = sorted((e for p in parts for e in p["episodes"]), key=lambda e: e["episode_index"])
+    if [e["episode_index"] for e in episodes] != list(range(len(episodes))):
+        raise RuntimeError(f"{out}: episode indices are not 0..{len(episodes) - 1} (parts/ is inconsistent)")
+    if any(a["dataset_to_index"] != b["dataset_from_index"] for a, b in zip(episodes, episodes[1:])):
+        raise RuntimeError(f"{out}: frame indices of consecutive episodes do not meet (parts/ is inconsistent)")
+    tasks: dict[str, int] = {}
+    for p in parts:
+        tasks.update(p["tasks"])
+    if sorted(tasks.values()) != list(range(len(tasks))):
+        raise RuntimeError(f"{out}: task indices are not 0..{len(tasks) - 1} (parts/ is inconsistent)")
+
+    for start in range(0, max(len(episodes), 1), EPISODES_PER_META_FILE):
+        meta_file = start // EPISODES_PER_META_FILE
+        chunk = episodes[start:start + EPISODES_PER_META_FILE]
+        data_file = [chunk_file(e["file_index"]) for e in chunk]
+        columns = {
+            "episode_index": pa.array([e["episode_index"] for e in chunk], pa.int64()),
+            "tasks": pa.array([[e["task"]] for e in chunk], pa.list_(pa.string())),
+            "length": pa.array([e["length"] for e in chunk], pa.int64()),
+            "data/chunk_index": pa.array([c["chunk_index"] for c in data_file], pa.int64()),
+            "data/file_index": pa.array([c["file_index"] for c in data_file], pa.int64()),
+            "dataset_from_index": pa.array([e["dataset_from_index"] for e in chunk], pa.int64()),
+            "dataset_to_index": pa.array([e["dataset_to_index"] for e in chunk], pa.int64()),
+            f"videos/{VIDEO_KEY}/chunk_index": pa.array([c["chunk_index"] for c in data_file], pa.int64()),
+            f"videos/{VIDEO_KEY}/file_index": pa.array([c["file_index"] for c in data_file], pa.int64()),
+            f"videos/{VIDEO_KEY}/from_timestamp": pa.array([e["from_timestamp"] for e in chunk], pa.float64()),
+            f"videos/{VIDEO_KEY}/to_timestamp": pa.array([e["to_timestamp"] for e in chunk], pa.float64()),
+            "meta/episodes/chunk_index": pa.array([chunk_file(meta_file)["chunk_index"]] * len(chunk), pa.int64()),
+            "meta/episodes/file_index": pa.array([chunk_file(meta_file)["file_index"]] * len(chunk), pa.int64()),
+            # EMPIRE's keys of the episode: where it came from, to join back to the window dataset.
+            "window_id": pa.array([e["window_id"] for e in chunk], pa.string()),
+            "split": pa.array([e["split"] for e in chunk], pa.string()),
+            "recording": pa.array([e["recording"] for e in chunk], pa.string()),
+            "start_frame": pa.array([e["start_frame"] for e in chunk], pa.int64()),
+        }
+        out.write_table(pa.table(columns), EPISODES_PATH.format(**chunk_file(meta_file)))
+
+    # LeRobot reads tasks with pandas: the task text is the frame's index, task_index its column.
+    frame = pd.DataFrame({"task_index": sorted(tasks.values())},
+                         index=pd.Index(sorted(tasks, key=tasks.get), name="task"))
+    out.write_table(pa.Table.from_pandas(frame, preserve_index=True), "meta/tasks.parquet")
+
+    stats_keys = sorted({k for p in parts for k in p["stats"]})
+    stats = {k: Moments.merged([p["stats"][k] for p in parts if k in p["stats"]]) for k in stats_keys}
+    if VIDEO_KEY in stats:  # LeRobot's image statistics: per channel in [0, 1], shaped (3, 1, 1); count in frames
+        pixels_per_frame = size[0] * size[1]
+        stats[VIDEO_KEY] = {k: [[[v / 255.0]] for v in values] if k != "count"
+                            else [int(values[0] // pixels_per_frame)] for k, values in stats[VIDEO_KEY].items()}
+    out.write_json("meta/stats.json", stats, indent=2)
+
+    total_frames = sum(e["length"] for e in episodes)
+    info = {
+        "codebase_version": CODEBASE_VERSION,
+        "robot_type": ROBOT_TYPE,
+        "fps": fps,
+        "features": features(representation, size, depth_shape, fps),
+        "total_episodes": len(episodes),
+        "total_frames": total_frames,
+        "total_tasks": len(tasks),
+        "chunks_size": CHUNK_SIZE,
+        "data_files_size_in_mb": 100,
+        "video_files_size_in_mb": 200,
+        "data_path": DATA_PATH,
+        "video_path": VIDEO_PATH,
+        "splits": split_ranges(episodes),
+    }
+    out.write_json("meta/info.json", info, indent=2)
+    return info
+
+
+
+# --------------------------------------------------------------------------- the job
+def source_data_root(dataset: Store) -> str:
+    """The recordings a dataset was made from: its manifest's `data_root`, or, for an annotated
+    dataset, its source dataset's (docs/ANNOTATIONS.md, `dataset`); "" when neither says."""
+    for _ in range(8):  # an annotated dataset names its source; never a long chain
+        if not dataset.is_file("manifest.json"):
+            return ""
+        manifest = dataset.read_json("manifest.json")
+        if manifest.get("data_root"):
+            return str(manifest["data_root"])
+        if not manifest.get("dataset"):
+            return ""
+        dataset = as_store(manifest["dataset"])
+    return ""
+
+
+def _request(dataset: Store, root: str, representation: str, fps: int, frames: int, size, depth_shape) -> dict:
+    """What an OUT holds (OUT/export.json): a rerun into it must ask for the same."""
+    return {"format": "lerobot", "codebase_version": CODEBASE_VERSION, "layout_version": LAYOUT_VERSION,
+            "dataset": dataset.uri, "data_root": root, "representation": representation, "fps": fps,
+            "frames_per_episode": frames, "video_key": VIDEO_KEY, "image_size": list(size),
+            "depth_shape": list(depth_shape)}
+
+
+def _summaries(out: Store) -> list[dict]:
+    """The part summaries as they are, deleting nothing (for the checks, before any write)."""
+    return [out.read_json(p) for p in out.list(PARTS_DIR, ".json")]
+
+
+def export_lerobot(cfg, dataset: Store | str, out: Store | str, data_root: str | None = None) -> dict:
+    """Export (or resume exporting) the windows of DATASET (built or annotated; a folder or a
+    filesystem URI) into OUT as a LeRobot v3.0 dataset, with states and actions in
+    `cfg.actor.representation`; each window's video frames are read from the recordings under
+    `data_root` (default: the dataset's own, from its manifest). Returns OUT/manifest.json's
+    content, with `exported_now`, the windows this call exported or quarantined."""
+    from empire.cli import start_ray
+    from empire.cluster import Demand, require
+    from empire.config import config_yaml
+    from empire.data.parts import read_parts, shards_to_do
+    from empire.errors import Checks, UserError
+    from empire.storage import read_table
+
+    dataset, out = as_store(dataset), as_store(out)
+    representation, fps, frames = cfg.actor.representation, cfg.data.target_fps, cfg.data.future_frames
+    checks = Checks()  # every shortfall in one message, before any work and any write into OUT
+    shards: list[str] = []
+    with checks:
+        if not dataset.is_dir():
+            raise UserError(f"--dataset {dataset} does not exist: pass jobs/build_dataset.py's or jobs/annotate.py's --out")
+        shards = [dataset.file_uri(f) for f in dataset.glob("windows/*/*.parquet")]
+        if not shards:
+            raise UserError(f"--dataset {dataset} has no window shards (expected {dataset}/windows/<split>/*.parquet): "
+                            f"pass jobs/build_dataset.py's or jobs/annotate.py's --out")
+    root = data_root or (source_data_root(dataset) if shards else "")
+    with checks:
+        if shards and not root:
+            raise UserError(f"--dataset {dataset} names no recordings in its manifest (data_root): pass --data-root, "
+                            f"the EgoDex folder it was built from (the export reads each window's video frames there)")
+        if root and not as_store(root).is_dir():
+            where = "--data-root" if data_root else f"the data_root of {dataset}'s manifest"
+            raise UserError(f"{where} {root} does not exist: the export reads each window's video frames from the "
+                            f"recordings; pass --data-root with the folder they are in now")
+    with checks:
+        if out.uri == dataset.uri or out.is_dir("windows"):
+            raise UserError(f"--out {out} is a window dataset, not a LeRobot export: export into a new folder")
+        if out.is_dir() and not out.is_file("export.json") and (out.list("meta") or out.list("data", recursive=True)):
+            raise UserError(f"--out {out} holds a LeRobot dataset that this job did not write (no export.json): "
+                            f"export into a new folder")
+    size, depth_shape = (0, 0), (0, 0)
+    if shards:
+        first = read_table(shards[0], columns=["image_width", "image_height", "depth_shape"]).slice(0, 1).to_pylist()
+        if first:
+            size, depth_shape = (first[0]["image_width"], first[0]["image_height"]), tuple(first[0]["depth_shape"])
+    request = _request(dataset, root, representation, fps, frames, size, depth_shape)
+    with checks:
+        if out.is_file("export.json"):
+            held = out.read_json("export.json")
+            differ = [k for k in ("dataset", "representation", "fps", "frames_per_episode", "layout_version")
+                      if held.get(k) != request[k]]
+            if differ:
+                raise UserError(f"--out {out} holds an export of {held.get('dataset')} in representation "
+                                f"{held.get('representation')}; this run asks for {dataset} in {representation} "
+                                f"({', '.join(differ)} differ): use a new --out")
+    todo = []
+    if shards and not checks.failed:
+        todo, _, _ = shards_to_do(shards, _summaries(out))
+        if todo:  # the read tasks and the episode tasks run at once; the writer asks for no CPU
+            with checks:
+                require([Demand("the export's read and episode tasks", 1, cfg.data.cpus_per_actor,
+                                keys=("", "data.cpus_per_actor", ""))], "jobs/export_lerobot.py")
+    checks.raise_any()
+
+    out.make_dirs()  # once every check has passed
+    out.write_json("export.json", request, indent=2)
+    out.write_text("config.yaml", config_yaml(cfg))
+    parts = read_parts(out, *EXPORT_FILES)  # deletes what a killed run left unsummarised
+    todo, skip, windows_in = shards_to_do(shards, parts)
+    already = bool(parts) and out.is_file("meta/info.json") and out.is_file("manifest.json")
+    if not todo and already:
+        manifest = out.read_json("manifest.json")
+        logger.info("%s already holds every window of %s: nothing to export", out, dataset)
+        return {**manifest, "exported_now": 0}
+    logger.info("%d window shard%s to export, %d already exported (of %d)%s", len(todo), "" if len(todo) == 1 else "s",
+                len(shards) - len(todo), len(shards),
+                f"; {len(skip)} windows of those were exported by an earlier run" if skip else "")
+    exported = 0
+    if todo:
+        start_ray(progress_bars=True)
+        for part in _stream(todo, skip, cfg, out, root, size, depth_shape):
+            exported += int(part["episodes"]) + int(part["quarantined"])
+            logger.info("part %s written: %d episodes, %d quarantined (%d windows so far)",
+                        part["part"], part["episodes"], part["quarantined"], exported)
+    parts = read_parts(out, *EXPORT_FILES)
+    info = write_meta(out, parts, representation, fps, size, depth_shape)
+    manifest = _manifest(cfg, request, parts, windows_in, info, out)
+    out.write_json("manifest.json", manifest, indent=2)
+    return {**manifest, "exported_now": exported}
+
+
+def _stream(todo: list[str], skip: set[str], cfg, out: Store, root: str, size, depth_shape):
+    """The export as one streaming Ray Data execution; yields one small row per part."""
+    import ray
+
+    from empire.cluster import READ_CPUS
+    from empire.data.parts import shard_stream
+
+    # Episodes are numbered in arrival order at the one writer: keeping the shards' order keeps
+    # each split's episodes together (info.json's `splits`) and the numbering reproducible.
+    ray.data.DataContext.get_current().execution_options.preserve_order = True
+    data, rep = cfg.data, get_representation(cfg.actor.representation)
+    ds = shard_stream(todo, INPUT_COLUMNS, skip, READ_CPUS)
+    ds = ds.map_batches(episode_rows, fn_kwargs={"data_root": root, "representation": rep.name,
+                                                 "frames": data.future_frames, "source_fps": data.source_fps,
+                                                 "fps": data.target_fps, "size": tuple(size)},
+                        batch_size=data.part_windows, num_cpus=data.cpus_per_actor, batch_format="pyarrow")
+    ds = ds.map_batches(EpisodeWriter, fn_constructor_kwargs={"out": out, "fps": data.target_fps,
+                                                              "frames": data.future_frames, "size": tuple(size),
+                                                              "dim": rep.dim, "depth_shape": tuple(depth_shape)},
+                        batch_size=data.part_windows, compute=ray.data.ActorPoolStrategy(size=1), num_cpus=0,
+                        batch_format="pyarrow")
+    yield from ds.iter_rows()
+
+
+def _manifest(cfg, request: dict, parts: list[dict], windows_in: dict[str, int], info: dict, out: Store) -> dict:
+    """OUT/manifest.json, reconciled by window id: windows in = episodes + quarantined."""
+    from empire.config import config_to_dict
+
+    episodes = [e for p in parts for e in p["episodes"]]
+    quarantined = sorted((q for p in parts for q in p["quarantined"]), key=lambda q: q["window_id"])
+    ids = [e["window_id"] for e in episodes] + [q["window_id"] for q in quarantined]
+    if len(ids) != len(set(ids)) or len(ids) != sum(windows_in.values()):
+        raise RuntimeError(f"{out}: {sum(windows_in.values())} windows in, {len(episodes)} episodes + "
+                           f"{len(quarantined)} quarantined out ({len(ids) - len(set(ids))} ids twice)")
+    by_split: dict[str, int] = {}
+    for e in episodes:
+        by_split[e["split"]] = by_split.get(e["split"], 0) + 1
+    return {
+        **request,
+        "counts": {"windows_in": sum(windows_in.values()), "episodes": len(episodes),
+                   "frames": info["total_frames"], "windows_quarantined": len(quarantined),
+                   "tasks": info["total_tasks"], "episodes_by_split": dict(sorted(by_split.items())),
+                   "parts": len(parts)},
+        "quarantined": quarantined,
+        "config": config_to_dict(cfg),
+    }
