@@ -151,9 +151,13 @@ def test_every_window_reads_back_as_its_episode(export, synthetic_root):
         assert np.abs(got["frames"][0] - observation).mean() < 4.0
         with read_recording(synthetic_root / w["recording"]) as rec:
             for k in (1, 30, FRAMES - 1):
+                # The source frame nearest to the exported one among 13 around the expected
+                # frame is that frame (or its neighbour: consecutive synthetic frames differ little).
                 t = int(frame_times(int(w["start_frame"]), FRAMES, 30, FPS)[k])
-                source = cv2.resize(rec.frame(t), (width, height), interpolation=cv2.INTER_AREA).astype(np.float64)
-                assert np.abs(got["frames"][k] - source).mean() < 4.0, (window_id, k)
+                error = {c: np.abs(got["frames"][k] - cv2.resize(rec.frame(c), (width, height),
+                                                                   interpolation=cv2.INTER_AREA).astype(float)).mean()
+                         for c in range(max(0, t - 6), min(rec.num_frames, t + 7))}
+                assert abs(min(error, key=error.get) - t) <= 1 and error[t] < 4.0, (window_id, k, error)
     assert depth_checked == len(exported)
 
     # The episode index is global and gapless, and meta/ matches the data files.

@@ -255,12 +255,19 @@ class Moments:
 
 
 # --------------------------------------------------------------------------- writer: episodes -> parts
-def _lists(values: np.ndarray, type_: pa.DataType, mask: np.ndarray | None = None) -> pa.Array:
-    """(n, m) values -> a list<type_> array of n rows (LeRobot's Sequence columns)."""
+def _lists(values: np.ndarray, type_: pa.DataType) -> pa.Array:
+    """(n, m) values -> a list<type_> array of n rows."""
     n = values.shape[0]
     m = int(np.prod(values.shape[1:])) if values.ndim > 1 else 1
     offsets = pa.array(np.arange(n + 1, dtype=np.int32) * m)
     return pa.ListArray.from_arrays(offsets, pa.array(values.reshape(-1), type=type_))
+
+
+def _vectors(values: np.ndarray, type_: pa.DataType) -> pa.Array:
+    """(n, m) values -> fixed_size_list<type_, m>: how HF datasets stores LeRobot's 1-D
+    features (`Sequence(length=m)`), so lerobot's own loader reads the files without a cast."""
+    m = int(np.prod(values.shape[1:]))
+    return pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1), type=type_), m)
 
 
 def _nested(values: np.ndarray, type_: pa.DataType) -> pa.Array:
@@ -367,13 +374,13 @@ class EpisodeWriter:
         hand_valid = valid[:, :f].reshape(n * f, 2)
         next_valid = valid[:, 1:].reshape(n * f, 2)
         data = pa.table({
-            "observation.state": _lists(state.reshape(n * f, 2 * d), pa.float32()),
-            "action": _lists(action.reshape(n * f, 2 * d), pa.float32()),
-            "observation.hand_valid": _lists(hand_valid, pa.bool_()),
-            "next.hand_valid": _lists(next_valid, pa.bool_()),
+            "observation.state": _vectors(state.reshape(n * f, 2 * d), pa.float32()),
+            "action": _vectors(action.reshape(n * f, 2 * d), pa.float32()),
+            "observation.hand_valid": _vectors(hand_valid, pa.bool_()),
+            "next.hand_valid": _vectors(next_valid, pa.bool_()),
             "observation.depth_features": depth_column,
             "observation.intrinsics": _nested(np.repeat(intrinsics.reshape(n, 3, 3), f, axis=0), pa.float32()),
-            "observation.fov": _lists(np.repeat(fov, f, axis=0), pa.float32()),
+            "observation.fov": _vectors(np.repeat(fov, f, axis=0), pa.float32()),
             "window_id": pa.array(np.repeat([r["window_id"] for r in rows], f).tolist(), pa.string()),
             "plan": pa.array(np.repeat([r["plan"] for r in rows], f).tolist(), pa.string()),
             "timestamp": pa.array(timestamp, pa.float32()),
