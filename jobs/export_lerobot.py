@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> dict:
     out = as_store(args.out)
     manifest = export_lerobot(cfg, args.dataset, out, args.data_root)
     counts = manifest["counts"]
-    if manifest["exported_now"] == 0:
+    if manifest["nothing_to_do"]:
         print(f"{args.out} already holds all {counts['windows_in']} windows of {args.dataset} "
               f"({counts['episodes']} episodes, {counts['windows_quarantined']} quarantined): nothing to do")
         return manifest

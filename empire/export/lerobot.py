@@ -548,7 +548,8 @@ def export_lerobot(cfg, dataset: Store | str, out: Store | str, data_root: str |
     filesystem URI) into OUT as a LeRobot v3.0 dataset, with states and actions in
     `cfg.actor.representation`; each window's video frames are read from the recordings under
     `data_root` (default: the dataset's own, from its manifest). Returns OUT/manifest.json's
-    content, with `exported_now`, the windows this call exported or quarantined."""
+    content, with `exported_now`, the windows this call exported or quarantined, and
+    `nothing_to_do`, true when OUT was complete and nothing was written."""
     from empire.cli import start_ray
     from empire.cluster import Demand, require
     from empire.config import config_yaml
@@ -605,17 +606,15 @@ def export_lerobot(cfg, dataset: Store | str, out: Store | str, data_root: str |
                 require([Demand("the export's read and episode tasks", 1, cfg.data.cpus_per_actor,
                                 keys=("", "data.cpus_per_actor", ""))], "jobs/export_lerobot.py")
     checks.raise_any()
+    if not todo and out.is_file("meta/info.json") and out.is_file("manifest.json"):  # complete: touch nothing
+        logger.info("%s already holds every window of %s: nothing to export", out, dataset)
+        return {**out.read_json("manifest.json"), "exported_now": 0, "nothing_to_do": True}
 
     out.make_dirs()  # once every check has passed
     out.write_json("export.json", request, indent=2)
     out.write_text("config.yaml", config_yaml(cfg))
     parts = read_parts(out, *EXPORT_FILES)  # deletes what a killed run left unsummarised
     todo, skip, windows_in = shards_to_do(shards, parts)
-    already = bool(parts) and out.is_file("meta/info.json") and out.is_file("manifest.json")
-    if not todo and already:
-        manifest = out.read_json("manifest.json")
-        logger.info("%s already holds every window of %s: nothing to export", out, dataset)
-        return {**manifest, "exported_now": 0}
     logger.info("%d window shard%s to export, %d already exported (of %d)%s", len(todo), "" if len(todo) == 1 else "s",
                 len(shards) - len(todo), len(shards),
                 f"; {len(skip)} windows of those were exported by an earlier run" if skip else "")
@@ -630,7 +629,7 @@ def export_lerobot(cfg, dataset: Store | str, out: Store | str, data_root: str |
     info = write_meta(out, parts, representation, fps, size, depth_shape)
     manifest = _manifest(cfg, request, parts, windows_in, info, out)
     out.write_json("manifest.json", manifest, indent=2)
-    return {**manifest, "exported_now": exported}
+    return {**manifest, "exported_now": exported, "nothing_to_do": False}
 
 
 def _stream(todo: list[str], skip: set[str], cfg, out: Store, root: str, size, depth_shape):
