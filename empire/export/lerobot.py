@@ -157,10 +157,11 @@ def window_episode(row: dict, recording, rep, frames: int, source_fps: int, fps:
 
 
 def episode_rows(batch: pa.Table, data_root: str, representation: str, frames: int, source_fps: int, fps: int,
-                 size: tuple[int, int]) -> pa.Table:
+                 size: tuple[int, int], depth_shape: tuple[int, int] | None = None) -> pa.Table:
     """Ray Data map: window rows -> one episode row each (`EPISODE_SCHEMA`), or the window's
     quarantine (`error`, the reason) when it cannot be exported: a row that does not decode, an
-    image of another size, a source recording whose video is missing or short."""
+    image of another size or depth features of another shape than the export's, a source
+    recording whose video is missing or short."""
     from empire.data.egodex import read_recording, staged_recording
 
     rep = get_representation(representation)
@@ -179,6 +180,9 @@ def episode_rows(batch: pa.Table, data_root: str, representation: str, frames: i
             record = {"window_id": r["window_id"], "path": r["path"], "error": ""}
             try:
                 row = decode_row({k: v for k, v in r.items() if k != "path"})
+                if depth_shape is not None and tuple(row["depth_shape"]) != tuple(depth_shape):
+                    raise ValueError(f"depth features are {tuple(row['depth_shape'])}, the export's "
+                                     f"{tuple(depth_shape)} (one depth encoder per export)")
                 episode = window_episode(row, recording(row["recording"]), rep, frames, source_fps, fps, size)
             except Exception as e:  # noqa: BLE001 - quarantined with its reason; the others go on
                 record["error"] = f"{type(e).__name__}: {e}"
@@ -646,7 +650,8 @@ def _stream(todo: list[str], skip: set[str], cfg, out: Store, root: str, size, d
     ds = shard_stream(todo, INPUT_COLUMNS, skip, READ_CPUS)
     ds = ds.map_batches(episode_rows, fn_kwargs={"data_root": root, "representation": rep.name,
                                                  "frames": data.future_frames, "source_fps": data.source_fps,
-                                                 "fps": data.target_fps, "size": tuple(size)},
+                                                 "fps": data.target_fps, "size": tuple(size),
+                                                 "depth_shape": tuple(depth_shape)},
                         batch_size=data.part_windows, num_cpus=data.cpus_per_actor, batch_format="pyarrow")
     ds = ds.map_batches(EpisodeWriter, fn_constructor_kwargs={"out": out, "fps": data.target_fps,
                                                               "frames": data.future_frames, "size": tuple(size),
