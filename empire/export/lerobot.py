@@ -180,8 +180,9 @@ def episode_rows(batch: pa.Table, data_root: str, representation: str, frames: i
             record = {"window_id": r["window_id"], "path": r["path"], "error": ""}
             try:
                 row = decode_row({k: v for k, v in r.items() if k != "path"})
-                if depth_shape is not None and tuple(row["depth_shape"]) != tuple(depth_shape):
-                    raise ValueError(f"depth features are {tuple(row['depth_shape'])}, the export's "
+                shape = tuple(int(x) for x in row["depth_shape"])
+                if depth_shape is not None and shape != tuple(depth_shape):
+                    raise ValueError(f"depth features are {shape}, the export's "
                                      f"{tuple(depth_shape)} (one depth encoder per export)")
                 episode = window_episode(row, recording(row["recording"]), rep, frames, source_fps, fps, size)
             except Exception as e:  # noqa: BLE001 - quarantined with its reason; the others go on
