@@ -261,8 +261,8 @@ def _lerobot_reader_or_skip():
     lerobot >= 0.5 requires Python >= 3.12 (PEP 695 syntax), so on this project's Python 3.11
     it cannot be imported."""
     try:
-        import av  # noqa: F401
         import lerobot.datasets.dataset_metadata  # noqa: F401
+        import av  # noqa: F401
         import torchcodec  # noqa: F401
     except (ImportError, SyntaxError) as e:
         pytest.skip(f"ray.data.read_lerobot cannot run here: {type(e).__name__}: {e} (lerobot>=0.5 needs "
