@@ -276,7 +276,7 @@ def test_ray_read_lerobot_reads_every_window(export):
     import ray
 
     out, windows = export["out"], dataset_windows(export["dataset"])
-    ray.init(num_cpus=2, include_dashboard=False, ignore_reinit_error=True)
+    ray.init(ignore_reinit_error=True)  # the session's cluster (RAY_ADDRESS), or a local one
     try:
         rows = ray.data.read_lerobot(str(out)).take_all()
         chunks = ray.data.read_lerobot(str(out), delta_timestamps={"action": [k / FPS for k in range(FRAMES)]})
