@@ -199,10 +199,11 @@ def plan_then_act(cfg, planner, processor, actor, device, rows) -> None:
     from empire.hands.state import load_two_hands
     from empire.standins.mano import write_synthetic_mano
     from empire.inference import Acting, PlanDecoder, Planning, PlanThenAct
+    from empire.data.statistics import Moments, NormalisationStatistics
     from empire.models.actor import Normaliser
 
     d = representation(cfg.actor.representation).dim
-    unit = {"mean": np.zeros((2, d)).tolist(), "std": np.ones((2, d)).tolist()}
+    unit = Moments(np.ones(2), np.zeros((2, d)), np.ones((2, d)))  # mean 0, std 1: the samples as they come
     with tempfile.TemporaryDirectory() as tmp:
         write_synthetic_mano(tmp)
         hands = load_two_hands(tmp, cfg.hands.num_pca_comps)  # on the CPU, as PlanThenAct.load keeps it
@@ -210,7 +211,7 @@ def plan_then_act(cfg, planner, processor, actor, device, rows) -> None:
     k, batch = cfg.eval.num_samples, max(1, cfg.eval.batch_size)
     for name, condition in (("EMPIRE", "plan"), ("caption-only", "prefix")):
         model = PlanThenAct(Planning(PlanDecoder(planner, processor, device), None, condition),
-                            Acting(actor, Normaliser({"state": unit, "action": unit}), hands, device))
+                            Acting(actor, Normaliser(NormalisationStatistics(unit, unit)), hands, device))
         for b in (1, batch):
             windows = [{**r, "state": np.zeros((2, 51)), "state_valid": np.ones(2, bool)} for r in rows(b)]
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda" and cfg.eval.bf16):

@@ -40,6 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 from empire.cli import job_config, job_parser, start_ray  # noqa: E402
 from empire.cluster import DATA_STREAM_CPUS, preflight  # noqa: E402
 from empire.config import save_config  # noqa: E402
+from empire.data.statistics import NormalisationStatistics  # noqa: E402
 from empire.errors import Checks, UserError, user_errors  # noqa: E402
 from empire.storage import RunFolder, Store, as_store, local_copy, location, num_rows  # noqa: E402
 from empire.models.bundle import planner_fingerprint  # noqa: E402
@@ -176,8 +177,8 @@ def stage2(cfg, dataset: Store | Path | str, planner: Path | str | None, out: Pa
 
     rep = representation(cfg.actor.representation)
     stats_file = out / "statistics.json"
-    statistics = json.loads(stats_file.read_text()) if stats_file.exists() else None
-    fresh_statistics = statistics is None or statistics.get("representation") != rep.name
+    statistics = NormalisationStatistics.read(stats_file) if stats_file.exists() else None
+    fresh_statistics = statistics is None or statistics.representation != rep.name
     if fresh_statistics and not checks.failed:
         statistics = rep.statistics(statistics_batches(pairs))
 
@@ -208,7 +209,7 @@ def stage2(cfg, dataset: Store | Path | str, planner: Path | str | None, out: Pa
         (out / "coverage.json").write_text(json.dumps(coverage, indent=2))
     save_config(cfg, out / "config.yaml")
     if fresh_statistics:
-        stats_file.write_text(json.dumps(statistics, indent=2))
+        stats_file.write_text(json.dumps(statistics.to_json(), indent=2))
 
     train_ds = ray.data.from_items(pairs, override_num_blocks=len(pairs)).map_batches(
         join_batch, fn_kwargs={"columns": WINDOW_COLUMNS, "with_hidden": cached_hidden}, batch_size=1,

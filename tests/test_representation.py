@@ -71,14 +71,14 @@ def test_absolute_statistics_equal_the_datasets(annotated_dataset):
     rows = list(load_windows(annotated_dataset, split="part1", columns=["states", "valid"]))
     batches = [(np.stack([r["states"] for r in rows[i:i + 3]]), np.stack([r["valid"] for r in rows[i:i + 3]]))
                for i in range(0, len(rows), 3)]  # streamed in several batches
-    ours = representation("absolute").statistics(batches)
+    ours = representation("absolute").statistics(batches).to_json()
     dataset = json.loads((annotated_dataset / "statistics.json").read_text())
     for kind in ("state", "action"):
         np.testing.assert_allclose(ours[kind]["mean"], dataset[kind]["mean"], atol=1e-5)
         np.testing.assert_allclose(ours[kind]["std"], dataset[kind]["std"], rtol=1e-3, atol=1e-5)
         assert ours[kind]["count"] == dataset[kind]["count"]
     six = representation("rot6d").statistics(batches)
-    assert np.asarray(six["action"]["mean"]).shape == (2, 99) and six["representation"] == "rot6d"
+    assert six.mean("action").shape == (2, 99) and six.representation == "rot6d"
 
 
 def test_mirrored_states_give_mirrored_joints_with_the_hands_swapped(mano_dir):

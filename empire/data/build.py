@@ -23,6 +23,7 @@ import numpy as np
 from empire.config import DataConfig, HandsConfig
 from empire.data.egodex import fov_from_intrinsics, read_recording, staged_recording
 from empire.data.parts import part_id, write_summary
+from empire.data.statistics import Moments, NormalisationStatistics, merged
 from empire.storage import Store, as_store
 from empire.data.windows import windows_from_recording
 from empire.images import decode_jpeg, encode_jpeg
@@ -226,32 +227,18 @@ def error_stats(summaries: list[dict]) -> dict:
     return {"mean": sum(s["sum_mm"] for s in summaries) / count, "p95": (bin_95 + 0.5) * ERROR_BIN_MM, "joints": count}
 
 
-def state_moments(states: np.ndarray, valid: np.ndarray) -> dict:
-    """`states` (N, 61, 2, 51), `valid` (N, 61, 2) -> mergeable sums over valid frames, for the
-    current state (frame 0) and the actions (frames 1..60) apart, as a model normalises them."""
-    def sums(x: np.ndarray, m: np.ndarray) -> dict:
-        x, m = x.reshape(-1, 2, 51).astype(np.float64), m.reshape(-1, 2).astype(np.float64)
-        return {"count": m.sum(0).tolist(), "sum": np.einsum("nh,nhd->hd", m, x).tolist(),
-                "sum_sq": np.einsum("nh,nhd->hd", m, x * x).tolist()}
-
-    return {"state": sums(states[:, 0], valid[:, 0]), "action": sums(states[:, 1:], valid[:, 1:])}
+def state_moments(states: np.ndarray, valid: np.ndarray) -> NormalisationStatistics:
+    """`states` (N, 61, 2, 51), `valid` (N, 61, 2) -> the mergeable moments over valid frames of
+    the current state (frame 0) and of the actions (frames 1..60) apart, as a model normalises
+    them (empire.data.statistics)."""
+    return NormalisationStatistics(Moments.of(states[:, 0], valid[:, 0]), Moments.of(states[:, 1:], valid[:, 1:]))
 
 
 def normalisation_statistics(moments: list[dict]) -> dict:
-    """Merged `state_moments` -> Gaussian statistics per state dimension (2 x 51), std floored at 1e-6."""
-    def stats(part: str) -> dict:
-        count = np.sum([m[part]["count"] for m in moments], axis=0)
-        total = np.sum([m[part]["sum"] for m in moments], axis=0)
-        total_sq = np.sum([m[part]["sum_sq"] for m in moments], axis=0)
-        mean, std = np.zeros((2, 51)), np.ones((2, 51))
-        for h in range(2):
-            if count[h]:
-                mean[h] = total[h] / count[h]
-                std[h] = np.maximum(np.sqrt(np.maximum(total_sq[h] / count[h] - mean[h] ** 2, 0.0)), 1e-6)
-        return {"mean": mean.tolist(), "std": std.tolist(), "count": count.tolist()}
-
-    return {"state": stats("state"), "action": stats("action"),
-            "layout": "per hand (0 = left, 1 = right) x 51 (docs/DATA_SCHEMA.md)"}
+    """The parts' `moments` (their JSON) merged -> statistics.json's Gaussian statistics per
+    state dimension (2 x 51)."""
+    total = merged(NormalisationStatistics.from_json(m) for m in moments)
+    return {**total.to_json(), "layout": "per hand (0 = left, 1 = right) x 51 (docs/DATA_SCHEMA.md)"}
 
 
 # --------------------------------------------------------------------------- parts
@@ -293,7 +280,7 @@ class PartWriter:
             "part": part, "files": files, "windows": {s: [w["window_id"] for w in v] for s, v in by_split.items()},
             "recordings": recordings, "recordings_used": sorted({w["recording"] for w in windows}),
             "quarantined": quarantine, "fit_error_mm": {side: error_summary(e) for side, e in errors.items()},
-            "moments": {s: state_moments(np.stack([w["states"] for w in v]), np.stack([w["valid"] for w in v]))
+            "moments": {s: state_moments(np.stack([w["states"] for w in v]), np.stack([w["valid"] for w in v])).moments()
                         for s, v in by_split.items()},
         })
         return {"part": np.array([part]), "windows": np.array([len(windows)]), "quarantined": np.array([len(quarantine)]),

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from empire.data.statistics import Moments, NormalisationStatistics
 from empire.hands.state import STATE_DIM
 
 REPRESENTATIONS = ("absolute", "rot6d", "delta_euler")
@@ -143,31 +144,19 @@ class Representation:
         return t, r
 
     # ---- normalisation statistics of this representation
-    def statistics(self, batches) -> dict:
+    def statistics(self, batches) -> NormalisationStatistics:
         """Gaussian statistics of state and actions over valid frames, from an iterable of
-        (states (N, 61, 2, 51), valid (N, 61, 2)) batches, in one streaming pass: the format of
-        the dataset's statistics.json (docs/DATA_SCHEMA.md), per hand x `dim`."""
-        sums = {k: [np.zeros((2, self.dim)), np.zeros((2, self.dim)), np.zeros(2)] for k in ("state", "action")}
+        (states (N, 61, 2, 51), valid (N, 61, 2)) batches, in one streaming pass: each batch's
+        moments merged into the others' (empire.data.statistics), per hand x `dim`."""
+        total = NormalisationStatistics(Moments.empty(2, self.dim), Moments.empty(2, self.dim))
         windows = 0
         for states, valid in batches:
             state, actions = self.encode(states, valid)
             valid = np.asarray(valid, bool)
             windows += len(states)
-            for kind, x, m in (("state", state, valid[:, 0]), ("action", actions, valid[:, 1:])):
-                x, m = x.reshape(-1, 2, self.dim), m.reshape(-1, 2)
-                w = m[..., None].astype(np.float64)
-                sums[kind][0] += (x * w).sum(0)
-                sums[kind][1] += (x * x * w).sum(0)
-                sums[kind][2] += m.sum(0)
-        out = {"representation": self.name, "windows": windows,
-               "layout": f"per hand (0 = left, 1 = right) x {self.dim} ({self.name}, empire.hands.representation)"}
-        for kind, (total, squares, count) in sums.items():
-            n = np.maximum(count, 1)[:, None]
-            mean = np.where(count[:, None] > 0, total / n, 0.0)
-            var = np.maximum(squares / n - mean ** 2, 0.0)
-            std = np.where(count[:, None] > 0, np.maximum(np.sqrt(var), 1e-6), 1.0)
-            out[kind] = {"mean": mean.tolist(), "std": std.tolist(), "count": count.tolist()}
-        return out
+            total = total.merge(NormalisationStatistics(Moments.of(state, valid[:, 0]), Moments.of(actions, valid[:, 1:])))
+        layout = f"per hand (0 = left, 1 = right) x {self.dim} ({self.name}, empire.hands.representation)"
+        return NormalisationStatistics(total.state, total.action, self.name, {"windows": windows, "layout": layout})
 
 
 _TABLE = {

@@ -29,6 +29,7 @@ from torch import nn
 
 from empire.config import ActorConfig, config_to_dict
 from empire.config.loader import build_dataclass
+from empire.data.statistics import KINDS, NormalisationStatistics
 from empire.hands.representation import Representation, representation
 from empire.models import flow_matching
 from empire.models.bundle import read_bundle_meta
@@ -48,13 +49,11 @@ class Normaliser:
     (`state` for s_0, `action` for the 60 future frames; the dataset's statistics.json for
     `absolute`, `Representation.statistics` for any)."""
 
-    def __init__(self, statistics: dict):
-        self.statistics = statistics
-        self.per_hand = int(np.asarray(statistics["action"]["mean"]).shape[-1])
-        self.mean = {k: torch.tensor(np.asarray(statistics[k]["mean"]), dtype=torch.float32).reshape(-1)
-                     for k in ("state", "action")}
-        self.std = {k: torch.tensor(np.asarray(statistics[k]["std"]), dtype=torch.float32).reshape(-1)
-                    for k in ("state", "action")}
+    def __init__(self, statistics: NormalisationStatistics | dict):
+        self.statistics = NormalisationStatistics.parse(statistics)  # a statistics.json dict: read, checked
+        self.per_hand = self.statistics.dim
+        self.mean = {k: torch.tensor(self.statistics.mean(k), dtype=torch.float32).reshape(-1) for k in KINDS}
+        self.std = {k: torch.tensor(self.statistics.std(k), dtype=torch.float32).reshape(-1) for k in KINDS}
 
     def normalise(self, x: torch.Tensor, kind: str) -> torch.Tensor:
         """(..., 2, d) states or actions -> (..., 2d) normalised."""
@@ -321,7 +320,7 @@ class Actor(nn.Module):
         return x.view(b, k, self.horizon, self.action_dim)
 
 
-def save_actor(actor: Actor, out: Path | str, statistics: dict, config: dict | None = None,
+def save_actor(actor: Actor, out: Path | str, statistics: NormalisationStatistics | dict, config: dict | None = None,
                extra: dict | None = None) -> Path:
     """A self-contained actor bundle: weights, its architecture and representation, that
     representation's normalisation statistics, the run's config and `extra` (Stage II: the
@@ -331,7 +330,7 @@ def save_actor(actor: Actor, out: Path | str, statistics: dict, config: dict | N
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     save_file({k: v.detach().contiguous().cpu() for k, v in actor.state_dict().items()}, str(out / "actor.safetensors"))
-    (out / "statistics.json").write_text(json.dumps(statistics, indent=2))
+    (out / "statistics.json").write_text(json.dumps(NormalisationStatistics.parse(statistics).to_json(), indent=2))
     meta = {"format": BUNDLE_FORMAT, "version": BUNDLE_VERSION, "actor": config_to_dict(actor.cfg),
             "representation": actor.cfg.representation, "plan_dim": actor.plan_dim, "depth_dim": actor.depth_dim, "horizon": actor.horizon,
             "action_dim": actor.action_dim, "config": config or {}, **(extra or {})}
