@@ -53,11 +53,11 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     for name, result in rows.items():
         loss, motion = result["flow_loss"], result["motion"]
-        plan, null, still = motion["plan"]["all"], motion["null_condition"]["all"], motion["constant_pose"]["all"]
+        plan, null = motion["plan"], motion["null_condition"]  # metrics.json's words (docs/EVALUATION.md)
         print(f"| {name} | {loss['untrained']:.3f} -> {loss['trained']:.3f} ({loss['trained_null_condition']:.3f}) "
-              f"| {plan['deployable']['mpjpe']:.1f} | {plan['best_of_k']['mpjpe']:.1f} | {null['deployable']['mpjpe']:.1f} "
-              f"| {still['best_of_k']['mpjpe']:.1f} | {plan['deployable']['wrist']:.1f} "
-              f"| {plan['deployable']['finger_relative']:.1f} |")
+              f"| {plan['deployable']['mpjpe_mm']:.1f} | {plan['mpjpe_mm']:.1f} | {null['deployable']['mpjpe_mm']:.1f} "
+              f"| {plan['constant_pose']['mpjpe_mm']:.1f} | {plan['deployable']['wrist_mpjpe_mm']:.1f} "
+              f"| {plan['deployable']['finger_relative_mpjpe_mm']:.1f} |")
 
 
 def json_of(path: Path) -> dict:

@@ -180,10 +180,11 @@ class Acting:
                                  null=null, depth=depth, noise=noise)
 
     def __call__(self, rows: list[dict], hidden: list[torch.Tensor], k: int = 8, steps: int | None = None,
-                 cfg_scale: float | None = None, seeds: list[int] | None = None, lap=None):
-        """-> (states (B, K, 60, 2, 51), joints (B, K, 60, 2, 21, 3), deployable (B,))."""
+                 cfg_scale: float | None = None, seeds: list[int] | None = None, lap=None, null: bool = False):
+        """-> (states (B, K, 60, 2, 51), joints (B, K, 60, 2, 21, 3), deployable (B,)); `null`: the
+        actor sampled with the null condition instead of H (Stage II's held-out comparison)."""
         state = self.current_state(rows)
-        samples = self.act(rows, hidden, k, steps, cfg_scale, seeds, state=state)
+        samples = self.act(rows, hidden, k, steps, cfg_scale, seeds, null=null, state=state)
         if lap:
             lap("actor")
         states, joints = self.inputs.trajectories(samples, *state, self.hands)

@@ -225,10 +225,11 @@ def main(argv: list[str] | None = None) -> dict:
                                        "mpjpe_mm": baseline["mpjpe_mm"],
                                        "deployable_mpjpe_mm": baseline["deployable"]["mpjpe_mm"]}
             summary["serve"] = serve_one_request(args.out, str(mano_dir), str(depth_model))
-            if "motion" in evaluation:
-                summary["stage2"]["mpjpe_mm"] = {k: evaluation["motion"][k]["all"]["deployable" if k != "constant_pose"
-                                                                                   else "best_of_k"]["mpjpe"]
-                                                 for k in ("plan", "null_condition", "constant_pose")}
+            if "motion" in evaluation:  # the deployable (medoid) MPJPE, in metrics.json's words
+                motion = evaluation["motion"]
+                summary["stage2"]["mpjpe_mm"] = {"plan": motion["plan"]["deployable"]["mpjpe_mm"],
+                                                 "null_condition": motion["null_condition"]["deployable"]["mpjpe_mm"],
+                                                 "constant_pose": motion["plan"]["constant_pose"]["mpjpe_mm"]}
 
     with mlflow_run(cfg, args.out, run_name="demo") as run:
         import mlflow

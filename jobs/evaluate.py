@@ -303,8 +303,9 @@ def report(cfg, dataset: Store, folder: RunFolder, windows_in: int, wanted: dict
                "windows_not_predicted": sum(len(p.get("not_predicted", [])) for p in parts),
                "choices": "top level = best-of-K, the oracle (lowest MPJPE against the ground truth; every metric from "
                           "that sample); deployable = the medoid of the K samples (no ground truth); sample_mean = the "
-                          "mean over the K samples; constant_pose = the current hands held still (frames of hands "
-                          "tracked at the observation); against_arkit = the same samples against the tracked ARKit joints",
+                          "mean over the K samples; constant_pose = the current hands held still (hands tracked at the "
+                          "observation); against_arkit = the same samples against the tracked ARKit joints; frames: "
+                          "each hand tracked then and in the frame before (empire.eval.motion.scored_pairs)",
                "dataset": str(dataset), "splits": sorted({r["split"] for r in rows})}
     per_task = metrics.pop("per_task")
     if rows:

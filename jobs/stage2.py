@@ -20,7 +20,8 @@ counted and named in OUT/coverage.json), and that the options fit together. Writ
   actor/                    the actor bundle (docs/CHECKPOINTS.md), loadable with nothing else
   planner/                  with stage2.planner=trainable: the planner trained with the actor
   eval.json                 held-out flow loss (untrained, trained, null condition) and, with
-                            --mano-dir, K-sample MPJPE beside the constant pose and the null condition
+                            --mano-dir, the evaluation's scores of K samples (metrics.json's words:
+                            empire.eval.predictions), with the plan and with the null condition
   config.yaml, mlflow_run.json
 A rerun with the same --out resumes from the newest checkpoint; a finished run is not trained again.
 """
@@ -48,7 +49,7 @@ from empire.hands.representation import representation  # noqa: E402
 from empire.models.planner import check_base, text_width  # noqa: E402
 from empire.standins.planner import base_checkpoint  # noqa: E402
 from empire.provenance import config_with_assets, dataset_provenance, mano_asset  # noqa: E402
-from empire.tracking import mlflow_run  # noqa: E402
+from empire.tracking import flatten, mlflow_run  # noqa: E402
 from empire.train.engine import fit  # noqa: E402
 from empire.train.stage2 import (  # noqa: E402
     WINDOW_COLUMNS,
@@ -232,13 +233,12 @@ def stage2(cfg, dataset: Store | Path | str, planner: Path | str | None, out: Pa
 
 
 def flat_metrics(evaluation: dict) -> dict[str, float]:
-    """eval.json's numbers as MLflow metrics (eval.flow_loss.trained, eval.motion.plan.deployable.mpjpe, ...)."""
+    """eval.json's numbers as MLflow metrics (eval.flow_loss.trained, eval.motion.plan.deployable.mpjpe_mm, ...)."""
     metrics = {f"eval.flow_loss.{k}": v for k, v in evaluation.get("flow_loss", {}).items()}
-    for kind, result in evaluation.get("motion", {}).items():
-        if isinstance(result, dict) and "all" in result:
-            for choice, values in result["all"].items():
-                if isinstance(values, dict):
-                    metrics.update({f"eval.motion.{kind}.{choice}.{m}": v for m, v in values.items() if v is not None})
+    for kind in ("plan", "null_condition"):  # the evaluation's blocks (metrics.json's words), per-task left out
+        scores = {k: v for k, v in evaluation.get("motion", {}).get(kind, {}).items() if k != "per_task"}
+        metrics.update({f"eval.motion.{kind}.{k}": v for k, v in flatten(scores).items()
+                        if isinstance(v, (int, float)) and not isinstance(v, bool)})
     return metrics
 
 
@@ -251,10 +251,10 @@ def summary_line(evaluation: dict) -> str:
             f"with the null condition)")
     motion = evaluation.get("motion")
     if motion:
-        a = {k: motion[k]["all"] for k in ("plan", "null_condition", "constant_pose")}
-        line += (f"; MPJPE mm: medoid of K={motion['k']} {a['plan']['deployable']['mpjpe']:.1f}, best-of-K (oracle) "
-                 f"{a['plan']['best_of_k']['mpjpe']:.1f}, null condition medoid {a['null_condition']['deployable']['mpjpe']:.1f}, "
-                 f"constant pose {a['constant_pose']['best_of_k']['mpjpe']:.1f}")
+        plan, null = motion["plan"], motion["null_condition"]
+        line += (f"; MPJPE mm: medoid of K={motion['k']} {plan['deployable']['mpjpe_mm']:.1f}, best-of-K (oracle) "
+                 f"{plan['mpjpe_mm']:.1f}, null condition medoid {null['deployable']['mpjpe_mm']:.1f}, "
+                 f"constant pose {plan['constant_pose']['mpjpe_mm']:.1f}")
     return line
 
 

@@ -177,9 +177,10 @@ def test_stage2_survives_a_killed_worker_and_a_stopped_job(tmp_path, annotated_d
     assert json.loads((out / "actor" / "statistics.json").read_text())["representation"] == "absolute"
     evaluation = json.loads((out / "eval.json").read_text())
     assert evaluation["flow_loss"]["trained"] < evaluation["flow_loss"]["untrained"]
-    motion = evaluation["motion"]
-    assert motion["plan"]["all"]["windows"] == evaluation["windows"] > 0
-    assert motion["plan"]["all"]["best_of_k"]["mpjpe"] <= motion["plan"]["all"]["deployable"]["mpjpe"]
+    motion = evaluation["motion"]  # the evaluation's scores, in metrics.json's words
+    assert motion["plan"]["num_windows"] + motion["plan"]["windows_without_valid_frames"] == evaluation["windows"] > 0
+    assert motion["plan"]["mpjpe_mm"] <= motion["plan"]["deployable"]["mpjpe_mm"]
+    assert motion["plan"]["constant_pose"] == motion["null_condition"]["constant_pose"]  # the windows' own
     coverage = json.loads((out / "coverage.json").read_text())
     assert coverage["share"] == 1.0 and coverage["missing"] == []
 
@@ -197,6 +198,6 @@ def test_stage2_survives_a_killed_worker_and_a_stopped_job(tmp_path, annotated_d
     assert {m.step for m in held_out} >= {10, 60}
     run = client.get_run(run_id)
     assert run.data.params["planner_fingerprint"] == planner_fingerprint(planner_bundle)
-    assert "eval.motion.plan.deployable.mpjpe" in run.data.metrics and "windows_per_s" in run.data.metrics
+    assert "eval.motion.plan.deployable.mpjpe_mm" in run.data.metrics and "windows_per_s" in run.data.metrics
     assert {f"loss.{side}_{part}" for side in ("left", "right") for part in ("wrist", "fingers")} <= set(run.data.metrics)
     # (A rerun of a finished Stage II trains nothing: the demo's rerun, tests/test_demo.py.)

@@ -2,20 +2,22 @@
 Protocol and Metrics; REFERENCE.md section 3).
 
 All in millimetres, in the camera frame of the observation, on the 21 joints of both hands
-(ground truth and prediction both MANO joints). For one window and one sample, each valid
-(frame, hand) pair has
+(ground truth and prediction both MANO joints). For one window and one sample, each scored
+(frame, hand) pair (`scored_pairs`: the hand tracked then and in the frame before) has
     MPJPE            the mean over its 21 joints of || J_pred - J_true ||
     wrist            || J_pred - J_true || of joint 0
     finger-relative  the mean over joints 1-20 after subtracting the hand's wrist from each (the
                      wrist's zero is not counted)
-and the window's value is the mean over its valid pairs; FDE is the MPJPE of each hand's last
-valid frame, averaged over the hands that have one. A score is the mean over windows (windows
+and the window's value is the mean over its scored pairs; FDE is the MPJPE of each hand's last
+scored frame, averaged over the hands that have one. A score is the mean over windows (windows
 without a valid pair are left out and counted).
 
 The actor is stochastic: K samples per window (K = 8 in the paper). Best-of-K picks, per window,
 the sample with the lowest MPJPE against the ground truth and takes every other metric from
 that sample: an oracle, reported as such, beside the deployable choice (the medoid: the sample
-closest on average to the others, no ground truth) and the mean over samples.
+closest on average to the others, no ground truth) and the mean over samples. The choices and
+their means over windows, in the words of every JSON the system writes, are
+`empire.eval.predictions`'s.
 """
 
 from __future__ import annotations
@@ -23,7 +25,17 @@ from __future__ import annotations
 import numpy as np
 
 METRICS = ("mpjpe", "wrist", "finger_relative", "fde")
-CHOICES = ("best_of_k", "deployable", "sample_mean")
+
+
+def scored_pairs(valid: np.ndarray) -> np.ndarray:
+    """The future (frame, hand) pairs a window is scored on, from its validity (..., 61, 2)
+    (frame 0 = the observation) -> (..., 60, 2): the hand tracked in that frame and in the frame
+    before (the observation, for the first). The public scorer's mask: its ground-truth actions
+    are steps from the frame before, valid where both ends are tracked (REFERENCE.md, "What the
+    public scorer counts"). Every score of the system (the evaluation's metrics.json, Stage II's
+    eval.json) counts these pairs."""
+    valid = np.asarray(valid, bool)
+    return valid[..., 1:, :] & valid[..., :-1, :]
 
 
 def sample_errors(pred: np.ndarray, truth: np.ndarray, valid: np.ndarray) -> dict[str, np.ndarray]:
@@ -62,37 +74,6 @@ def medoid(pred: np.ndarray) -> int:
 def oracle_index(errors: dict[str, np.ndarray]) -> int:
     """The best-of-K sample: the lowest MPJPE against the ground truth."""
     return int(np.nanargmin(errors["mpjpe"])) if np.isfinite(errors["mpjpe"]).any() else 0
-
-
-def window_scores(pred: np.ndarray, truth: np.ndarray, valid: np.ndarray, deployable: int | None = None
-                  ) -> dict[str, dict[str, float]]:
-    """One window's errors: best-of-K (oracle), the deployable sample (the medoid unless given),
-    and the mean over samples."""
-    errors = sample_errors(pred, truth, valid)
-    best = oracle_index(errors)
-    chosen = medoid(pred) if deployable is None else int(deployable)
-    return {"best_of_k": {m: float(errors[m][best]) for m in METRICS},
-            "deployable": {m: float(errors[m][chosen]) for m in METRICS},
-            "sample_mean": {m: float(np.mean(errors[m])) for m in METRICS}}
-
-
-def mean_scores(rows: list[dict]) -> dict:
-    """The mean over windows of `window_scores` results (windows without a valid pair left out)."""
-    out = {}
-    for choice in CHOICES:
-        values = {m: [r[choice][m] for r in rows if np.isfinite(r[choice][m])] for m in METRICS}
-        out[choice] = {m: float(np.mean(v)) if v else None for m, v in values.items()}
-    out["windows"] = sum(1 for r in rows if np.isfinite(r["best_of_k"]["mpjpe"]))
-    out["windows_without_valid_frames"] = len(rows) - out["windows"]
-    return out
-
-
-def aggregate(scores: list[dict], tasks: list[str]) -> dict:
-    """Mean over windows of `window_scores` results, overall and per task."""
-    by_task: dict[str, list[dict]] = {}
-    for score, task in zip(scores, tasks):
-        by_task.setdefault(task, []).append(score)
-    return {"all": mean_scores(scores), "per_task": {t: mean_scores(rows) for t, rows in sorted(by_task.items())}}
 
 
 def constant_pose_baseline(current_joints: np.ndarray, horizon: int = 60) -> np.ndarray:

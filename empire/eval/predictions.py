@@ -4,6 +4,13 @@ One schema for the writer (`EvaluateStage`) and the reader (`load_predictions`):
 oracle sample's and the deployable sample's joints, the ground truth, validity and the per-sample
 errors of all K samples, so that every number of metrics.json is recomputed from this table alone
 (`score_predictions`).
+
+The system's one scoring: `window_record` (K samples -> errors on the scored pairs, the oracle
+and deployable choices), `per_window` and `score_windows` (means over windows, overall and per
+task). The evaluation job and Stage II's held-out eval.json both score through them, and every
+JSON they write uses `summarise`'s words: `mpjpe_mm`, `wrist_mpjpe_mm`,
+`finger_relative_mpjpe_mm`, `fde_mm` for the best-of-K (oracle) choice at the top level, the
+same under `deployable`, `sample_mean`, `constant_pose` and `against_arkit`.
 """
 
 from __future__ import annotations
@@ -14,7 +21,7 @@ from typing import Iterator
 import numpy as np
 import pyarrow as pa
 
-from empire.eval.motion import METRICS, constant_pose_baseline, sample_errors
+from empire.eval.motion import METRICS, constant_pose_baseline, oracle_index, sample_errors, scored_pairs
 
 PREDICTIONS_VERSION = 1
 HORIZON = 60
@@ -43,10 +50,11 @@ STAGES = ("preprocess", "depth", "plan", "actor", "joints")  # empire.inference.
 
 def window_record(row: dict, plan: str, closed: bool, joints: np.ndarray, deployable: int,
                   stage_seconds: list[float]) -> dict:
-    """One window's prediction record from its K sampled joint trajectories (K, 60, 2, 21, 3)."""
+    """One window's prediction record from its K sampled joint trajectories (K, 60, 2, 21, 3):
+    every sample's errors on the scored pairs and the best-of-K (oracle) choice among them."""
     truth, valid = np.asarray(row["joints"])[1:], np.asarray(row["valid"])[1:]
-    errors = sample_errors(joints, truth, valid)
-    oracle = int(np.nanargmin(errors["mpjpe"])) if np.isfinite(errors["mpjpe"]).any() else 0
+    errors = sample_errors(joints, truth, scored_pairs(row["valid"]))
+    oracle = oracle_index(errors)
     return {"window_id": row["window_id"], "task": row.get("task", ""), "split": row.get("split", ""), "plan": plan,
             "closed": bool(closed), "pred_joints": joints[oracle], "deployable_joints": joints[deployable],
             "gt_joints": truth, "arkit_joints": np.asarray(row["arkit_joints"])[1:],
@@ -102,15 +110,22 @@ def _mean(values: list[float]) -> float | None:
     return float(np.mean(finite)) if finite else None
 
 
+def scored(row: dict) -> np.ndarray:
+    """(60, 2) the pairs a prediction row is scored on (`empire.eval.motion.scored_pairs` of its
+    validity at the observation and in the future)."""
+    return scored_pairs(np.concatenate([row["current_valid"][None], row["valid"]]))
+
+
 def per_window(row: dict) -> dict[str, dict[str, float]]:
     """A prediction row's errors: oracle and deployable from their joints (as the writer chose
     them), the sample mean from the per-sample errors, and the constant pose."""
-    oracle = sample_errors(row["pred_joints"][None], row["gt_joints"], row["valid"])
-    deployable = sample_errors(row["deployable_joints"][None], row["gt_joints"], row["valid"])
-    still_valid = row["valid"] & row["current_valid"][None]  # a hand not tracked now has no pose to hold
+    pairs = scored(row)
+    oracle = sample_errors(row["pred_joints"][None], row["gt_joints"], pairs)
+    deployable = sample_errors(row["deployable_joints"][None], row["gt_joints"], pairs)
+    still_pairs = pairs & row["current_valid"][None]  # a hand not tracked now has no pose to hold
     still = sample_errors(constant_pose_baseline(row["current_joints"], len(row["gt_joints"])), row["gt_joints"],
-                          still_valid)
-    arkit = {name: sample_errors(row[key][None], row["arkit_joints"], row["valid"])
+                          still_pairs)
+    arkit = {name: sample_errors(row[key][None], row["arkit_joints"], pairs)
              for name, key in (("oracle", "pred_joints"), ("deployable", "deployable_joints"))}
     return {"oracle": {m: float(oracle[m][0]) for m in METRICS},
             "deployable": {m: float(deployable[m][0]) for m in METRICS},
@@ -134,15 +149,24 @@ def summarise(scores: list[dict]) -> dict:
     return out
 
 
-def score_predictions(rows: list[dict]) -> dict:
-    """metrics.json's scores and the per-task table from prediction rows alone."""
+def score_windows(rows: list[dict]) -> dict:
+    """The scores of prediction rows (records of `window_record`, or rows of the table) in
+    metrics.json's words: `summarise` over all windows, and per task (`per_task`). The one
+    scoring of the system: the evaluation's metrics.json and Stage II's held-out eval.json."""
     scores = [per_window(r) for r in rows]
     by_task: dict[str, list[dict]] = {}
     for row, score in zip(rows, scores):
         by_task.setdefault(row["task"], []).append(score)
+    return {**summarise(scores), "per_task": {t: summarise(s) for t, s in sorted(by_task.items())}}
+
+
+def score_predictions(rows: list[dict]) -> dict:
+    """metrics.json's scores and the per-task table from prediction rows alone."""
     seconds = {stage: _mean([r["stage_seconds"][stage] for r in rows]) for stage in STAGES}
-    return {**summarise(scores), "s_per_window": sum(v or 0.0 for v in seconds.values()),
-            "seconds_per_window": seconds, "per_task": {t: summarise(s) for t, s in sorted(by_task.items())}}
+    scores = score_windows(rows)
+    per_task = scores.pop("per_task")
+    return {**scores, "s_per_window": sum(v or 0.0 for v in seconds.values()), "seconds_per_window": seconds,
+            "per_task": per_task}
 
 
 def anchor_wrists(joints: np.ndarray, truth: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -159,10 +183,11 @@ def anchor_wrists(joints: np.ndarray, truth: np.ndarray, valid: np.ndarray) -> n
 
 
 def horizon_errors(rows: list[dict], which: str = "deployable_joints") -> np.ndarray:
-    """(60,) mean MPJPE (mm) at each future frame over windows and valid hands."""
+    """(60,) mean MPJPE (mm) at each future frame over windows and their scored hands."""
     total, count = np.zeros(HORIZON), np.zeros(HORIZON)
     for row in rows:
         d = np.linalg.norm(row[which] - row["gt_joints"], axis=-1).mean(-1) * 1000  # (60, 2)
-        total += (d * row["valid"]).sum(-1)
-        count += row["valid"].sum(-1)
+        pairs = scored(row)
+        total += (d * pairs).sum(-1)
+        count += pairs.sum(-1)
     return np.where(count > 0, total / np.maximum(count, 1), np.nan)

@@ -17,8 +17,9 @@ the frozen Stage-I planner's plan-span hidden states (paper, Stage II):
   from the base checkpoint: VITRA's row), and the actor's depth cross-attention (Table 4).
 
 Its parts: the joined window + plan rows, the batch (representation, normalisation, masks,
-condition), L_act, the held-out flow loss, the actor bundle and eval.json (K-sample MPJPE on
-held-out windows beside the constant pose and the null condition).
+condition), L_act, the held-out flow loss, the actor bundle and eval.json (the evaluation's
+scores of K samples on held-out windows: sampled by `empire.inference.Acting`, scored by
+`empire.eval.predictions`, with the plan and with the null condition).
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from empire.config import config_to_dict
 from empire.data.parts import source_of
 from empire.data.plan_cache import plan_files, read_plan_files
 from empire.data.schema import decode_row
-from empire.eval.motion import aggregate, constant_pose_baseline, window_scores
+from empire.eval.predictions import STAGES, score_windows, window_record
 from empire.hands.representation import mirror_states
 from empire.hands.state import load_two_hands
 from empire.images import as_rgb
@@ -49,9 +50,10 @@ from empire.train.engine import Task, WorkerContext, parameter_groups
 
 WINDOW_COLUMNS = ["window_id", "split", "task", "image_jpeg", "fov", "depth_features", "depth_shape", "caption",
                   "plan", "states", "valid"]
-EVAL_COLUMNS = WINDOW_COLUMNS + ["joints"]
+EVAL_COLUMNS = WINDOW_COLUMNS + ["joints", "arkit_joints"]  # what the evaluation's predictions record holds
 # Plan-cache columns as they appear in a joined row (the window's own `plan` is the annotated one).
-PLAN_FIELDS = {"plan": "predicted_plan", "token_ids": "plan_token_ids", "hidden": "hidden", "hidden_dim": "hidden_dim"}
+PLAN_FIELDS = {"plan": "predicted_plan", "token_ids": "plan_token_ids", "closed": "plan_closed", "hidden": "hidden",
+               "hidden_dim": "hidden_dim"}
 
 
 # --------------------------------------------------------------------------- windows joined with plans
@@ -303,21 +305,23 @@ class Stage2Task(Task):
         ids = None if self.stage.condition == "prefix" else [t.to(self.device) for t in self.plan_ids(rows)]
         return batch, ids
 
-    def condition(self, rows: list[dict], randomize: bool = False):
-        """H (B, L, d) and its validity (B, L): cached, or computed by the planner without gradient
+    def condition_spans(self, rows: list[dict], randomize: bool = False) -> list:
+        """H per window, (L_i, d): cached, or computed by the planner without gradient
         (`randomize`: a random caption template per row, as the public code's Stage II draws in
         training; held-out batches take the first, as inference does)."""
         import torch
 
         if self.cached_hidden:
-            spans = [torch.from_numpy(np.asarray(r["hidden"], np.float32).reshape(-1, int(r["hidden_dim"])))
-                     for r in rows]
-        else:
-            with torch.no_grad():
-                batch, ids = self.planner_inputs(rows, randomize=randomize)
-                batch.pop("plan_ids", None), batch.pop("plan_lengths", None)
-                spans = self.planner.encode_prefix(batch) if ids is None else self.planner.encode_plan(batch, ids)
-        return self.actor_inputs.condition(spans, self.plan_dim)
+            return [torch.from_numpy(np.asarray(r["hidden"], np.float32).reshape(-1, int(r["hidden_dim"])))
+                    for r in rows]
+        with torch.no_grad():
+            batch, ids = self.planner_inputs(rows, randomize=randomize)
+            batch.pop("plan_ids", None), batch.pop("plan_lengths", None)
+            return self.planner.encode_prefix(batch) if ids is None else self.planner.encode_plan(batch, ids)
+
+    def condition(self, rows: list[dict], randomize: bool = False):
+        """H (B, L, d) and its validity (B, L)."""
+        return self.actor_inputs.condition(self.condition_spans(rows, randomize), self.plan_dim)
 
     def batch(self, rows: list[dict], ctx: WorkerContext | None = None, train: bool = True) -> dict:
         import torch
@@ -416,46 +420,40 @@ class Stage2Task(Task):
         return result
 
     def motion_scores(self, actor, rows: list[dict]) -> dict:
-        """MPJPE (mm) of K samples per held-out window against the MANO joints of the dataset's
-        states: best-of-K (oracle), the medoid (deployable, no ground truth), the sample mean;
-        the constant pose; and the same actor sampled with the null condition."""
-        import torch
+        """The evaluation's scores of the held-out windows, by the evaluation's own code: K samples
+        per window drawn by the inference object (`empire.inference.Acting`: each window's noise
+        from its own seed, `eval.seed`, so the same windows score as the evaluation job scores
+        them), conditioned on H as training sees it (the cached or re-encoded plan), then scored
+        by `empire.eval.predictions` (metrics.json's words and frames); and the same samples'
+        noise with the null condition."""
+        from empire.inference import Acting, window_seed
 
         hands = load_two_hands(self.mano_dir, self.cfg.hands.num_pca_comps)
-        k, sampling = self.cfg.eval.num_samples, self.cfg.eval  # the evaluation protocol's K, steps, guidance
-        scores = {"plan": [], "null_condition": [], "constant_pose": []}
-        generator = torch.Generator(device=self.device).manual_seed(self.cfg.train.seed)
-        for start in range(0, len(rows), 16):
-            chunk = rows[start:start + 16]
-            batch = self.batch(chunk, train=False)
-            for kind in ("plan", "null_condition"):
-                z = actor.sample(batch["state"], batch["state_mask"], batch["plan_hidden"], batch["plan_mask"],
-                                 num_samples=k, steps=sampling.euler_steps, cfg_scale=sampling.cfg_scale,
-                                 generator=generator, null=kind == "null_condition", depth=batch.get("depth"))
-                joints = self.joints(hands, z, chunk)  # (B, K, 60, 2, 21, 3)
-                for row, pred in zip(chunk, joints):
-                    scores[kind].append(window_scores(pred, row["joints"][1:], scored(row)))
-            for row in chunk:
-                still = constant_pose_baseline(row["joints"][0], len(row["joints"]) - 1)
-                scores["constant_pose"].append(window_scores(still, row["joints"][1:], scored(row)))
-        tasks = [r["task"] for r in rows]
-        return {"k": k, "euler_steps": sampling.euler_steps, "cfg_scale": sampling.cfg_scale, "unit": "mm",
-                **{kind: aggregate(s, tasks) for kind, s in scores.items()},
-                "choices": "best_of_k = oracle (lowest MPJPE against ground truth); deployable = the medoid; "
-                           "sample_mean = the mean error of the K samples",
-                "frames": "future frames of each hand tracked then and at the observation (the constant pose "
-                          "of a hand not tracked now is undefined), the same for every row"}
+        acting = Acting(actor, self.normaliser, hands, self.device)
+        protocol = self.cfg.eval  # the evaluation protocol's K, steps, guidance and seed
+        records: dict[str, list[dict]] = {"plan": [], "null_condition": []}
+        for start in range(0, len(rows), max(1, protocol.batch_size)):
+            chunk = rows[start:start + max(1, protocol.batch_size)]
+            spans = self.condition_spans(chunk)
+            seeds = [window_seed(protocol.seed, r["window_id"]) for r in chunk]
+            for kind, out in records.items():
+                _, joints, deployable = acting(chunk, spans, protocol.num_samples, protocol.euler_steps,
+                                               protocol.cfg_scale, seeds, null=kind == "null_condition")
+                out += [window_record(row, *self.plan_of(row), joints[i], int(deployable[i]), [0.0] * len(STAGES))
+                        for i, row in enumerate(chunk)]
+        return {"k": protocol.num_samples, "euler_steps": protocol.euler_steps, "cfg_scale": protocol.cfg_scale,
+                "seed": protocol.seed, "plan": score_windows(records["plan"]),
+                "null_condition": score_windows(records["null_condition"]),
+                "choices": "as in the evaluation's metrics.json (docs/EVALUATION.md): top level = best-of-K, the "
+                           "oracle; deployable = the medoid; sample_mean; constant_pose; against_arkit",
+                "frames": "future frames of each hand tracked then and in the frame before "
+                          "(empire.eval.motion.scored_pairs)"}
 
-    def joints(self, hands, z, rows: list[dict]) -> np.ndarray:
-        """Normalised samples (B, K, 60, 2d) -> 21 joints per hand (B, K, 60, 2, 21, 3), metres."""
-
-        s0 = np.stack([r["states"][0] for r in rows])
-        v0 = np.stack([r["valid"][0] for r in rows])
-        return self.actor_inputs.trajectories(z, s0, v0, hands)[1]
-
-
-def scored(row: dict) -> np.ndarray:
-    """(60, 2) the (frame, hand) pairs eval.json scores: tracked in that frame and at the observation."""
-    return row["valid"][1:] & row["valid"][:1]
-
-
+    def plan_of(self, row: dict) -> tuple[str, bool]:
+        """The plan that conditions a held-out window and whether it closed, as the evaluation's
+        predictions record them."""
+        if self.stage.condition == "prefix":
+            return "", False
+        if self.stage.plan_source == "predicted":
+            return row["predicted_plan"], bool(row["plan_closed"])
+        return row["plan"], True  # an annotated plan is whole: empire.annotate validates its tag

@@ -1,0 +1,69 @@
+"""One scoring path: Stage II's held-out eval.json and the evaluation job's metrics.json score
+one trained actor on the same windows, K, steps, guidance and seeds through the same code
+(empire.inference.Acting, empire.eval.predictions), so they give the same numbers."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from conftest import REPO
+
+# Every held-out window (part1, cached by the plan cache fixture) scored by both; the frozen
+# planner re-encodes the cached plan (stage2.condition=reencode) in float32, as the evaluation's
+# planner computes H_plan while decoding it: a cached H_plan is float16, which moves the samples
+# by more than the numerics of two passes do.
+STAGE2_ARGS = ["--config", "tiny", "stage2.max_steps=6", "stage2.checkpoint_every_steps=6", "stage2.eval_every_steps=0",
+               "stage2.condition=reencode", "stage2.final_eval_windows=0", "data.test_splits=[part1]"]
+EVAL_ARGS = ["--config", "tiny", "eval.splits=[part1]"]
+BLOCKS = ("deployable", "sample_mean", "constant_pose")
+METRICS = ("mpjpe_mm", "wrist_mpjpe_mm", "finger_relative_mpjpe_mm", "fde_mm")
+
+
+def _run(*args: str) -> str:
+    done = subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=1200, cwd=REPO, check=False)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    return done.stdout
+
+
+def test_stage2_heldout_scores_are_the_evaluations(tmp_path, annotated_dataset, plan_cache, planner_bundle, mano_dir):
+    from empire.data.schema import load_windows
+
+    stage2_out, eval_out = tmp_path / "stage2", tmp_path / "evaluation"
+    _run(str(REPO / "jobs" / "stage2.py"), *STAGE2_ARGS, "--dataset", str(annotated_dataset), "--plans",
+         str(plan_cache), "--planner", str(planner_bundle), "--out", str(stage2_out), "--mano-dir", str(mano_dir))
+    _run(str(REPO / "jobs" / "evaluate.py"), *EVAL_ARGS, "--dataset", str(annotated_dataset), "--actor",
+         str(stage2_out / "actor"), "--mano-dir", str(mano_dir), "--out", str(eval_out))
+    held_out = json.loads((stage2_out / "eval.json").read_text())["motion"]
+    metrics = json.loads((eval_out / "metrics.json").read_text())
+    plan = held_out["plan"]
+    print(f"\nStage II eval.json vs metrics.json, MPJPE mm: best-of-K {plan['mpjpe_mm']!r} vs {metrics['mpjpe_mm']!r}, "
+          f"deployable {plan['deployable']['mpjpe_mm']!r} vs {metrics['deployable']['mpjpe_mm']!r}, "
+          f"sample mean {plan['sample_mean']['mpjpe_mm']!r} vs {metrics['sample_mean']['mpjpe_mm']!r}, "
+          f"constant pose {plan['constant_pose']['mpjpe_mm']!r} vs {metrics['constant_pose']['mpjpe_mm']!r}")
+
+    # The same windows, protocol and seeds.
+    windows = list(load_windows(annotated_dataset, split="part1", columns=["window_id", "task"]))
+    assert plan["num_windows"] == metrics["num_windows"] == len(windows) and not metrics["quarantined"]
+    assert plan["windows_without_valid_frames"] == metrics["windows_without_valid_frames"]
+    assert [held_out[k] for k in ("k", "euler_steps", "cfg_scale", "seed")] == \
+        [metrics[k] for k in ("k", "euler_steps", "cfg_scale", "seed")]
+    # The constant pose depends on the windows and the frames scored only (the means' order aside).
+    for metric in METRICS:
+        assert plan["constant_pose"][metric] == pytest.approx(metrics["constant_pose"][metric], rel=1e-12), metric
+    # The actor's samples: equal up to the float32 numerics of H_plan re-encoded vs kept while decoding.
+    for metric in METRICS:
+        assert plan[metric] == pytest.approx(metrics[metric], rel=1e-4), metric
+        for block in BLOCKS:
+            assert plan[block][metric] == pytest.approx(metrics[block][metric], rel=1e-4), (block, metric)
+        for choice in ("oracle", "deployable"):
+            assert plan["against_arkit"][choice][metric] == \
+                pytest.approx(metrics["against_arkit"][choice][metric], rel=1e-4), (choice, metric)
+    assert set(plan["per_task"]) == set(metrics["per_task"]) == {w["task"] for w in windows}
+    for task, scores in plan["per_task"].items():
+        assert scores["num_windows"] == metrics["per_task"][task]["num_windows"]
+        assert scores["deployable"]["mpjpe_mm"] == pytest.approx(metrics["per_task"][task]["deployable"]["mpjpe_mm"],
+                                                                 rel=1e-4), task
+    # Sampled at all: the null condition (the same noise without the plan) differs.
+    assert held_out["null_condition"]["deployable"]["mpjpe_mm"] != plan["deployable"]["mpjpe_mm"]
