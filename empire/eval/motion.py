@@ -31,8 +31,9 @@ def scored_pairs(valid: np.ndarray) -> np.ndarray:
     """The future (frame, hand) pairs a window is scored on, from its validity (..., 61, 2)
     (frame 0 = the observation) -> (..., 60, 2): the hand tracked in that frame and in the frame
     before (the observation, for the first). The public scorer's mask: its ground-truth actions
-    are steps from the frame before, valid where both ends are tracked (REFERENCE.md, "What the
-    public scorer counts"). Every score of the system (the evaluation's metrics.json, Stage II's
+    are steps from the frame before, valid where both ends are tracked (the released
+    human_dataset.py's `kept & kept_next`, scored by egodex_eval_utils.sample_joint_errors;
+    docs/EVALUATION.md). Every score of the system (the evaluation's metrics.json, Stage II's
     eval.json) counts these pairs."""
     valid = np.asarray(valid, bool)
     return valid[..., 1:, :] & valid[..., :-1, :]
