@@ -52,18 +52,19 @@ def test_stage2_heldout_scores_are_the_evaluations(tmp_path, annotated_dataset, 
     # The constant pose depends on the windows and the frames scored only (the means' order aside).
     for metric in METRICS:
         assert plan["constant_pose"][metric] == pytest.approx(metrics["constant_pose"][metric], rel=1e-12), metric
-    # The actor's samples: equal up to the float32 numerics of H_plan re-encoded vs kept while decoding.
+    # The actor's samples: equal up to the float32 numerics of H_plan re-encoded vs kept while decoding
+    # (measured: ~1e-10 relative).
     for metric in METRICS:
-        assert plan[metric] == pytest.approx(metrics[metric], rel=1e-4), metric
+        assert plan[metric] == pytest.approx(metrics[metric], rel=1e-6), metric
         for block in BLOCKS:
-            assert plan[block][metric] == pytest.approx(metrics[block][metric], rel=1e-4), (block, metric)
+            assert plan[block][metric] == pytest.approx(metrics[block][metric], rel=1e-6), (block, metric)
         for choice in ("oracle", "deployable"):
             assert plan["against_arkit"][choice][metric] == \
-                pytest.approx(metrics["against_arkit"][choice][metric], rel=1e-4), (choice, metric)
+                pytest.approx(metrics["against_arkit"][choice][metric], rel=1e-6), (choice, metric)
     assert set(plan["per_task"]) == set(metrics["per_task"]) == {w["task"] for w in windows}
     for task, scores in plan["per_task"].items():
         assert scores["num_windows"] == metrics["per_task"][task]["num_windows"]
         assert scores["deployable"]["mpjpe_mm"] == pytest.approx(metrics["per_task"][task]["deployable"]["mpjpe_mm"],
-                                                                 rel=1e-4), task
+                                                                 rel=1e-6), task
     # Sampled at all: the null condition (the same noise without the plan) differs.
     assert held_out["null_condition"]["deployable"]["mpjpe_mm"] != plan["deployable"]["mpjpe_mm"]
