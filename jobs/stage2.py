@@ -20,7 +20,8 @@ counted and named in OUT/coverage.json), and that the options fit together. Writ
   actor/                    the actor bundle (docs/CHECKPOINTS.md), loadable with nothing else
   planner/                  with stage2.planner=trainable: the planner trained with the actor
   eval.json                 held-out flow loss (untrained, trained, null condition) and, with
-                            --mano-dir, K-sample MPJPE beside the constant pose and the null condition
+                            --mano-dir, the evaluation's scores of K samples (metrics.json's words:
+                            empire.eval.predictions), with the plan and with the null condition
   config.yaml, mlflow_run.json
 A rerun with the same --out resumes from the newest checkpoint; a finished run is not trained again.
 """
@@ -40,6 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 from empire.cli import job_config, job_parser, start_ray  # noqa: E402
 from empire.cluster import DATA_STREAM_CPUS, preflight  # noqa: E402
 from empire.config import save_config  # noqa: E402
+from empire.data.statistics import NormalisationStatistics  # noqa: E402
 from empire.errors import Checks, UserError, user_errors  # noqa: E402
 from empire.storage import RunFolder, Store, as_store, local_copy, location, num_rows  # noqa: E402
 from empire.models.bundle import planner_fingerprint  # noqa: E402
@@ -47,7 +49,7 @@ from empire.hands.representation import representation  # noqa: E402
 from empire.models.planner import check_base, text_width  # noqa: E402
 from empire.standins.planner import base_checkpoint  # noqa: E402
 from empire.provenance import config_with_assets, dataset_provenance, mano_asset  # noqa: E402
-from empire.tracking import mlflow_run  # noqa: E402
+from empire.tracking import flatten, mlflow_run  # noqa: E402
 from empire.train.engine import fit  # noqa: E402
 from empire.train.stage2 import (  # noqa: E402
     WINDOW_COLUMNS,
@@ -176,8 +178,8 @@ def stage2(cfg, dataset: Store | Path | str, planner: Path | str | None, out: Pa
 
     rep = representation(cfg.actor.representation)
     stats_file = out / "statistics.json"
-    statistics = json.loads(stats_file.read_text()) if stats_file.exists() else None
-    fresh_statistics = statistics is None or statistics.get("representation") != rep.name
+    statistics = NormalisationStatistics.read(stats_file) if stats_file.exists() else None
+    fresh_statistics = statistics is None or statistics.representation != rep.name
     if fresh_statistics and not checks.failed:
         statistics = rep.statistics(statistics_batches(pairs))
 
@@ -208,7 +210,7 @@ def stage2(cfg, dataset: Store | Path | str, planner: Path | str | None, out: Pa
         (out / "coverage.json").write_text(json.dumps(coverage, indent=2))
     save_config(cfg, out / "config.yaml")
     if fresh_statistics:
-        stats_file.write_text(json.dumps(statistics, indent=2))
+        stats_file.write_text(json.dumps(statistics.to_json(), indent=2))
 
     train_ds = ray.data.from_items(pairs, override_num_blocks=len(pairs)).map_batches(
         join_batch, fn_kwargs={"columns": WINDOW_COLUMNS, "with_hidden": cached_hidden}, batch_size=1,
@@ -231,13 +233,12 @@ def stage2(cfg, dataset: Store | Path | str, planner: Path | str | None, out: Pa
 
 
 def flat_metrics(evaluation: dict) -> dict[str, float]:
-    """eval.json's numbers as MLflow metrics (eval.flow_loss.trained, eval.motion.plan.deployable.mpjpe, ...)."""
+    """eval.json's numbers as MLflow metrics (eval.flow_loss.trained, eval.motion.plan.deployable.mpjpe_mm, ...)."""
     metrics = {f"eval.flow_loss.{k}": v for k, v in evaluation.get("flow_loss", {}).items()}
-    for kind, result in evaluation.get("motion", {}).items():
-        if isinstance(result, dict) and "all" in result:
-            for choice, values in result["all"].items():
-                if isinstance(values, dict):
-                    metrics.update({f"eval.motion.{kind}.{choice}.{m}": v for m, v in values.items() if v is not None})
+    for kind in ("plan", "null_condition"):  # the evaluation's blocks (metrics.json's words), per-task left out
+        scores = {k: v for k, v in evaluation.get("motion", {}).get(kind, {}).items() if k != "per_task"}
+        metrics.update({f"eval.motion.{kind}.{k}": v for k, v in flatten(scores).items()
+                        if isinstance(v, (int, float)) and not isinstance(v, bool)})
     return metrics
 
 
@@ -250,10 +251,10 @@ def summary_line(evaluation: dict) -> str:
             f"with the null condition)")
     motion = evaluation.get("motion")
     if motion:
-        a = {k: motion[k]["all"] for k in ("plan", "null_condition", "constant_pose")}
-        line += (f"; MPJPE mm: medoid of K={motion['k']} {a['plan']['deployable']['mpjpe']:.1f}, best-of-K (oracle) "
-                 f"{a['plan']['best_of_k']['mpjpe']:.1f}, null condition medoid {a['null_condition']['deployable']['mpjpe']:.1f}, "
-                 f"constant pose {a['constant_pose']['best_of_k']['mpjpe']:.1f}")
+        plan, null = motion["plan"], motion["null_condition"]
+        line += (f"; MPJPE mm: medoid of K={motion['k']} {plan['deployable']['mpjpe_mm']:.1f}, best-of-K (oracle) "
+                 f"{plan['mpjpe_mm']:.1f}, null condition medoid {null['deployable']['mpjpe_mm']:.1f}, "
+                 f"constant pose {plan['constant_pose']['mpjpe_mm']:.1f}")
     return line
 
 
