@@ -41,9 +41,11 @@ def job_config(args: argparse.Namespace, extra: list[str] | None = None) -> Empi
     """Logging set up, then the resolved config of `--config` with the overrides (and `extra`);
     refused (UserError) when a path would be lost to a Ray job's working directory (`check_paths`)."""
     logging.basicConfig(level=logging.INFO, format=LOG_FORMAT)
-    cfg = load_config(args.config, [*args.overrides, *(extra or [])])
+    overrides = [*args.overrides, *(extra or [])]
+    cfg = load_config(args.config, overrides)
     check_paths(args, cfg)
-    return cfg
+    absolute = absolute_paths(args, cfg)
+    return load_config(args.config, [*overrides, *absolute]) if absolute else cfg
 
 
 # --------------------------------------------------------------------------- paths under `ray job submit`
@@ -104,6 +106,27 @@ def check_paths(args: argparse.Namespace, cfg: EmpireConfig | None = None) -> No
                         f"when the job ends and an input is not found: pass absolute paths on storage every node "
                         f"sees (e.g. \"$PWD/{Path(relative[0].split()[-1].split('=')[-1])}\" from the submitting "
                         f"shell) or URIs (s3://bucket/prefix)")
+
+
+def absolute_paths(args: argparse.Namespace, cfg: EmpireConfig | None = None) -> list[str]:
+    """Outside a Ray job's working directory, every relative path among the job's arguments is
+    made absolute in place (against the directory the command ran in), and the overrides that
+    make the config's relative path fields absolute are returned: the job's Ray workers run in
+    another working directory (that of the cluster they were started by, when the job joins one
+    through RAY_ADDRESS), where `runs/demo/mano` names nothing."""
+    if ray_job_working_dir() is not None:
+        return []  # refused by check_paths instead
+    for dest in (*PATH_ARGUMENTS, *MODEL_ARGUMENTS):
+        value = getattr(args, dest, None)
+        if value is not None and _is_relative_path(str(value), dest in MODEL_ARGUMENTS):
+            setattr(args, dest, type(value)(os.path.abspath(os.path.expanduser(str(value)))))
+    fixes = []
+    for name in (*PATH_FIELDS, *MODEL_FIELDS) if cfg is not None else ():
+        section, field = name.split(".")
+        value = str(getattr(getattr(cfg, section), field))
+        if _is_relative_path(value, name in MODEL_FIELDS):
+            fixes.append(f"{name}={os.path.abspath(os.path.expanduser(value))}")
+    return fixes
 
 
 def start_ray(log_to_driver: bool = False, progress_bars: bool = False) -> None:

@@ -124,13 +124,14 @@ def test_an_actor_bundle_of_stage2_has_a_card_with_its_eval_json(tmp_path, plann
     assert facts["architecture"]["parameters"] == sum(p.numel() for p in module.actor.parameters())
     # The numbers are eval.json's, in the front matter and in the prose.
     assert facts["eval"]["flow_loss"] == evaluation["flow_loss"]
-    assert facts["eval"]["motion"]["plan"] == evaluation["motion"]["plan"]["all"]
+    assert facts["eval"]["motion"]["plan"] == evaluation["motion"]["plan"]  # metrics.json's layout
     metrics = {m["name"]: m["value"] for m in front["model-index"][0]["results"][0]["metrics"]}
-    plan = evaluation["motion"]["plan"]["all"]
-    assert metrics["deployable mpjpe (mm)"] == plan["deployable"]["mpjpe"]
-    assert metrics["best_of_k mpjpe (mm)"] == plan["best_of_k"]["mpjpe"]
+    plan = evaluation["motion"]["plan"]
+    assert metrics["deployable mpjpe_mm (mm)"] == plan["deployable"]["mpjpe_mm"]
+    assert metrics["best-of-K mpjpe_mm (mm)"] == plan["mpjpe_mm"]  # the top level: the oracle
     assert metrics["held-out flow loss (trained)"] == evaluation["flow_loss"]["trained"]
-    assert f"| with the plan | deployable | {plan['deployable']['mpjpe']:.1f} |" in body
+    assert f"| with the plan | deployable | {plan['deployable']['mpjpe_mm']:.1f} |" in body
+    assert f"| constant pose | - | {plan['constant_pose']['mpjpe_mm']:.1f} |" in body
     # The folder still loads as before.
     actor, normaliser = load_actor(task.bundle_path())
     assert normaliser.per_hand == 51 and (task.bundle_path() / CARD).exists()

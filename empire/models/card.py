@@ -207,6 +207,16 @@ def _parameters(bundle: Path) -> int | None:
     return total
 
 
+# The held-out scores' choices and metrics, in the words of eval.json's `motion` (the evaluation's
+# metrics.json layout: the top level is the best-of-K oracle, `deployable` and `sample_mean` beside it).
+CHOICES = ("deployable", "best-of-K", "sample mean")
+MOTION_METRICS = ("mpjpe_mm", "wrist_mpjpe_mm", "finger_relative_mpjpe_mm", "fde_mm")
+
+
+def _choice(block: dict, choice: str) -> dict:
+    return {"deployable": block.get("deployable", {}), "sample mean": block.get("sample_mean", {})}.get(choice, block)
+
+
 def _actor(bundle: Path, meta: dict, statistics: dict, evaluation: dict) -> tuple[dict, str]:
     cfg, config = meta.get("actor", {}), meta.get("config") or {}
     protocol = config.get("eval", {})
@@ -231,14 +241,12 @@ def _actor(bundle: Path, meta: dict, statistics: dict, evaluation: dict) -> tupl
     results = []
     if evaluation:
         facts["eval"] = {"windows": evaluation.get("windows"), "flow_loss": evaluation.get("flow_loss", {}),
-                         **({"motion": {kind: motion[kind]["all"] for kind in ("plan", "null_condition", "constant_pose")
-                                        if kind in motion},
-                             "k": motion.get("k"), "euler_steps": motion.get("euler_steps"),
-                             "cfg_scale": motion.get("cfg_scale"), "unit": motion.get("unit")} if motion else {})}
-        plan = motion.get("plan", {}).get("all", {})
-        metrics = [(f"{choice} {m} (mm)", m, plan.get(choice, {}).get(m))
-                   for choice in ("deployable", "best_of_k", "sample_mean") for m in ("mpjpe", "wrist", "fde",
-                                                                                    "finger_relative")]
+                         **({"motion": {kind: motion[kind] for kind in ("plan", "null_condition") if kind in motion},
+                             **{k: motion.get(k) for k in ("k", "euler_steps", "cfg_scale", "seed")}}
+                            if motion else {})}
+        plan = motion.get("plan", {})  # metrics.json's layout (docs/EVALUATION.md): top level = best-of-K
+        metrics = [(f"{choice} {m} (mm)", m, _choice(plan, choice).get(m))
+                   for choice in CHOICES for m in MOTION_METRICS]
         metrics += [(f"held-out flow loss ({k})", "flow_loss", v) for k, v in evaluation.get("flow_loss", {}).items()]
         results.append(_result("hand-motion-forecasting", _held_out_name(trained), metrics))
     condition = {"prefix": "the planner's prefix hidden states (the caption-only baseline: no plan is decoded)"}.get(
@@ -302,18 +310,19 @@ def _actor_table(evaluation: dict) -> str:
     if not motion:
         return text + " No MPJPE (the job ran without a MANO folder)."
     rows = []
-    for kind, label in (("plan", "with the plan"), ("null_condition", "null condition"), ("constant_pose", "constant pose")):
-        block = motion.get(kind, {}).get("all")
+    for kind, label in (("plan", "with the plan"), ("null_condition", "null condition")):
+        block = motion.get(kind)
         if not block:
             continue
-        for choice in ("deployable", "best_of_k", "sample_mean"):
-            if kind == "constant_pose" and choice != "deployable":
-                continue  # one trajectory: every choice is the same
-            m = block.get(choice, {})
-            rows.append(f"| {label} | {'-' if kind == 'constant_pose' else choice} | "
-                        + " | ".join("-" if m.get(k) is None else f"{m[k]:.1f}" for k in ("mpjpe", "wrist",
-                                                                                          "finger_relative", "fde")) + " |")
+        for choice in CHOICES:
+            m = _choice(block, choice)
+            rows.append(f"| {label} | {choice} | "
+                        + " | ".join("-" if m.get(k) is None else f"{m[k]:.1f}" for k in MOTION_METRICS) + " |")
+    still = motion.get("plan", {}).get("constant_pose", {})
+    if still:  # one trajectory: every choice is the same
+        rows.append("| constant pose | - | " + " | ".join("-" if still.get(k) is None else f"{still[k]:.1f}"
+                                                          for k in MOTION_METRICS) + " |")
     return (text + f"\n\nMPJPE (mm) with K = {motion.get('k')} samples, {motion.get('euler_steps')} Euler steps, guidance "
-            f"{motion.get('cfg_scale')}: deployable = the medoid of the K (no ground truth), best_of_k = the sample "
-            f"closest to the ground truth (an oracle), sample_mean = the mean over the K.\n\n"
+            f"{motion.get('cfg_scale')}: deployable = the medoid of the K (no ground truth), best-of-K = the sample "
+            f"closest to the ground truth (an oracle), sample mean = the mean over the K.\n\n"
             "| condition | choice | MPJPE | wrist | finger-relative | FDE |\n|---|---|---|---|---|---|\n" + "\n".join(rows))
