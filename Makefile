@@ -6,14 +6,15 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test test-fast clean browser
 
-$(STAMP): pyproject.toml Makefile
+$(STAMP): pyproject.toml constraints.txt Makefile
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	# The CPU build of torch first (pinned; an unpinned torch pulls a multi-GB CUDA build).
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[test]'
+	# Every other package at the version the suite passed with (constraints.txt).
+	$(PY) -m pip install -q -c constraints.txt -e '.[test]'
 	# Depth Anything 3 (the paper's depth encoder) without its declared dependencies (pyproject.toml).
-	$(PY) -m pip install -q --no-deps depth-anything-3==0.1.1
+	$(PY) -m pip install -q --no-deps -c constraints.txt depth-anything-3==0.1.1
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -114,8 +114,9 @@ def _nodes() -> list[dict[str, float]]:
             import torch
 
             return [{"CPU": float(get_num_cpus()), "GPU": float(torch.cuda.device_count())}]
-        # Connected only to ask: the job connects again with its own options (log_to_driver).
-        ray.init(log_to_driver=False)
+        # Connected only to ask, quietly (a refusal stays one line): the job connects again with
+        # its own options (log_to_driver).
+        ray.init(log_to_driver=False, logging_level=logging.WARNING)
         try:
             return [n["Resources"] for n in ray.nodes() if n.get("Alive")]
         finally:
