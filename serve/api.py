@@ -49,15 +49,19 @@ class Admission:
     deadline_s: float = 20.0  # a request whose planner or actor has not started by then is dropped (503)
     retry_after_s: float = 1.0  # the Retry-After of every 503
     max_forecasts: int = 16  # forecasts in flight per ingress replica; one more gets 503 before its body is read
+    # openpi websocket connections open per ingress replica (serve.openpi): each holds one of the
+    # replica's max_ongoing_requests for as long as it is open, so they are bounded too.
+    max_connections: int = 8
 
     def __post_init__(self):
-        for name in ("deadline_s", "retry_after_s", "max_forecasts"):
+        for name in ("deadline_s", "retry_after_s", "max_forecasts", "max_connections"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or \
                     value < (0 if name == "retry_after_s" else 1e-9):
                 raise ValueError(f"serve config: args.admission.{name} must be a positive number, got {value!r}")
-        if not isinstance(self.max_forecasts, int):
-            raise ValueError(f"serve config: args.admission.max_forecasts must be an integer, got {self.max_forecasts!r}")
+        for name in ("max_forecasts", "max_connections"):
+            if not isinstance(getattr(self, name), int):
+                raise ValueError(f"serve config: args.admission.{name} must be an integer, got {getattr(self, name)!r}")
 
     @property
     def min_deadline_s(self) -> float:
@@ -185,8 +189,6 @@ def parse_hand_state(value) -> tuple[dict, np.ndarray]:
 
 def parse_forecast(body: bytes, limits: Limits, admission: Admission | None = None) -> tuple[dict, dict]:
     """A request body -> (the observation row, the options {num_samples, seed, arrays, deadline_s})."""
-    import cv2
-
     admission = admission or Admission()
     if len(body) > limits.max_body_bytes:
         raise ApiError(413, "body", f"is {len(body)} bytes, more than {limits.max_body_bytes}")
@@ -199,6 +201,13 @@ def parse_forecast(body: bytes, limits: Limits, admission: Admission | None = No
     unknown = sorted(set(request) - set(FIELDS))
     if unknown:
         raise ApiError(422, unknown[0], f"is not a field of /v1/forecast (fields: {', '.join(FIELDS)})")
+    return check_request(request, limits, admission, decode_image)
+
+
+def check_request(request: dict, limits: Limits, admission: Admission, image) -> tuple[dict, dict]:
+    """A request's fields -> (the observation row, the options): the checks both routes share
+    (the HTTP body and the openpi observation, `serve.openpi`); `image(value, limits)` turns the
+    `image` field into RGB uint8 (H, W, 3) (base64 JPEG/PNG here, an array over openpi)."""
     for required in ("image", "caption"):
         if required not in request:
             raise ApiError(422, required, "is required")
@@ -222,8 +231,10 @@ def parse_forecast(body: bytes, limits: Limits, admission: Admission | None = No
         raise ApiError(422, "deadline_s", f"must be a number of seconds from {low:g} to {high:g}")
     if ("intrinsics" in request) == ("fov_deg" in request):
         raise ApiError(422, "intrinsics", "give exactly one of `intrinsics` (3 x 3) and `fov_deg` ([horizontal, vertical])")
+    import cv2
+
     hands, valid = parse_hand_state(request.get("hand_state"))
-    rgb = decode_image(request["image"], limits)
+    rgb = image(request["image"], limits)
     height, width = rgb.shape[:2]
     if "intrinsics" in request:
         k3 = _numbers(request["intrinsics"], (3, 3), "intrinsics")
@@ -249,12 +260,16 @@ def parse_forecast(body: bytes, limits: Limits, admission: Admission | None = No
     return row, {"num_samples": k, "seed": seed, "arrays": arrays, "deadline_s": float(deadline)}
 
 
-def project(joints: np.ndarray, intrinsics: np.ndarray) -> list:
-    """(..., 3) camera-frame points -> pixel [u, v] lists, None for points not in front of the camera."""
+def pixels(joints: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
+    """(..., 3) camera-frame points -> (..., 2) pixel [u, v] (0.1 px), NaN for points not in front of the camera."""
     z = joints[..., 2]
     uv = np.einsum("ij,...j->...i", np.asarray(intrinsics)[:2, :3], joints) / np.where(z > 1e-6, z, 1.0)[..., None]
-    out = np.where((z > 1e-6)[..., None], np.round(uv, 1), np.nan)
-    return json.loads(json.dumps(out.tolist()).replace("NaN", "null"))
+    return np.where((z > 1e-6)[..., None], np.round(uv, 1), np.nan)
+
+
+def project(joints: np.ndarray, intrinsics: np.ndarray) -> list:
+    """(..., 3) camera-frame points -> pixel [u, v] lists, None for points not in front of the camera."""
+    return json.loads(json.dumps(pixels(joints, intrinsics).tolist()).replace("NaN", "null"))
 
 
 def encode_array(array: np.ndarray, arrays: str = "lists"):

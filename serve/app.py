@@ -14,7 +14,9 @@ Three deployments (docs/SERVING.md):
   `GET /v1/stats`, `GET /`, a page that draws the forecast over an uploaded image, and
   `GET /docs` and `GET /redoc`, the API's OpenAPI pages (the request and the answer as typed
   models), whose Swagger UI and ReDoc assets are served by the app itself (`fastapi-offline`),
-  so they work without a network.
+  so they work without a network; and openpi's websocket policy protocol at `/` and `/v1/openpi`
+  (`serve.openpi`: msgpack-numpy frames, the metadata on connect, one answer per observation),
+  through the same checks, admission and deployments as `POST /v1/forecast`.
 
 Admission control (docs/SERVING.md): each deployment's queue is bounded (Serve's
 `max_ongoing_requests` and `max_queued_requests`, from the config), the ingress admits at most
@@ -33,6 +35,7 @@ crosses the wire. The same `Planning` / `Acting` code scores a test split (jobs/
 
 
 import asyncio
+import contextlib
 import hashlib
 import hmac
 import ipaddress
@@ -43,7 +46,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from fastapi import Request
+from fastapi import Request, WebSocket, WebSocketDisconnect
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import HTMLResponse, JSONResponse, Response
 from fastapi_offline import FastAPIOffline
@@ -53,6 +56,7 @@ from ray.serve.exceptions import BackPressureError, DeploymentUnavailableError
 
 from empire.models.bundle import planner_fingerprint
 from empire.storage import is_uri, local_copy
+from serve import openpi
 from serve.api import (Admission, ApiError, ErrorBody, ForecastAnswer, Health, Info, Limits, Stats, answer_json,
                        observation_width, parse_forecast, request_schema)
 
@@ -295,7 +299,7 @@ def read_key(key_file: str | None = None) -> str | None:
 
 
 class KeyGuard:
-    """ASGI middleware: every HTTP route but OPEN_PATHS needs `Authorization: Bearer <key>` or
+    """ASGI middleware: every HTTP and websocket route but OPEN_PATHS needs `Authorization: Bearer <key>` or
     `Authorization: Api-Key <key>` (openpi's client form); compared in constant time."""
 
     def __init__(self, app, key: str, open_paths: frozenset[str] = OPEN_PATHS):
@@ -312,7 +316,7 @@ class KeyGuard:
         return False
 
     async def __call__(self, scope, receive, send):
-        if scope["type"] != "http":
+        if scope["type"] not in ("http", "websocket"):
             return await self.app(scope, receive, send)
         path, root = scope.get("path", ""), scope.get("root_path") or ""
         if root and path.startswith(root):
@@ -323,6 +327,10 @@ class KeyGuard:
         body = json.dumps({"error": "the API key is not valid" if given else
                            "an API key is required: Authorization: Bearer <key> (or Api-Key <key>)",
                            "field": "authorization"}).encode()
+        if scope["type"] == "websocket":  # the handshake refused before it is accepted: HTTP 403 to the client
+            await receive()  # websocket.connect
+            await send({"type": "websocket.close", "code": 1008, "reason": "a missing or wrong API key"})
+            return
         await send({"type": "http.response.start", "status": 401,
                     "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
                                 (b"www-authenticate", b'Bearer realm="empire"')]})
@@ -349,10 +357,10 @@ class Forecaster:
         self.statuses = [{"name": "planner", "state": "loading"}, {"name": "actor", "state": "loading"}]
         self.ready = False  # once both models are up they stay up
         self.poll_s, self.polled, self.poll_error = poll_s, None, None
-        self.in_flight = 0
+        self.in_flight, self.connections = 0, 0  # forecasts in flight; openpi connections open
         self.counts = {"admitted": 0, "answered": 0, "refused_full": 0, "refused_planner_queue": 0,
                        "refused_actor_queue": 0, "refused_loading": 0, "expired_planner": 0, "expired_actor": 0,
-                       "invalid": 0, "client_gone": 0}
+                       "invalid": 0, "client_gone": 0, "refused_connections": 0}
         self._watcher = asyncio.get_running_loop().create_task(self._watch())
 
     # --- state the health routes answer from ---
@@ -384,10 +392,6 @@ class Forecaster:
         return JSONResponse({"status": "failed" if failed else "loading", "reason": reason}, status_code=status,
                             headers={"Retry-After": self.admission.retry_after} if status == 503 else None)
 
-    def _unavailable(self, reason: str) -> JSONResponse:
-        return JSONResponse({"error": reason, "field": None}, status_code=503,
-                            headers={"Retry-After": self.admission.retry_after})
-
     # --- the routes ---
 
     async def _info(self) -> JSONResponse:
@@ -409,72 +413,140 @@ class Forecaster:
             return {"error": f"{name}: {type(error).__name__}: {error}"[:300]}
 
         planner, actor = await asyncio.gather(one(self.planner, "planner"), one(self.actor, "actor"))
-        return JSONResponse({"ingress": {**self.counts, "in_flight": self.in_flight, "ready": self.ready,
+        return JSONResponse({"ingress": {**self.counts, "in_flight": self.in_flight, "connections": self.connections,
+                                         "ready": self.ready,
                                          "polled": self.polled, "poll_error": self.poll_error},
                              "planner": planner, "actor": actor})
 
-    async def _forecast(self, request: Request) -> Response:
-        started, arrived = time.perf_counter(), time.time()
+    @contextlib.contextmanager
+    def _admit(self):
+        """Admission (docs/SERVING.md), for both routes: refused with ApiError(503) while the models
+        load or when `max_forecasts` are in flight; otherwise one of them until the block ends."""
         if not self.ready:
             self.counts["refused_loading"] += 1
-            return self._unavailable("; ".join(s.get("reason") or f"{s['name']} is loading" for s in self.statuses
-                                               if s["state"] != "ready") or "the models are loading")
-        if self.in_flight >= self.admission.max_forecasts:  # refused before reading the body
+            raise ApiError(503, None, "; ".join(s.get("reason") or f"{s['name']} is loading" for s in self.statuses
+                                                if s["state"] != "ready") or "the models are loading")
+        if self.in_flight >= self.admission.max_forecasts:
             self.counts["refused_full"] += 1
-            return self._unavailable(f"the service is at its limit of {self.admission.max_forecasts} forecasts in "
-                                     "flight; retry later")
+            raise ApiError(503, None, f"the service is at its limit of {self.admission.max_forecasts} forecasts in "
+                                      "flight; retry later")
         self.in_flight += 1
+        self.counts["admitted"] += 1
         try:
-            return await self._admitted(request, started, arrived)
+            yield
         except asyncio.CancelledError:  # the client went away: Serve cancels the handle calls too
             self.counts["client_gone"] += 1
             raise
         finally:
             self.in_flight -= 1
 
-    async def _admitted(self, request: Request, started: float, arrived: float) -> Response:
-        self.counts["admitted"] += 1
+    async def _parse(self, parse, data) -> tuple[dict, dict]:
+        """`parse(await data, limits, admission)` in a thread (decoding an image holds the
+        interpreter); an invalid request (its reading included) is counted."""
         try:
-            body = await self._body(request)
-            row, options = await asyncio.to_thread(parse_forecast, body, self.limits, self.admission)
-        except ApiError as e:
+            return await asyncio.to_thread(parse, await data, self.limits, self.admission)
+        except ApiError:
             self.counts["invalid"] += 1
-            return JSONResponse(e.body(), status_code=e.status)
+            raise
+
+    async def _plan_and_act(self, row: dict, options: dict, arrived: float) -> tuple[dict, dict]:
+        """The Planner, then the Actor, through their handles, with the request's deadline; what
+        Serve refuses or drops is ApiError(503)."""
         deadline = arrived + options["deadline_s"]
-        parsed = time.perf_counter()
         try:
             planned = await self.planner.plan.remote({"row": row, "deadline": deadline})
         except BackPressureError:
             self.counts["refused_planner_queue"] += 1
-            return self._unavailable("the planner's queue is full; retry later")
+            raise ApiError(503, None, "the planner's queue is full; retry later") from None
         except (DeploymentUnavailableError, RayActorError, ActorUnavailableError):  # a replica died or restarts
-            return self._unavailable("the planner is unavailable; retry later")
+            raise ApiError(503, None, "the planner is unavailable; retry later") from None
         if "expired" in planned:
             self.counts["expired_planner"] += 1
-            return self._unavailable(f"the request's deadline ({options['deadline_s']:g} s) passed before the planner "
-                                     "started it; retry later")
+            raise ApiError(503, None, f"the request's deadline ({options['deadline_s']:g} s) passed before the "
+                                      "planner started it; retry later")
         try:
             acted = await self.actor.act.remote({"row": {**row, "depth_features": planned["depth_features"]},
                                                  "hidden": planned["hidden"], "k": options["num_samples"],
                                                  "seed": options["seed"], "deadline": deadline})
         except BackPressureError:
             self.counts["refused_actor_queue"] += 1
-            return self._unavailable("the actor's queue is full; retry later")
+            raise ApiError(503, None, "the actor's queue is full; retry later") from None
         except (DeploymentUnavailableError, RayActorError, ActorUnavailableError):
-            return self._unavailable("the actor is unavailable; retry later")
+            raise ApiError(503, None, "the actor is unavailable; retry later") from None
         if "expired" in acted:
             self.counts["expired_actor"] += 1
-            return self._unavailable(f"the request's deadline ({options['deadline_s']:g} s) passed before the actor "
-                                     "started it; retry later")
-        seconds = {"validate": parsed - started, **planned["seconds"], **acted["seconds"]}
+            raise ApiError(503, None, f"the request's deadline ({options['deadline_s']:g} s) passed before the "
+                                      "actor started it; retry later")
+        return planned, acted
 
-        def encode() -> bytes:  # orjson directly: FastAPI's encoder walks 100k floats 30x slower
-            return answer_json(row, planned, acted, {**seconds, "total": time.perf_counter() - started},
-                               options["arrays"])
+    async def _forecast(self, request: Request) -> Response:
+        started, arrived = time.perf_counter(), time.time()
+        try:
+            with self._admit():  # refused before reading the body
+                row, options = await self._parse(parse_forecast, self._body(request))
+                parsed = time.perf_counter()
+                planned, acted = await self._plan_and_act(row, options, arrived)
+                seconds = {"validate": parsed - started, **planned["seconds"], **acted["seconds"]}
 
-        answer = Response(await asyncio.to_thread(encode), media_type="application/json")
-        self.counts["answered"] += 1
-        return answer
+                def encode() -> bytes:  # orjson directly: FastAPI's encoder walks 100k floats 30x slower
+                    return answer_json(row, planned, acted, {**seconds, "total": time.perf_counter() - started},
+                                       options["arrays"])
+
+                answer = Response(await asyncio.to_thread(encode), media_type="application/json")
+                self.counts["answered"] += 1
+                return answer
+        except ApiError as e:
+            return self._error(e)
+
+    @staticmethod
+    async def _frame(message: dict) -> bytes:
+        if message.get("bytes") is None:
+            raise ApiError(400, "message", "must be a binary frame (msgpack-numpy), not text")
+        return message["bytes"]
+
+    def _error(self, e: ApiError) -> JSONResponse:
+        return JSONResponse(e.body(), status_code=e.status,
+                            headers={"Retry-After": self.admission.retry_after} if e.status == 503 else None)
+
+    async def _openpi(self, websocket: WebSocket) -> None:
+        """openpi's protocol (serve.openpi): the metadata on connect, then one answer frame per
+        observation frame, through the same admission, checks and deployments as /v1/forecast.
+        An error is a text frame (openpi's client raises it) and the connection stays open."""
+        if self.connections >= self.admission.max_connections:
+            # Accepted, then closed with 1013 ("try again later") and the reason: the client reads
+            # why (a handshake refused before accepting would be a bare HTTP 403).
+            self.counts["refused_connections"] += 1
+            await websocket.accept()
+            await websocket.close(code=1013, reason=f"at the limit of {self.admission.max_connections} connections; "
+                                                    "retry later")
+            return
+        self.connections += 1
+        try:
+            await websocket.accept()
+            info = json.loads((await self._info()).body)
+            await websocket.send_bytes(openpi.metadata(info))
+            while True:
+                message = await websocket.receive()
+                if message["type"] == "websocket.disconnect":
+                    return
+                started, arrived = time.perf_counter(), time.time()
+                try:
+                    with self._admit():
+                        row, options = await self._parse(openpi.parse_observation, self._frame(message))
+                        parsed = time.perf_counter()
+                        planned, acted = await self._plan_and_act(row, options, arrived)
+                        seconds = {"validate": parsed - started, **planned["seconds"], **acted["seconds"]}
+                        frame = await asyncio.to_thread(lambda: openpi.answer(
+                            row, planned, acted, {**seconds, "total": time.perf_counter() - started}))
+                        self.counts["answered"] += 1
+                except ApiError as e:
+                    await websocket.send_text(openpi.error(e))
+                    continue
+                await websocket.send_bytes(frame)
+        except WebSocketDisconnect:
+            return
+        finally:
+            self.connections -= 1
 
     async def _body(self, request: Request) -> bytes:
         """The body, read up to the limit (a longer one is refused without reading the rest)."""
@@ -541,6 +613,13 @@ class Forecaster:
                       "example": request_body["examples"][0]}}}})
         async def forecast(request: Request):
             return await self._forecast(request)
+
+        # openpi's protocol: its client dials ws://host:port, the root, when given a host and a port (as
+        # lerobot's and openpi's examples do); /v1/openpi names it for a gateway that routes by path.
+        @app.websocket("/")
+        @app.websocket("/v1/openpi")
+        async def openpi_policy(websocket: WebSocket):
+            await self._openpi(websocket)
 
         def openapi() -> dict:
             if app.openapi_schema is None:
@@ -659,10 +738,12 @@ def build_app(args: dict) -> serve.Application:
 
     ingress = args.get("ingress", {})
     ingress_options = options("ingress", admission.max_forecasts + 32, 64)
-    if ingress_options["max_ongoing_requests"] <= admission.max_forecasts:
+    # An open openpi connection holds one of the ingress's ongoing requests for as long as it is open.
+    if ingress_options["max_ongoing_requests"] <= admission.max_forecasts + admission.max_connections:
         raise ValueError(f"serve config: args.ingress.max_ongoing_requests ({ingress_options['max_ongoing_requests']}) "
-                         f"must be more than args.admission.max_forecasts ({admission.max_forecasts}): the rest is "
-                         "room for the health probes")
+                         f"must be more than args.admission.max_forecasts ({admission.max_forecasts}) plus "
+                         f"args.admission.max_connections ({admission.max_connections}): the rest is room for the "
+                         "health probes")
     ingress_options["ray_actor_options"] = {"num_cpus": ingress.get("cpus", 0.1)}
     planner = Planner.options(**model_options("planner_deployment")).bind(
         planner_bundle, actor_bundle, depth_model, args.get("bf16", True), **batching("planner_deployment"))

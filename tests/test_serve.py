@@ -1,9 +1,11 @@
 """Ray Serve for real: `serve run` on a generated config (a local Ray in its own process), called
 over HTTP with good and malformed requests; the answer equals PlanThenAct's for the same input
 and seed; the page is driven in headless Chromium and screenshotted; schemathesis fuzzes the
-served OpenAPI schema; a flood of clients is shed with 503 while the health probes answer
-within a second; then the service stops. One more app, with a key and tiny queues, shows the
-key on every route, the Serve queue bound and a deadline that passed (class TestGuarded)."""
+served OpenAPI schema; the real openpi-client drives the openpi websocket (its answer equals
+PlanThenAct's too); a flood of clients is shed with 503 while the health probes answer within
+a second; then the service stops. One more app, with a key and tiny queues, shows the key on
+every route (the openpi websocket's too), the Serve queue bound and a deadline that passed
+(class TestGuarded)."""
 
 import base64
 import json
@@ -66,7 +68,8 @@ def guarded(tmp_path_factory, planner_bundle, actor_bundle, mano_dir, depth_mode
     service = LocalService({**_bundles(planner_bundle, actor_bundle, mano_dir, depth_model),
                             "planner_deployment": {"batch_wait_s": 2.0, "max_ongoing_requests": 1,
                                                    "max_queued_requests": 1},
-                            "admission": {"max_forecasts": 16}, "ingress": {"max_ongoing_requests": 24}},
+                            "admission": {"max_forecasts": 16, "max_connections": 2},
+                            "ingress": {"max_ongoing_requests": 24}},
                            folder, name="guarded", env={"EMPIRE_API_KEY": KEY})
     try:
         with service as client:
@@ -106,6 +109,39 @@ class TestGuarded:
         joints = decode_array(answer["trajectories"]["joints"])
         assert joints.dtype == np.float32 and joints.shape == (2, 60, 2, 21, 3) and np.isfinite(joints).all()
         assert decode_array(answer["trajectories"]["states"]).shape == (2, 60, 2, 51)
+
+    def test_the_openpi_route_needs_the_key_that_openpi_client_sends(self, guarded):
+        """openpi's WebsocketClientPolicy sends `Authorization: Api-Key <key>` when given `api_key=`:
+        without it, or with another, the handshake is refused (403); with it, metadata and answers."""
+        import websockets.exceptions
+
+        WebsocketClientPolicy = _openpi_client()
+
+        client, body = guarded
+        port = int(client.url.rsplit(":", 1)[1])
+        for key in (None, "not-the-key"):
+            with pytest.raises(websockets.exceptions.InvalidStatus) as refused:
+                WebsocketClientPolicy(host="127.0.0.1", port=port, api_key=key)
+            assert refused.value.response.status_code == 403, refused.value
+        policy = WebsocketClientPolicy(host="127.0.0.1", port=port, api_key=KEY)
+        try:
+            assert policy.get_server_metadata()["key_required"] is True
+            window_image = cv2.cvtColor(cv2.imdecode(np.frombuffer(base64.b64decode(body["image"]), np.uint8),
+                                                     cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+            answer = policy.infer({"image": window_image, "caption": body["caption"],
+                                   "intrinsics": np.asarray(body["intrinsics"]), "num_samples": 2})
+            assert answer["trajectories"]["joints"].shape == (2, 60, 2, 21, 3)
+            # admission.max_connections is 2 here: a second connection is served, a third closed at once.
+            second = WebsocketClientPolicy(host="127.0.0.1", port=port, api_key=KEY)
+            try:
+                assert client.stats()["ingress"]["connections"] == 2
+                with pytest.raises(websockets.exceptions.ConnectionClosedError) as closed:
+                    WebsocketClientPolicy(host="127.0.0.1", port=port, api_key=KEY)
+                assert closed.value.rcvd.code == 1013 and "2 connections" in closed.value.rcvd.reason, closed.value
+            finally:
+                second._ws.close()  # openpi-client 0.1.2's policy has no close() of its own
+        finally:
+            policy._ws.close()
 
     def test_past_the_planner_queue_bound_requests_get_503_with_retry_after_at_once(self, guarded):
         """10 at once: one computes, one waits in the planner's handle queue (max_queued_requests:
@@ -292,6 +328,88 @@ def test_a_forecast_equals_the_inference_objects_for_the_same_input_and_seed(ser
     # Another seed, another answer; the same seed again, the same answer.
     assert not np.allclose(np.asarray(service.forecast_raw({**body, "seed": 8})[1]["trajectories"]["joints"]), joints)
     np.testing.assert_allclose(np.asarray(service.forecast_raw(body)[1]["trajectories"]["joints"]), joints, atol=1e-6)
+
+
+def _openpi_client():
+    """openpi-client's WebsocketClientPolicy (PyPI); its numpy<2 pin means it is installed without its deps."""
+    try:
+        from openpi_client.websocket_client_policy import WebsocketClientPolicy
+    except ImportError as e:
+        raise AssertionError(f"openpi-client is not installed ({e}): pip install --no-deps openpi-client==0.1.2 "
+                             "(pyproject.toml, the test extra's comment)") from None
+    return WebsocketClientPolicy
+
+
+def _rgb(window: dict) -> np.ndarray:
+    """The window's observation as openpi clients send images: uint8 (H, W, 3) RGB."""
+    return cv2.cvtColor(cv2.imdecode(np.frombuffer(window["image_jpeg"], np.uint8), cv2.IMREAD_COLOR),
+                        cv2.COLOR_BGR2RGB)
+
+
+def test_openpi_client_gets_the_metadata_and_plan_then_acts_answer(service, annotated_dataset, planner_bundle,
+                                                                   actor_bundle, mano_dir, depth_model):
+    """The real openpi-client (PyPI) against the served app: the metadata on connect; an infer
+    whose plan, K trajectories and deployable one equal PlanThenAct's for the same input and seed;
+    bad observations answered with an error while the same connection then answers a good one."""
+    WebsocketClientPolicy = _openpi_client()
+    from openpi_client import msgpack_numpy
+
+    from empire.inference import PlanThenAct
+    from serve.openpi import OBSERVATION_KEYS, parse_observation
+
+    window = _observation(annotated_dataset)
+    port = int(service.url.rsplit(":", 1)[1])
+    obs = {"image": _rgb(window), "caption": window["caption"], "intrinsics": np.asarray(window["intrinsics"]),
+           "hand_state": {"left": {"mano": np.asarray(window["states"][0][0], np.float32)},
+                          "right": {"mano": np.asarray(window["states"][0][1], np.float32)}},
+           "num_samples": 4, "seed": 7}
+    policy = WebsocketClientPolicy(host="127.0.0.1", port=port)  # openpi's usual call: ws://host:port
+    try:
+        metadata = policy.get_server_metadata()
+        assert metadata["server"] == "empire" and metadata["key_required"] is False
+        assert {m["name"]: m["state"] for m in metadata["models"]} == {"planner": "ready", "actor": "ready"}
+        assert set(metadata["observation"]) <= set(OBSERVATION_KEYS) and "image" in metadata["observation"]
+        started = time.perf_counter()
+        answer = policy.infer(obs)
+        print(f"openpi infer, K = 4: {time.perf_counter() - started:.2f} s; plan {answer['plan']!r}")
+        joints, states = answer["trajectories"]["joints"], answer["trajectories"]["states"]
+        assert joints.dtype == np.float32 and joints.shape == (4, 60, 2, 21, 3) and states.shape == (4, 60, 2, 51)
+        best = answer["deployable"]
+        np.testing.assert_array_equal(answer["actions"]["joints"], joints[best])
+        np.testing.assert_array_equal(answer["actions"]["states"], states[best])
+        assert answer["deployable_pixels"].shape == (60, 2, 21, 2) and answer["hands_given"] == {"left": True,
+                                                                                                 "right": True}
+        # Bad observations: an error each (the client raises the server's text frame), same connection.
+        no_image = {k: v for k, v in obs.items() if k != "image"}
+        for bad, field in ((no_image, "image"), ({**obs, "image": obs["image"].astype(np.float32)}, "image"),
+                           ({**obs, "num_samples": 0}, "num_samples"), ({**obs, "colour": "red"}, "colour")):
+            with pytest.raises(RuntimeError) as refused:
+                policy.infer(bad)
+            error = json.loads(str(refused.value).split("\n", 1)[1])
+            assert (error["status"], error["field"]) == (422, field), error
+        policy._ws.send(b"\xc1 not msgpack")  # a frame no packer writes
+        error = json.loads(policy._ws.recv(timeout=60))
+        assert (error["status"], error["field"]) == (400, "message"), error
+        again = policy.infer(obs)  # the connection still answers, and the same seed gives the same answer
+        np.testing.assert_array_equal(again["trajectories"]["joints"], joints)
+    finally:
+        policy._ws.close()
+    # The same observation through the inference object, in this process.
+    limits = Limits(max_body_bytes=2 * 2**20, max_image_side=2048, observation_width=observation_width(planner_bundle))
+    row, options = parse_observation(msgpack_numpy.packb(obs), limits, Admission())
+    model = PlanThenAct.load(planner_bundle, actor_bundle, mano_dir, depth_model=str(depth_model))
+    forecast = model([row], k=options["num_samples"], seeds=[options["seed"]])
+    assert answer["plan"] == forecast.plans[0] and answer["plan_closed"] == bool(forecast.closed[0])
+    np.testing.assert_allclose(joints, forecast.joints[0], atol=1e-5)
+    np.testing.assert_allclose(states, forecast.states[0], atol=1e-5)
+    assert best == int(forecast.deployable[0])
+    # The named path, for a gateway that routes by path; openpi's `prompt` for the caption.
+    policy = WebsocketClientPolicy(host=f"ws://127.0.0.1:{port}/v1/openpi")
+    try:
+        named = policy.infer({**{k: v for k, v in obs.items() if k != "caption"}, "prompt": window["caption"]})
+        np.testing.assert_array_equal(named["trajectories"]["joints"], joints)
+    finally:
+        policy._ws.close()
 
 
 def test_hands_given_as_joints_are_fitted_and_a_hand_may_be_missing(service, annotated_dataset):
