@@ -3,8 +3,9 @@
 `parse_forecast(body, limits, admission)` checks a `POST /v1/forecast` body before any model
 runs and turns it into an observation row of `empire.inference` (the same row format the
 evaluation scores); every problem is an `ApiError` with an HTTP status, the field it names and
-the reason. `forecast_answer(...)` shapes the models' output as the JSON answer. Nothing here
-unpickles: the body is JSON, the image base64 JPEG or PNG decoded by OpenCV.
+the reason; its field checks are `check_request`, which the openpi websocket's observations
+(`serve.openpi`) go through too. `forecast_answer(...)` shapes the models' output as the JSON
+answer. Nothing here unpickles: the body is JSON, the image base64 JPEG or PNG decoded by OpenCV.
 
 The same request and answer as typed models for the OpenAPI schema (`request_model(limits,
 admission)`, `ForecastAnswer`, `ErrorBody`, ...): they describe, `parse_forecast` checks (the

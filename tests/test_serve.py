@@ -371,7 +371,10 @@ def test_openpi_client_gets_the_metadata_and_plan_then_acts_answer(service, anno
         assert set(metadata["observation"]) <= set(OBSERVATION_KEYS) and "image" in metadata["observation"]
         started = time.perf_counter()
         answer = policy.infer(obs)
-        print(f"openpi infer, K = 4: {time.perf_counter() - started:.2f} s; plan {answer['plan']!r}")
+        print(f"openpi infer, K = 4: {time.perf_counter() - started:.2f} s; metadata {sorted(metadata)}; answer "
+              f"{ {k: getattr(v, 'shape', v) for k, v in answer.items() if k not in ('trajectories', 'actions')} }; "
+              f"trajectories {[(k, v.shape) for k, v in answer['trajectories'].items()]}, "
+              f"actions {[(k, v.shape) for k, v in answer['actions'].items()]}")
         joints, states = answer["trajectories"]["joints"], answer["trajectories"]["states"]
         assert joints.dtype == np.float32 and joints.shape == (4, 60, 2, 21, 3) and states.shape == (4, 60, 2, 51)
         best = answer["deployable"]
