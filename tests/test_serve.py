@@ -340,6 +340,28 @@ def _openpi_client():
     return WebsocketClientPolicy
 
 
+def test_openpi_frames_are_openpi_clients_encoding_and_what_it_never_sends_is_refused():
+    """serve.openpi writes what openpi_client.msgpack_numpy reads and reads what it writes; an
+    object array, a short buffer or a bad shape (which openpi's own reader would pass to numpy)
+    is a 400 naming the message."""
+    _openpi_client()
+    from openpi_client import msgpack_numpy
+
+    from serve.api import ApiError
+    from serve.openpi import pack, unpack
+
+    value = {"a": np.arange(6, dtype=np.float32).reshape(2, 3).T, "b": np.int64(3), "c": "text", "d": None}
+    for got in (msgpack_numpy.unpackb(pack(value)), unpack(msgpack_numpy.packb(value))):
+        np.testing.assert_array_equal(got["a"], value["a"])
+        assert got["a"].dtype == np.float32 and got["b"] == 3 and got["c"] == "text" and got["d"] is None
+    for array in ({b"__ndarray__": True, b"data": b"12345678", b"dtype": "|O", b"shape": [1]},
+                  {b"__ndarray__": True, b"data": b"123", b"dtype": "<f4", b"shape": [1]},
+                  {b"__ndarray__": True, b"data": b"1234", b"dtype": "<f4", b"shape": "x"}):
+        with pytest.raises(ApiError) as refused:
+            unpack(msgpack_numpy.packb({"image": array}))
+        assert (refused.value.status, refused.value.field) == (400, "message")
+
+
 def _rgb(window: dict) -> np.ndarray:
     """The window's observation as openpi clients send images: uint8 (H, W, 3) RGB."""
     return cv2.cvtColor(cv2.imdecode(np.frombuffer(window["image_jpeg"], np.uint8), cv2.IMREAD_COLOR),
