@@ -30,7 +30,11 @@ Steps (each resumable: a rerun reuses what is already written):
  10. serving (serve/app.py, docs/SERVING.md): planner and actor as Ray Serve deployments behind
      HTTP on 127.0.0.1, one real request (a held-out window's image, caption, intrinsics and
      current hands) answered with its plan, K trajectories and per-stage seconds, then shut down;
- 11. a summary (`summary.json`) and an MLflow run with the counts.
+ 11. `empire predict` (empire/predict.py, docs/PREDICT.md) on one held-out window's recording: its
+     video at the window's start, its caption, the recording's intrinsics and current hands ->
+     OUT/predict/forecast.json, forecast.mp4 and forecast.rrd (a Rerun recording; the demo prints
+     how to open it);
+ 12. a summary (`summary.json`) and an MLflow run with the counts.
 """
 
 from __future__ import annotations
@@ -134,6 +138,33 @@ def serve_one_request(out: Path, mano_dir: str, depth_model: str) -> dict:
             "seconds": answer["seconds"]}
 
 
+def predict_one_window(out: Path, root: Path, mano_dir: str, depth_model: str) -> dict:
+    """`empire predict` on the first held-out window's recording, as a user with its video runs it."""
+    import cv2
+    import numpy as np
+
+    from empire.data.egodex import read_recording
+    from empire.data.schema import load_windows
+    from empire.predict import predict
+
+    window = next(iter(load_windows(out / "annotated", split="test", columns=[
+        "window_id", "split", "recording", "start_frame", "caption", "states", "valid"])))
+    hdf5 = next(p for p in (Path(root) / window["split"] / window["recording"], Path(root) / window["recording"])
+                if p.exists())
+    capture = cv2.VideoCapture(str(hdf5.with_suffix(".mp4")))
+    fps = capture.get(cv2.CAP_PROP_FPS)
+    capture.release()
+    with read_recording(hdf5) as rec:
+        intrinsics = np.asarray(rec.intrinsics)
+    hands = {side: {"mano": np.asarray(window["states"][0][h]).tolist()}
+             for h, side in enumerate(("left", "right")) if window["valid"][0][h]}
+    done = predict(window["caption"], planner=out / "stage1" / "planner", actor=out / "stage2" / "actor",
+                   mano_dir=mano_dir, depth_model=depth_model, video=hdf5.with_suffix(".mp4"),
+                   at=int(window["start_frame"]) / fps, intrinsics=intrinsics, hands=hands, out=out / "predict")
+    return {"window_id": window["window_id"], **{name: str(path) for name, path in done.files.items()},
+            "plan": done.answer["plan"]}
+
+
 @user_errors("jobs/demo.py")
 def main(argv: list[str] | None = None) -> dict:
     parser = job_parser(__doc__)
@@ -225,6 +256,7 @@ def main(argv: list[str] | None = None) -> dict:
                                        "mpjpe_mm": baseline["mpjpe_mm"],
                                        "deployable_mpjpe_mm": baseline["deployable"]["mpjpe_mm"]}
             summary["serve"] = serve_one_request(args.out, str(mano_dir), str(depth_model))
+            summary["predict"] = predict_one_window(args.out, root, str(mano_dir), str(depth_model))
             if "motion" in evaluation:  # the deployable (medoid) MPJPE, in metrics.json's words
                 motion = evaluation["motion"]
                 summary["stage2"]["mpjpe_mm"] = {"plan": motion["plan"]["deployable"]["mpjpe_mm"],
@@ -293,6 +325,10 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"served at {r['url']} (Ray Serve, then shut down): POST /v1/forecast for {r['window_id']} "
               f"(\"{r['caption']}\") -> plan: {r['plan']}\n  {r['num_samples']} trajectories, deployable "
               f"{r['deployable']}; seconds " + ", ".join(f"{k} {v:.3f}" for k, v in r["seconds"].items()))
+    if "predict" in summary:
+        r = summary["predict"]
+        print(f"empire predict on {r['window_id']}'s video: {r['forecast']}, {r['video']}\n"
+              f"  open its Rerun recording with: rerun {r['recording']}")
     print(f"summary: {args.out / 'summary.json'}; MLflow run {summary['mlflow_run_id']}")
     return summary
 

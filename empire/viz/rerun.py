@@ -53,7 +53,9 @@ class VideoFrames:
     intrinsics project onto them), and each frame's camera pose in the observation's camera frame."""
 
     images: list[np.ndarray]  # 60 RGB uint8 (H, W, 3)
-    camera_poses: np.ndarray  # (60, 4, 4): inv(T_camera(obs)) @ T_camera(t)
+    # (60, 4, 4): inv(T_camera(obs)) @ T_camera(t); None where the video has no camera poses (a
+    # user's video, `empire predict`): the camera then stays at the observation's pose.
+    camera_poses: np.ndarray | None
     frames: list[int]  # the recording's frame index of each step
 
 
@@ -112,19 +114,29 @@ def description(row: dict, window: dict, k: int | None, video: VideoFrames | Non
         mpjpe = np.asarray(row["sample_mpjpe"])
         scores = (f"- MPJPE of this window: deployable {mpjpe[row['deployable']]:.1f} mm, best of K (oracle, "
                   f"sample {row['oracle']}) {mpjpe[row['oracle']]:.1f} mm\n")
-    samples = (f"`{HANDS}/sample_<k>/...`: the other {k - 1} of the K = {k} samples, fainter (k = the sample's index; "
-               f"sample {row['oracle']} is the best of K against the ground truth, an oracle)"
+    forecast = row.get("gt_joints") is None  # `empire predict`: a forecast, no ground truth
+    oracle = "" if forecast else f"; sample {row['oracle']} is the best of K against the ground truth, an oracle"
+    samples = (f"`{HANDS}/sample_<k>/...`: the other {k - 1} of the K = {k} samples, fainter (k = the sample's index"
+               f"{oracle})"
                if k else "the other samples: not in this recording (the evaluation kept none for this window that match its "
                       "predictions row, e.g. a window scored by an earlier run without `eval.rerun`; docs/RERUN.md)")
     images = ("the recording's video frame at each step, the camera placed at that frame's pose"
-              if video is not None else "the observation image only (the recording has no video)")
+              if video is not None and video.camera_poses is not None else
+              "the video's frame at each step (the observation where the video has ended); the video has no camera "
+              "poses, so the camera stays at the observation's pose" if video is not None else
+              "the observation image only (the recording has no video)")
+    truth = ("- No ground truth: a forecast of an observation given to `empire predict` (docs/PREDICT.md).\n"
+             if forecast else
+             f"- `{HANDS}/ground_truth/<left|right>`: the MANO joints of the dataset's states (lighter); empty in "
+             f"frames where the\n  hand was not tracked.\n")
+    where = "the forecast's `forecast.json`" if forecast else "the evaluation's `predictions.parquet`"
     return f"""# EMPIRE forecast: {window['window_id']}
 
 Task `{row.get('task', '')}`, split `{row.get('split', '')}`. Caption and plan: the `caption` and `plan` entities.
 
 ## Frames and units
 - `{WORLD}` is the **camera frame of the observation** (OpenCV axes: x right, y down, z forward), in **metres**.
-  Every joint position is as in the evaluation's `predictions.parquet` (no transform applied).
+  Every joint position is as in {where} (no transform applied).
 - `{CAMERA}`: a pinhole with the window's intrinsics (fx {window['intrinsics'][0][0]:.1f}, fy {window['intrinsics'][1][1]:.1f},
   cx {window['intrinsics'][0][2]:.1f}, cy {window['intrinsics'][1][2]:.1f} px, for the stored image); its transform is the camera's
   pose at each step in `{WORLD}` (the identity at the observation).
@@ -134,11 +146,9 @@ Task `{row.get('task', '')}`, split `{row.get('split', '')}`. Caption and plan: 
   5-8 index, 9-12 middle, 13-16 ring, 17-20 little), bones drawn between them.
 
 ## Entities
-- `{HANDS}/ground_truth/<left|right>`: the MANO joints of the dataset's states (lighter); empty in frames where the
-  hand was not tracked.
-- `{HANDS}/deployable/<left|right>`: the deployable sample (the medoid of the K samples; sample {row['deployable']}).
+{truth}- `{HANDS}/deployable/<left|right>`: the deployable sample (the medoid of the K samples; sample {row['deployable']}).
 - {samples}.
-- `{HANDS}/current/<left|right>` (static): the tracked hands at the observation.
+- `{HANDS}/current/<left|right>` (static): the {'given' if forecast else 'tracked'} hands at the observation.
 {scores}"""
 
 
@@ -147,7 +157,8 @@ def write_recording(path: Path | str, row: dict, window: dict, samples: np.ndarr
     """One window's `.rrd` at `path`.
 
     row: a predictions row (`load_predictions`: gt_joints, deployable_joints (60, 2, 21, 3), valid
-    (60, 2), current_joints (2, 21, 3), current_valid (2,), plan, oracle, deployable, sample_mpjpe);
+    (60, 2), current_joints (2, 21, 3), current_valid (2,), plan, oracle, deployable, sample_mpjpe), or a
+    forecast's (`empire.predict`: gt_joints and valid None, no oracle or sample_mpjpe);
     window: its window row (window_id, image_jpeg, intrinsics (3, 3), caption); samples: all K
     sampled joint trajectories (K, 60, 2, 21, 3), the deployable one among them, or None;
     video: the later frames (`video_frames`), or None for the observation image alone."""
@@ -184,12 +195,14 @@ def write_recording(path: Path | str, row: dict, window: dict, samples: np.ndarr
             continue
         f = frame - 1  # the predictions' index of this step
         if video is not None:
-            pose = video.camera_poses[f]
-            rec.log(CAMERA, rr.Transform3D(translation=pose[:3, 3], mat3x3=pose[:3, :3]))
+            if video.camera_poses is not None:
+                pose = video.camera_poses[f]
+                rec.log(CAMERA, rr.Transform3D(translation=pose[:3, 3], mat3x3=pose[:3, :3]))
             rec.log(IMAGE, rr.EncodedImage(contents=_jpeg(video.images[f]), media_type="image/jpeg"))
         for hand in range(2):
-            truth = row["gt_joints"][f, hand] if row["valid"][f, hand] else None
-            _log_hand(rec, "ground_truth", hand, truth, COLOURS["truth"][hand], RADII["ground_truth"])
+            if row.get("gt_joints") is not None:
+                truth = row["gt_joints"][f, hand] if row["valid"][f, hand] else None
+                _log_hand(rec, "ground_truth", hand, truth, COLOURS["truth"][hand], RADII["ground_truth"])
             _log_hand(rec, "deployable", hand, row["deployable_joints"][f, hand], COLOURS["pred"][hand],
                       RADII["deployable"])
             for s in others:
