@@ -27,6 +27,7 @@ import base64
 import json
 import logging
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -40,6 +41,9 @@ FORMAT, VERSION = "empire.forecast", 1  # forecast.json (docs/PREDICT.md)
 FPS, HORIZON = 12, 60  # the forecast's rate and steps: 5 s
 FILES = {"forecast": "forecast.json", "video": "forecast.mp4", "recording": "forecast.rrd"}
 MAX_VIDEO_WIDTH = 1280  # the MP4's width at most (a 4K clip drawn at full size is slow to write and to watch)
+# An estimated angle outside [1, 179] degrees is no camera's (the decoder's ReLU gives 0 when it
+# has nothing to say, as a random-initialised one does): refused rather than planned with.
+MIN_FOV_DEG = 1.0
 DA3_CAMERA_SIDE = 504  # Depth Anything 3's own processing resolution (its API's process_res), long side
 # What each field of the served request is called on this command line (serve.api.ApiError.field).
 FLAGS = {"caption": "--caption", "intrinsics": "--intrinsics", "fov_deg": "--fov", "hand_state": "--hands",
@@ -163,6 +167,11 @@ def read_hands(path: str | Path) -> dict:
             from None
     if not isinstance(value, dict):
         raise UserError(f"--hands {path} must hold an object with optional \"left\" and \"right\"")
+    return hand_state(value)
+
+
+def hand_state(value: dict) -> dict:
+    """The API's hand_state from hands.json's content: a hand given as a bare list is its joints."""
     return {side: {"joints": hand} if isinstance(hand, list) else hand for side, hand in value.items()}
 
 
@@ -455,6 +464,8 @@ def predict(caption: str, *, planner: str | Path | None = None, actor: str | Pat
         intrinsics = np.asarray(intrinsics, np.float64).tolist()
     if isinstance(hands, (str, Path)):
         hands = read_hands(hands)
+    elif hands is not None:
+        hands = hand_state(hands)
     estimate = fov is None and intrinsics is None
     if estimate:
         can, why = camera_decoder(depth_model)
@@ -471,7 +482,7 @@ def predict(caption: str, *, planner: str | Path | None = None, actor: str | Pat
     if estimate:
         encoder = model.planning.depth_encoder
         horizontal, vertical = (math.degrees(a) for a in estimate_fov(encoder, observation.image))
-        if not (0 < horizontal < 180 and 0 < vertical < 180):
+        if not (MIN_FOV_DEG <= horizontal <= 180 - MIN_FOV_DEG and MIN_FOV_DEG <= vertical <= 180 - MIN_FOV_DEG):
             raise UserError(f"--fov H V is needed: the camera estimate of --depth-model {depth_model} "
                             f"({horizontal:.2f} x {vertical:.2f} degrees) is not a field of view")
         fov = (horizontal, vertical)
@@ -497,6 +508,7 @@ def predict(caption: str, *, planner: str | Path | None = None, actor: str | Pat
     s0, valid = model.acting.current_state([row])
     with torch.no_grad():
         current = state_to_joints(model.acting.hands, torch.from_numpy(s0).float()).numpy()[0]
+    current[~valid[0]] = 0.0  # a hand not given has no pose (its zero state would draw MANO's template)
     plan = {"plan": forecast.plans[0], "closed": forecast.closed[0], "condition": model.condition}
     acted = {"states": forecast.states[0], "joints": forecast.joints[0], "deployable": int(forecast.deployable[0])}
     answer = {"format": FORMAT, "version": VERSION,
@@ -572,6 +584,9 @@ def summary(prediction: Prediction) -> str:
 @user_errors("empire predict")
 def main(argv: list[str] | None = None) -> Prediction:
     args = parser().parse_args(argv)
+    # FFmpeg's own complaints about an unreadable file ("moov atom not found") would come before
+    # the one line that names the argument; quiet unless the user asked for its log level.
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     prediction = predict(args.caption, planner=args.planner, actor=args.actor, mano_dir=args.mano_dir,
                          video=args.video, at=args.at, image=args.image,

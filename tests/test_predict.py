@@ -195,14 +195,15 @@ def test_predict_with_a_fov_on_a_video_that_ends_and_on_an_image(tmp_path, sampl
 
 
 def refusal(capsys, argv: list[str]) -> str:
-    """empire predict's main with argv: exit 2 and one line on stderr, returned."""
+    """empire predict's main with argv: exit 2 and one line of the command's on stderr, the last
+    (a refusal after the models loaded follows their loading progress bars), returned."""
     with pytest.raises(SystemExit) as stopped:
         pr.main(argv)
     assert stopped.value.code == 2
     lines = capsys.readouterr().err.strip().splitlines()
-    assert len(lines) == 1, lines
-    assert lines[0].startswith("empire predict: ")
-    return lines[0]
+    ours = [line for line in lines if line.startswith("empire predict: ")]
+    assert len(ours) == 1 and lines[-1] == ours[0], lines
+    return ours[0]
 
 
 def test_user_mistakes_end_in_one_line_and_write_nothing(tmp_path, capsys, sample_root, planner_bundle, actor_bundle,

@@ -132,7 +132,7 @@ def description(row: dict, window: dict, k: int | None, video: VideoFrames | Non
     where = "the forecast's `forecast.json`" if forecast else "the evaluation's `predictions.parquet`"
     return f"""# EMPIRE forecast: {window['window_id']}
 
-Task `{row.get('task', '')}`, split `{row.get('split', '')}`. Caption and plan: the `caption` and `plan` entities.
+{'A forecast of `empire predict`' if forecast else f"Task `{row.get('task', '')}`, split `{row.get('split', '')}`"}. Caption and plan: the `caption` and `plan` entities.
 
 ## Frames and units
 - `{WORLD}` is the **camera frame of the observation** (OpenCV axes: x right, y down, z forward), in **metres**.
