@@ -452,6 +452,8 @@ def predict(caption: str, *, planner: str | Path | None = None, actor: str | Pat
         raise UserError("--at is a time in --video; an --image has none: leave --at out")
     if not caption or not str(caption).strip():
         raise UserError("--caption is required: what the hands are to do, e.g. --caption \"Open the box.\"")
+    if out is not None:
+        _refuse_existing(Path(out).expanduser())
     actor = str(actor)
     planner = str(planner) if planner else trained_planner(actor)
     depth_model = str(depth_model) if depth_model else (configured_depth_model(planner)
@@ -527,7 +529,6 @@ def predict(caption: str, *, planner: str | Path | None = None, actor: str | Pat
     files: dict[str, Path] = {}
     if out is not None:
         out = Path(out).expanduser()
-        _refuse_existing(out)
         out.mkdir(parents=True, exist_ok=True)
         files = {name: out / file for name, file in FILES.items()}
         answer["video"] = write_video(files["video"], observation, row, acted["joints"][acted["deployable"]], current,
