@@ -15,6 +15,9 @@ $(STAMP): pyproject.toml constraints.txt Makefile
 	$(PY) -m pip install -q -c constraints.txt -e '.[test]'
 	# Depth Anything 3 (the paper's depth encoder) without its declared dependencies (pyproject.toml).
 	$(PY) -m pip install -q --no-deps -c constraints.txt depth-anything-3==0.1.1
+	# openpi's client (tests/test_serve.py drives the openpi route with it) without its declared
+	# dependencies: its metadata pins numpy<2; what it imports is installed already (pyproject.toml).
+	$(PY) -m pip install -q --no-deps openpi-client==0.1.2
 	touch $(STAMP)
 
 demo: $(STAMP)
