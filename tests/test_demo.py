@@ -83,7 +83,8 @@ def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     assert "served at http://127.0.0.1:" in done.stdout and served["plan"] and served["plan"] in done.stdout
     assert served["num_samples"] == 8 and served["seconds"]["total"] > 0
     # One .rrd (`empire predict` on a held-out window's video) and how to open it, relative to where make demo ran.
-    assert f"open its Rerun recording with: rerun {out.name}/predict/forecast.rrd" in done.stdout
+    # The demo's relative --out, made absolute before any worker sees it (empire.cli.absolute_paths).
+    assert f"open its Rerun recording with: rerun {out / 'predict' / 'forecast.rrd'}" in done.stdout
     assert (out / "predict" / "forecast.rrd").stat().st_size > 0
 
     import mlflow
