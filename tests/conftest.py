@@ -335,19 +335,25 @@ def kill_a_worker_then_stop(ray_cli: str, address: str, started, snapshot: Path,
 
 
 def job_status(ray_cli: str, address: str, submission_id: str, timeout: float = 900, env=None) -> str:
-    """The job's status (`ray list jobs`) once it is SUCCEEDED, FAILED or STOPPED, or at the
-    timeout (0: the status now)."""
-    import json
-    import subprocess
+    """The job's status once it is SUCCEEDED, FAILED or STOPPED, or at the timeout (0: the status
+    now). Asked of the job server itself (`ray job status`'s call), not through the state API's
+    `ray list jobs`, which lists every job of the session's cluster and, on a loaded machine,
+    answered nothing for two minutes after a `ray job stop` (CI of a39bb54). `ray_cli` and `env`
+    are kept for the callers' signature: the address is the dashboard's, which the client reaches
+    over HTTP."""
     import time
 
-    deadline = time.time() + timeout
+    from ray.job_submission import JobSubmissionClient
+
+    deadline, status, error = time.time() + timeout, "", None
     while True:  # asked at least once (timeout 0: the status now)
-        listed = subprocess.run([ray_cli, "list", "jobs", "--address", address, "--format", "json", "--detail"],
-                                capture_output=True, text=True, timeout=120, env=env)
-        jobs = json.loads(listed.stdout) if listed.returncode == 0 else []
-        status = next((j["status"] for j in jobs if j.get("submission_id") == submission_id), "")
+        try:
+            status, error = str(JobSubmissionClient(address).get_job_status(submission_id)), None
+        except Exception as failed:  # noqa: BLE001 - a busy dashboard: ask again until the deadline
+            error = failed
         if status in ("SUCCEEDED", "FAILED", "STOPPED") or time.time() >= deadline:
+            if not status and error is not None:
+                raise AssertionError(f"the job server at {address} did not answer for {submission_id}: {error}")
             return status
         time.sleep(2)
 
