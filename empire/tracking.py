@@ -68,3 +68,26 @@ def mlflow_run(cfg: EmpireConfig, run_dir: Path | str, run_name: str, run_id: st
         mlflow.log_params({k: str(v)[:500] for k, v in flatten(config_to_dict(cfg)).items()})
         mlflow.log_artifact(str(save_config(cfg, run_dir / "config.yaml")))
         yield run
+
+
+def log_manifest(cfg: EmpireConfig, out: Any, manifest: dict, run_name: str, metrics: dict[str, float] | None = None,
+                 tags: dict[str, str] | None = None) -> None:
+    """One MLflow run for a batch job that ends in a manifest (build, annotation, plan cache,
+    LeRobot export): its numeric counts (and `metrics`) as metrics, `tags`, and the manifest as an
+    artifact. `out` is the job's output store; under a URI the database and the artifact's local
+    copy live in `run_folder(out)`, since MLflow uploads only local files."""
+    import json
+
+    import mlflow
+
+    from empire.storage import run_folder
+
+    run_dir = run_folder(out)
+    if not out.local:
+        (run_dir / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    counts = {k: float(v) for k, v in manifest["counts"].items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+    with mlflow_run(cfg, run_dir, run_name=run_name):
+        mlflow.log_metrics({**counts, **(metrics or {})})
+        if tags:
+            mlflow.set_tags(tags)
+        mlflow.log_artifact(str(run_dir / "manifest.json"))

@@ -46,9 +46,9 @@ from empire.cluster import READ_CPUS, actor_pool, job_demands, require  # noqa: 
 from empire.config import config_to_dict, config_yaml  # noqa: E402
 from empire.data.parts import read_parts, shard_stream, shards_to_do, source_of  # noqa: E402
 from empire.errors import UserError, user_errors  # noqa: E402
-from empire.storage import Store, as_store, run_folder  # noqa: E402
+from empire.storage import Store, as_store  # noqa: E402
 from empire.provenance import config_with_assets, dataset_provenance  # noqa: E402
-from empire.tracking import mlflow_run  # noqa: E402
+from empire.tracking import log_manifest  # noqa: E402
 
 logger = logging.getLogger("empire.annotate")
 
@@ -188,14 +188,7 @@ def main(argv: list[str] | None = None) -> dict:
                     example="Qwen/Qwen3-30B-A3B-Instruct-2507")
     out = as_store(args.out)
     manifest = annotate(cfg, args.dataset, out, args.data_root)
-    run_dir = run_folder(out)
-    if not out.local:  # a local copy for MLflow's artifact upload
-        (run_dir / "manifest.json").write_text(json.dumps(manifest, indent=2))
-    with mlflow_run(cfg, run_dir, run_name="annotate"):
-        import mlflow
-
-        mlflow.log_metrics({k: v for k, v in manifest["counts"].items() if isinstance(v, int)})
-        mlflow.log_artifact(str(run_dir / "manifest.json"))
+    log_manifest(cfg, out, manifest, "annotate")
     c = manifest["counts"]
     print(f"{c['windows_in']} windows: {c['consistent']} consistent, {c['inconsistent']} inconsistent, "
           f"{c['rejected']} rejected {c['rejected_by_step']}; {c['windows_written']} written to {args.out}")

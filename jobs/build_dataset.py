@@ -44,8 +44,8 @@ from empire.data.schema import SCHEMA_VERSION  # noqa: E402
 
 from empire.cluster import actor_pool, job_demands, preflight, require  # noqa: E402
 from empire.errors import Checks, UserError, user_errors  # noqa: E402
-from empire.storage import Store, as_store, run_folder  # noqa: E402
-from empire.tracking import flatten, mlflow_run  # noqa: E402
+from empire.storage import Store, as_store  # noqa: E402
+from empire.tracking import flatten, log_manifest  # noqa: E402
 from empire.provenance import asset, config_with_assets, data_source, mano_asset  # noqa: E402
 
 logger = logging.getLogger("empire.build_dataset")
@@ -197,17 +197,10 @@ def main(argv: list[str] | None = None) -> dict:
     out = as_store(args.out)
     manifest = build(cfg, args.data_root, out, mano_dir, depth_model)
     counts = manifest["counts"]
-    run_dir = run_folder(out)
-    if not out.local:  # a local copy for MLflow's artifact upload
-        (run_dir / "manifest.json").write_text(json.dumps(manifest, indent=2))
-    with mlflow_run(config_with_assets(cfg, manifest["provenance"]), run_dir, run_name="build_dataset"):
-        import mlflow
-
-        mlflow.log_metrics({k: v for k, v in counts.items() if isinstance(v, int)})
-        mlflow.log_metrics({f"fit_error_mm.{side}.{k}": v for side, e in manifest["fit_error_mm"].items()
-                            for k, v in e.items() if v is not None})
-        mlflow.set_tags(flatten({"provenance": manifest["provenance"]}))
-        mlflow.log_artifact(str(run_dir / "manifest.json"))
+    log_manifest(config_with_assets(cfg, manifest["provenance"]), out, manifest, "build_dataset",
+                 metrics={f"fit_error_mm.{side}.{k}": v for side, e in manifest["fit_error_mm"].items()
+                          for k, v in e.items() if v is not None},
+                 tags=flatten({"provenance": manifest["provenance"]}))
     print(f"{counts['recordings_seen']} recordings -> {counts['windows_written']} windows "
           f"{counts['windows_by_split']}; {quarantine_line(counts)}; "
           f"fit error mm {json.dumps(manifest['fit_error_mm'])}")

@@ -15,7 +15,6 @@ exports only what is missing, and nothing when nothing is (docs/LEROBOT.md).
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
@@ -25,8 +24,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from empire.cli import job_config, job_parser  # noqa: E402
 from empire.errors import user_errors  # noqa: E402
 from empire.export.lerobot import export_lerobot  # noqa: E402
-from empire.storage import as_store, run_folder  # noqa: E402
-from empire.tracking import mlflow_run  # noqa: E402
+from empire.storage import as_store  # noqa: E402
+from empire.tracking import log_manifest  # noqa: E402
 
 
 @user_errors("jobs/export_lerobot.py")
@@ -44,14 +43,7 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"{args.out} already holds all {counts['windows_in']} windows of {args.dataset} "
               f"({counts['episodes']} episodes, {counts['windows_quarantined']} quarantined): nothing to do")
         return manifest
-    run_dir = run_folder(out)
-    if not out.local:  # a local copy for MLflow's artifact upload
-        (run_dir / "manifest.json").write_text(json.dumps(manifest, indent=2))
-    with mlflow_run(cfg, run_dir, run_name="export_lerobot"):
-        import mlflow
-
-        mlflow.log_metrics({k: float(v) for k, v in counts.items() if isinstance(v, (int, float))})
-        mlflow.log_artifact(str(run_dir / "manifest.json"))
+    log_manifest(cfg, out, manifest, "export_lerobot")
     print(f"{counts['windows_in']} windows -> {counts['episodes']} LeRobot episodes {counts['episodes_by_split']} "
           f"({counts['frames']} frames at {manifest['fps']} fps, {counts['tasks']} tasks, "
           f"{manifest['representation']}); {counts['windows_quarantined']} quarantined; "

@@ -17,7 +17,6 @@ windows in = plans written + quarantined, by id (docs/PLAN_CACHE.md).
 
 from __future__ import annotations
 
-import json
 import logging
 import sys
 import time
@@ -38,11 +37,11 @@ from empire.data.plan_cache import (  # noqa: E402
 )
 from empire.inference import PlanStage  # noqa: E402
 from empire.models.bundle import planner_fingerprint  # noqa: E402
-from empire.tracking import mlflow_run  # noqa: E402
+from empire.tracking import log_manifest  # noqa: E402
 
 from empire.cluster import READ_CPUS, actor_pool, preflight  # noqa: E402
 from empire.errors import Checks, UserError, user_errors  # noqa: E402
-from empire.storage import Store, as_store, location, run_folder, without_options  # noqa: E402
+from empire.storage import Store, as_store, location, without_options  # noqa: E402
 
 logger = logging.getLogger("empire.plan_cache")
 
@@ -166,14 +165,7 @@ def main(argv: list[str] | None = None) -> dict:
     out = as_store(args.out)
     manifest = plan_cache(cfg, args.dataset, args.planner, out)
     counts = manifest["counts"]
-    run_dir = run_folder(out)
-    if not out.local:  # a local copy for MLflow's artifact upload
-        (run_dir / "manifest.json").write_text(json.dumps(manifest, indent=2))
-    with mlflow_run(cfg, run_dir, run_name="plan_cache"):
-        import mlflow
-
-        mlflow.log_metrics({k: float(v) for k, v in counts.items() if isinstance(v, (int, float))})
-        mlflow.log_artifact(str(run_dir / "manifest.json"))
+    log_manifest(cfg, out, manifest, "plan_cache")
     print(f"{counts['windows_in']} windows -> {counts['plans_written']} plans {counts['plans_by_split']} "
           f"({counts['closed']} closed, {counts['mean_plan_tokens']:.1f} tokens on average); "
           f"{counts['windows_quarantined']} quarantined; {args.out}")

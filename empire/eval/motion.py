@@ -1,5 +1,5 @@
 """Motion forecasting metrics, as the public scorer computes them (paper, Experiment: Evaluation
-Protocol and Metrics; REFERENCE.md section 3).
+Protocol and Metrics; docs/EVALUATION.md, "Metrics").
 
 All in millimetres, in the camera frame of the observation, on the 21 joints of both hands
 (ground truth and prediction both MANO joints). For one window and one sample, each scored
