@@ -336,11 +336,12 @@ def kill_a_worker_then_stop(ray_cli: str, address: str, started, snapshot: Path,
 
 def job_status(ray_cli: str, address: str, submission_id: str, timeout: float = 900, env=None) -> str:
     """The job's status once it is SUCCEEDED, FAILED or STOPPED, or at the timeout (0: the status
-    now). Asked of the job server itself (`ray job status`'s call), not through the state API's
-    `ray list jobs`, which lists every job of the session's cluster and, on a loaded machine,
-    answered nothing for two minutes after a `ray job stop` (CI of a39bb54). `ray_cli` and `env`
-    are kept for the callers' signature: the address is the dashboard's, which the client reaches
-    over HTTP."""
+    now; "" while the job server does not answer). Asked of the job server at `address` itself
+    (`JobSubmissionClient`, what `ray job status` calls, with the cluster's auth token), not
+    through the state API's `ray list jobs`, which lists every job of the session's cluster and,
+    on a loaded machine, answered nothing for two minutes after a `ray job stop` (CI of a39bb54).
+    The client lets RAY_ADDRESS (here: the session's cluster) override the address it is given,
+    so it is made without it. `ray_cli` and `env` are kept for the callers' signature."""
     import time
 
     from ray.job_submission import JobSubmissionClient
@@ -348,14 +349,25 @@ def job_status(ray_cli: str, address: str, submission_id: str, timeout: float = 
     deadline, status, error = time.time() + timeout, "", None
     while True:  # asked at least once (timeout 0: the status now)
         try:
-            status, error = str(JobSubmissionClient(address).get_job_status(submission_id)), None
+            with _without_env("RAY_ADDRESS", "RAY_API_SERVER_ADDRESS"):
+                client = JobSubmissionClient(address)
+            status, error = str(client.get_job_status(submission_id)), None
         except Exception as failed:  # noqa: BLE001 - a busy dashboard: ask again until the deadline
             error = failed
         if status in ("SUCCEEDED", "FAILED", "STOPPED") or time.time() >= deadline:
-            if not status and error is not None:
+            if not status and timeout > 0 and error is not None:
                 raise AssertionError(f"the job server at {address} did not answer for {submission_id}: {error}")
             return status
         time.sleep(2)
+
+
+@contextlib.contextmanager
+def _without_env(*names: str):
+    saved = {name: os.environ.pop(name) for name in names if name in os.environ}
+    try:
+        yield
+    finally:
+        os.environ.update(saved)
 
 
 def kill_after_first_part(cmd: list[str], out: Path, finished: str, timeout: float = 600) -> dict[Path, int]:
@@ -387,6 +399,56 @@ def kill_after_first_part(cmd: list[str], out: Path, finished: str, timeout: flo
     assert not (out / finished).exists()  # killed mid-run
     assert parts
     return parts
+
+
+_JOB_MODULES: dict[str, object] = {}
+
+
+def run_job(script: str, *args: str):
+    """A job's `main` run in this process, for the tests of its refusals: what a user sees (its
+    stderr, its exit status, the folders it leaves) without the seconds that starting Python and
+    importing torch and Ray cost each subprocess on 2 cores. As the command line runs it:
+    `sys.argv` is the script's, the working directory is the checkout, and the environment is
+    restored afterwards (the demo points MLflow at its own database). What the process itself
+    promises (no traceback at any import, variables read at import such as HF_HUB_OFFLINE) stays
+    with the subprocess tests. Returns a CompletedProcess-like object: returncode (SystemExit's
+    code; 1 and the traceback on stderr for an uncaught exception), stdout, stderr, seconds."""
+    import importlib.util
+    import io
+    import subprocess
+    import sys
+    import time
+    import traceback
+
+    path = REPO / "jobs" / script
+    out, err, code = io.StringIO(), io.StringIO(), 0
+    environ, argv, cwd, search = dict(os.environ), sys.argv, os.getcwd(), list(sys.path)
+    started = time.monotonic()
+    try:
+        sys.argv = [str(path), *args]
+        sys.path.insert(0, str(path.parent))  # a script's folder comes first (jobs/demo.py imports jobs)
+        os.chdir(REPO)
+        if script not in _JOB_MODULES:
+            spec = importlib.util.spec_from_file_location(f"_empire_job_{path.stem}", path)
+            module = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(module)
+            _JOB_MODULES[script] = module
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                _JOB_MODULES[script].main(list(args))
+            except SystemExit as e:
+                code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+            except Exception:  # noqa: BLE001 - as the interpreter would: the traceback, exit 1
+                traceback.print_exc()
+                code = 1
+    finally:
+        sys.argv, sys.path[:] = argv, search
+        os.chdir(cwd)
+        os.environ.clear()
+        os.environ.update(environ)
+    done = subprocess.CompletedProcess([str(path), *args], code, out.getvalue(), err.getvalue())
+    done.seconds = time.monotonic() - started
+    return done
 
 
 def windows_in_parts(parts) -> int:

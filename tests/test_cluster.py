@@ -3,14 +3,12 @@ config that exist, and what each job asks Ray for fits the cluster the files des
 
 import re
 import shlex
-import subprocess
-import sys
 from functools import lru_cache
 
 import pytest
 import yaml
 
-from conftest import REPO
+from conftest import REPO, run_job
 from empire.cluster import job_demands, misfits
 from empire.config import load_config
 
@@ -49,9 +47,9 @@ def kuberay_nodes(spec: dict) -> list[dict]:
 
 @lru_cache(maxsize=None)
 def job_options(job: str) -> set[str]:
-    """The options a job's command line knows, from its --help (the job as a user runs it)."""
-    done = subprocess.run([sys.executable, str(REPO / "jobs" / f"{job}.py"), "--help"], capture_output=True,
-                          text=True, timeout=120, cwd=REPO, check=True)
+    """The options a job's command line knows, from its --help (its parser, in this process)."""
+    done = run_job(f"{job}.py", "--help")
+    assert done.returncode == 0, done.stderr[-3000:]
     return set(re.findall(r"--[a-z][a-z-]*", done.stdout))
 
 

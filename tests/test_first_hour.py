@@ -9,11 +9,16 @@ import time
 
 import pytest
 
-from conftest import REPO, STAGE1_ARGS
+from conftest import REPO, STAGE1_ARGS, run_job
 
 
-def _job(script: str, *args: str, timeout: float = 180, env: dict | None = None) -> subprocess.CompletedProcess:
-    """`env`: variables set for the job on top of this process's environment."""
+def _job(script: str, *args: str, timeout: float = 180, env: dict | None = None, process: bool = False
+         ) -> subprocess.CompletedProcess:
+    """The job as a user runs it: a subprocess where `process` is set or `env` adds variables
+    (some, such as HF_HUB_OFFLINE, are read when a library is imported), else its `main` in this
+    process (`conftest.run_job`: the same stderr and exit status, seconds sooner)."""
+    if not process and env is None:
+        return run_job(script, *args)
     started = time.monotonic()
     done = subprocess.run([sys.executable, str(REPO / "jobs" / script), *args], capture_output=True, text=True,
                           timeout=timeout, cwd=REPO, env={**os.environ, **env} if env else None)
@@ -102,6 +107,8 @@ def test_a_config_mistake_is_one_line(tmp_path, script):
                                  "--depth-model", "d"],
             "demo.py": ["--out", str(tmp_path / "o")]}[script]
     _refused(_job(script, "--config", "papr", *args), script, "unknown preset 'papr'", "did you mean 'paper'")
+    if script == "stage1.py":  # and as a process: one line, exit 2, whatever its imports do
+        _refused(_job(script, "--config", "papr", *args, process=True), script, "unknown preset 'papr'")
     _refused(_job(script, *args, "stage1.lr=fast"), script, "stage1.lr", "expected a number")
 
 
@@ -110,7 +117,7 @@ def test_a_finished_run_rerun_with_other_settings_says_so(annotated_dataset, sta
     "already finished" and exit 0, and leaves the run's files as they were."""
     args = ["--dataset", str(annotated_dataset), "--out", str(stage1_run), *STAGE1_ARGS]
     files = {p: p.stat().st_mtime_ns for p in stage1_run.rglob("*") if p.is_file()}
-    again = _job("stage1.py", *args, timeout=300)
+    again = _job("stage1.py", *args, timeout=300, process=True)
     assert again.returncode == 0 and "Stage I already finished" in again.stderr
     _refused(_job("stage1.py", *args, "stage1.max_steps=5"), "stage1.py", "stage1.max_steps=4 -> 5", "use a new --out")
     assert {p: p.stat().st_mtime_ns for p in stage1_run.rglob("*") if p.is_file()} == files

@@ -21,7 +21,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 
-from conftest import REPO, kill_after_first_part
+from conftest import REPO, kill_after_first_part, run_job
 
 from empire.data import load_windows, read_recording
 from empire.export.lerobot import VIDEO_KEY, frame_times
@@ -35,6 +35,11 @@ FRAMES, FPS = 60, 12
 def run(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([*JOB, *args], capture_output=True, text=True, timeout=900, cwd=REPO, check=False,
                           env={**os.environ, **(env or {})})
+
+
+def refusal(*args: str) -> subprocess.CompletedProcess:
+    """The export's checks, run in this process (conftest.run_job): they refuse before any work."""
+    return run_job("export_lerobot.py", "--config", "tiny", *args)
 
 
 @pytest.fixture(scope="module")
@@ -221,7 +226,7 @@ def test_actions_in_the_declared_representation(tmp_path, annotated_dataset):
         state, action = expected(windows[window_id], "delta_euler")
         np.testing.assert_allclose(got["state"], state, atol=1e-5)
         np.testing.assert_allclose(got["action"], action, atol=1e-5)
-    refused = run("--dataset", str(annotated_dataset), "--out", str(out), "actor.representation=rot6d")
+    refused = refusal("--dataset", str(annotated_dataset), "--out", str(out), "actor.representation=rot6d")
     assert refused.returncode == 2 and "Traceback" not in refused.stderr
     assert refused.stderr.strip().count("\n") == 0 and "representation delta_euler" in refused.stderr
 
@@ -230,12 +235,12 @@ def test_mistakes_are_refused_before_any_write(tmp_path, built_dataset):
     """A missing --dataset, a --data-root that is not there, and an --out that is a window
     dataset: one line each, exit 2, nothing written."""
     out = tmp_path / "never"
-    missing = run("--dataset", str(tmp_path / "nope"), "--out", str(out))
+    missing = refusal("--dataset", str(tmp_path / "nope"), "--out", str(out))
     assert missing.returncode == 2 and "Traceback" not in missing.stderr
     assert missing.stderr.startswith("jobs/export_lerobot.py: --dataset") and "does not exist" in missing.stderr
-    no_root = run("--dataset", str(built_dataset), "--out", str(out), "--data-root", str(tmp_path / "gone"))
+    no_root = refusal("--dataset", str(built_dataset), "--out", str(out), "--data-root", str(tmp_path / "gone"))
     assert no_root.returncode == 2 and "--data-root" in no_root.stderr and "does not exist" in no_root.stderr
-    onto = run("--dataset", str(built_dataset), "--out", str(built_dataset))
+    onto = refusal("--dataset", str(built_dataset), "--out", str(built_dataset))
     assert onto.returncode == 2 and "is a window dataset" in onto.stderr
     assert not out.exists()
 

@@ -7,7 +7,6 @@ actor bundle that loads alone."""
 import json
 import re
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
@@ -16,7 +15,7 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from conftest import REPO, kill_a_worker_then_stop, submit
+from conftest import REPO, kill_a_worker_then_stop, run_job, submit
 from empire.config import load_config
 from empire.models.bundle import planner_fingerprint
 from empire.data.schema import write_table
@@ -126,9 +125,8 @@ def test_refusals_name_the_input_and_the_fix(tmp_path, annotated_dataset, plan_c
     with pytest.raises(Refused, match="needs --plans"):
         stage2(cfg, annotated_dataset, planner_bundle, tmp_path / "d")
     # From the command line: one line naming the problem, exit 2, no traceback.
-    done = subprocess.run([sys.executable, str(REPO / "jobs" / "stage2.py"), "--dataset", str(annotated_dataset),
-                           "--planner", str(tmp_path / "missing"), "--out", str(tmp_path / "e")],
-                          capture_output=True, text=True, timeout=300, cwd=REPO)
+    done = run_job("stage2.py", "--dataset", str(annotated_dataset), "--planner", str(tmp_path / "missing"),
+                   "--out", str(tmp_path / "e"))
     assert done.returncode == 2 and "Traceback" not in done.stderr
     assert "is not a planner bundle" in done.stderr and done.stderr.strip().count("\n") == 0, done.stderr
 
