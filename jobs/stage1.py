@@ -41,7 +41,8 @@ from empire.standins.planner import base_checkpoint  # noqa: E402
 from empire.provenance import config_with_assets, dataset_provenance  # noqa: E402
 from empire.tracking import mlflow_run  # noqa: E402
 from empire.train.engine import fit  # noqa: E402
-from empire.train.stage1 import TRAIN_COLUMNS, Stage1Task, held_out_rows, split_files, target_lengths  # noqa: E402
+from empire.data.augment import check_view_depth  # noqa: E402
+from empire.train.stage1 import Stage1Task, held_out_rows, split_files, target_lengths, train_columns  # noqa: E402
 
 logger = logging.getLogger("empire.stage1")
 
@@ -62,6 +63,7 @@ def stage1(cfg, dataset: Store | Path | str, out: Path | str, base: str | None =
     with checks:
         provenance = dataset_provenance(dataset)
         cfg = config_with_assets(cfg, provenance)  # the depth features are the dataset's encoder's
+        check_view_depth(cfg, "stage1", provenance)
         files = split_files(dataset, cfg.data.train_splits)
         if not files:
             found = dataset.folders("windows")
@@ -95,7 +97,7 @@ def stage1(cfg, dataset: Store | Path | str, out: Path | str, base: str | None =
     logger.info("%d training plans, %.1f tokens on average, %d longer than the %d-token generation limit (trained "
                 "on in full)", targets["plans"], targets["mean_tokens"], targets["over_limit"], targets["generation_limit"])
 
-    train = ray.data.read_parquet(files, filesystem=dataset.fs).select_columns(TRAIN_COLUMNS)
+    train = ray.data.read_parquet(files, filesystem=dataset.fs).select_columns(train_columns(cfg))
     run_id = fit(task, {"train": train}, {"base": base, "dataset": dataset.uri, "train_files": len(files)})
     evaluation = json.loads((out / "eval.json").read_text()) if (out / "eval.json").exists() else {}
     with mlflow_run(cfg, out, "stage1", run_id=run_id):

@@ -41,6 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 from empire.cli import job_config, job_parser, start_ray  # noqa: E402
 from empire.cluster import DATA_STREAM_CPUS, preflight  # noqa: E402
 from empire.config import save_config  # noqa: E402
+from empire.data.augment import check_view_depth  # noqa: E402
 from empire.data.statistics import NormalisationStatistics  # noqa: E402
 from empire.errors import Checks, UserError, user_errors  # noqa: E402
 from empire.storage import RunFolder, Store, as_store, local_copy, location, num_rows  # noqa: E402
@@ -139,6 +140,13 @@ def stage2(cfg, dataset: Store | Path | str, planner: Path | str | None, out: Pa
             raise Refused(f"stage2.flip_prob={stage.flip_prob} mirrors the image, but the condition comes from the "
                           f"cached H_plan of {plans}, which a flip cannot change; set stage2.condition=reencode (the "
                           f"frozen planner re-encodes the mirrored prefix) or stage2.flip_prob=0")
+    with checks:
+        if stage.augment.enabled and cached_hidden:
+            raise Refused(f"stage2.augment.enabled renders each window from a new camera, but the condition comes from "
+                          f"the cached H_plan of {plans}, which belongs to the stored view; set stage2.condition=reencode "
+                          f"(the frozen planner re-encodes the new view) or stage2.augment.enabled=false")
+    with checks:
+        check_view_depth(cfg, "stage2", dataset_provenance(dataset))
     train_splits = [s for s in cfg.data.train_splits if dataset.is_dir(f"windows/{s}")]
     with checks:
         if not train_splits:

@@ -239,6 +239,52 @@ class TrainConfig:
 
 
 @dataclass(frozen=True)
+class ViewAugmentation:
+    """The public code's view augmentation (`augmentation: true` in both of its training configs;
+    empire.data.augment): each training window seen from a virtual camera. Each part is its own
+    switch; the defaults are the public code's `augmentation_func` values, `enabled` is off."""
+
+    enabled: bool = False
+    # A new field of view and a new image centre inside the old view (public code: 45-150 degrees
+    # absolute and 0.05-1.0 of the source's, the centre anywhere its FoV allows: `centre` 1.0).
+    fov: bool = True
+    fov_degrees: tuple[float, float] = (45.0, 150.0)
+    fov_relative: tuple[float, float] = (0.05, 1.0)
+    centre: float = 1.0
+    # The new image's width / height, log-uniform in this range (public code: 1 to 2); (0, 0) keeps
+    # the stored image's aspect ratio.
+    aspect: tuple[float, float] = (1.0, 2.0)
+    # In-plane rotation up to +-rotation_degrees, as far as the view stays inside the old image
+    # (public code: 30); 0 = off.
+    rotation_degrees: float = 30.0
+    # Probability of the hand-swapping horizontal flip (public code: flip_augmentation 1.0, i.e. 0.5).
+    flip: float = 0.5
+    # Colour jitter with this probability (public code: 0.8): brightness +-0.3, contrast and
+    # saturation x(1 +-0.3 / 0.4), hue +-0.3 turns, or +-hue_named turns when the caption or the plan
+    # names a colour (public code: 0.04), so that "the red cup" stays red. 0 = off.
+    colour: float = 0.8
+    hue: float = 0.3
+    hue_named: float = 0.04
+    # The hands' wrists over the window stay in view: the virtual view covers at least in_view of
+    # their bounding box grown by margin on each side (public code: min_overlap 0.95, margin_ratio
+    # 0.05). 0 = no constraint.
+    in_view: float = 0.95
+    margin: float = 0.05
+
+    def __post_init__(self) -> None:
+        checks = {"fov_degrees": 0 < self.fov_degrees[0] <= self.fov_degrees[1] < 180,
+                  "fov_relative": 0 < self.fov_relative[0] <= self.fov_relative[1],
+                  "aspect": self.aspect == (0.0, 0.0) or 0 < self.aspect[0] <= self.aspect[1],
+                  "rotation_degrees": 0 <= self.rotation_degrees < 90,
+                  "flip": 0 <= self.flip <= 1, "colour": 0 <= self.colour <= 1, "in_view": 0 <= self.in_view <= 1,
+                  "centre": 0 <= self.centre <= 1, "margin": 0 <= self.margin < 0.5}
+        for name, ok in checks.items():
+            if not ok:
+                raise ValueError(f"augment.{name}={getattr(self, name)} is out of range (ViewAugmentation, "
+                                 f"docs/CONFIG.md)")
+
+
+@dataclass(frozen=True)
 class StageConfig:
     """One training stage's schedule, batch, checkpoints and workers (a section per stage)."""
 
@@ -260,6 +306,8 @@ class StageConfig:
     # AdamW without weight decay on biases and 1-D weights (norms, scales): the public code's
     # parameter groups, in both stages.
     no_decay_1d: bool = False
+    # The view augmentation of each training window (ViewAugmentation; the public code, both stages).
+    augment: ViewAugmentation = field(default_factory=ViewAugmentation)
     resources: Resources = field(default_factory=Resources)
 
     def __post_init__(self) -> None:
@@ -322,6 +370,9 @@ class Stage2Config(StageConfig):
                 raise ValueError(f"stage2.{name} '{getattr(self, name)}' is not one of {list(allowed)}")
         if self.repeats < 1:
             raise ValueError(f"stage2.repeats must be at least 1, got {self.repeats}")
+        if self.flip_prob and self.augment.enabled and self.augment.flip:
+            raise ValueError(f"stage2.flip_prob={self.flip_prob} and stage2.augment.flip={self.augment.flip} both "
+                             f"flip the view; keep one (set stage2.flip_prob=0 with the view augmentation)")
         if self.plan_loss_weight and (self.planner != "trainable" or self.condition == "prefix"):
             raise ValueError(f"stage2.plan_loss_weight={self.plan_loss_weight} trains the planner on plans: it needs "
                              f"stage2.planner=trainable and a plan condition (not stage2.condition=prefix)")

@@ -11,7 +11,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
+
 from empire.config import config_to_dict
+from empire.data.augment import augment_rows, reads_depth
 from empire.data.schema import load_windows
 from empire.data.synthetic import plan_catalogue
 from empire.eval.plans import chance_plans, plan_scores
@@ -21,6 +24,12 @@ from empire.storage import Store, as_store
 from empire.train.engine import Task, WorkerContext, parameter_groups
 
 TRAIN_COLUMNS = ["window_id", "split", "image_jpeg", "fov", "depth_features", "depth_shape", "caption", "plan"]
+VIEW_COLUMNS = ["intrinsics", "states", "valid"]  # what the view augmentation's camera reads (the wrists stay in view)
+
+
+def train_columns(cfg) -> list[str]:
+    """The columns a training row needs: the view augmentation adds its camera's."""
+    return TRAIN_COLUMNS + (VIEW_COLUMNS if cfg.stage1.augment.enabled else [])
 
 
 def split_files(dataset: Store, splits) -> list[str]:
@@ -108,7 +117,7 @@ class Stage1Task(Task):
         import pyarrow.parquet as pq
 
         for file in split_files(self.dataset, self.cfg.data.train_splits):
-            yield pq.read_table(file, columns=TRAIN_COLUMNS, filesystem=self.dataset.fs)
+            yield pq.read_table(file, columns=train_columns(self.cfg), filesystem=self.dataset.fs)
 
     def build(self, ctx: WorkerContext):
         planner, self.processor = Planner.from_base(self.base, self.cfg.planner, dtype=ctx.dtype)
@@ -119,9 +128,19 @@ class Stage1Task(Task):
         groups = parameter_groups(list(planner.named_parameters()), stage.lr, self.cfg.train.weight_decay,
                                   stage.no_decay_1d, {"depth_mapper.": stage.adapter_lr, "fov_encoder.": stage.adapter_lr})
         self.device = ctx.device
+        self.rng = np.random.default_rng(self.cfg.train.seed + 1 + ctx.rank)  # each worker its own cameras
+        self.view_depth = None  # the depth encoder of the augmented views (their cached features are the stored view's)
+        if stage.augment.enabled and reads_depth(self.cfg):
+            from empire.depth import DepthFeatureEncoder
+
+            self.view_depth = DepthFeatureEncoder(self.cfg.planner.depth_encoder, self.cfg.planner.depth_grid,
+                                                  self.cfg.planner.depth_layer, device=ctx.device,
+                                                  argument="planner.depth_encoder")
         return planner, groups
 
     def batch(self, rows: list[dict], ctx: WorkerContext, train: bool = True) -> dict:
+        if train and self.stage.augment.enabled:  # a virtual camera per window (the public code's Stage I too)
+            rows = augment_rows(rows, self.stage.augment, self.rng, self.view_depth, reads_depth(self.cfg))
         return {k: v.to(ctx.device) for k, v in self.processor(rows, randomize=train).items()}
 
     def loss(self, engine, batch: dict):

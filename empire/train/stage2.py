@@ -25,7 +25,6 @@ scores of K samples on held-out windows: sampled by `empire.inference.Acting`, s
 from __future__ import annotations
 
 import json
-import re
 import shutil
 from pathlib import Path
 
@@ -34,6 +33,7 @@ import pyarrow as pa
 from torch import nn
 
 from empire.config import config_to_dict
+from empire.data.augment import augment_rows, reads_depth, swap_sides  # noqa: F401 - swap_sides: the flip's words
 from empire.data.parts import source_of
 from empire.data.plan_cache import plan_files, read_plan_files
 from empire.data.schema import decode_row
@@ -49,8 +49,8 @@ from empire.models.planner import Planner
 from empire.storage import as_store, parquet_file, read_table
 from empire.train.engine import Task, WorkerContext, parameter_groups
 
-WINDOW_COLUMNS = ["window_id", "split", "task", "image_jpeg", "fov", "depth_features", "depth_shape", "caption",
-                  "plan", "states", "valid"]
+WINDOW_COLUMNS = ["window_id", "split", "task", "image_jpeg", "intrinsics", "fov", "depth_features", "depth_shape",
+                  "caption", "plan", "states", "valid"]  # intrinsics: the view augmentation's camera
 EVAL_COLUMNS = WINDOW_COLUMNS + ["joints", "arkit_joints"]  # what the evaluation's predictions record holds
 # Plan-cache columns as they appear in a joined row (the window's own `plan` is the annotated one).
 PLAN_FIELDS = {"plan": "predicted_plan", "token_ids": "plan_token_ids", "closed": "plan_closed", "hidden": "hidden",
@@ -139,15 +139,6 @@ def statistics_batches(pairs: list[dict], batch_rows: int = 1024):
 
 
 # --------------------------------------------------------------------------- the flip
-_SIDES = re.compile(r"\b(left|right|Left|Right|LEFT|RIGHT)\b")
-_SWAP = {"left": "right", "right": "left", "Left": "Right", "Right": "Left", "LEFT": "RIGHT", "RIGHT": "LEFT"}
-
-
-def swap_sides(text: str) -> str:
-    """"left" <-> "right" as whole words, case kept ("upright", "leftover" untouched)."""
-    return _SIDES.sub(lambda m: _SWAP[m.group(1)], text)
-
-
 def flip_row(row: dict) -> dict:
     """The horizontally mirrored window: image, depth-token grid, left/right words in caption
     and plans, and the states mirrored with the hands swapped (empire.hands.representation).
@@ -262,6 +253,14 @@ class Stage2Task(Task):
                                            depth=self.cfg.actor.depth_cross_attention)
         self.representation = self.actor_inputs.representation
         self.rng = np.random.default_rng(self.cfg.train.seed + 1 + ctx.rank)
+        self.view_depth = None  # the depth encoder of the augmented views (their cached features are the stored view's)
+        if self.stage.augment.enabled and reads_depth(self.cfg):
+            from empire.depth import DepthFeatureEncoder
+
+            planner_cfg = self.cfg.planner
+            self.view_depth = DepthFeatureEncoder(planner_cfg.depth_encoder, planner_cfg.depth_grid,
+                                                  planner_cfg.depth_layer, device=ctx.device,
+                                                  argument="planner.depth_encoder")
         actor = self.new_actor()
         planner = None
         if self.trainable:
@@ -330,6 +329,8 @@ class Stage2Task(Task):
         stage = self.stage
         if train and stage.flip_prob > 0:
             rows = [flip_row(r) if self.rng.random() < stage.flip_prob else r for r in rows]
+        if train and stage.augment.enabled:  # a virtual camera per window, re-encoded by the planner below
+            rows = augment_rows(rows, stage.augment, self.rng, self.view_depth, reads_depth(self.cfg))
         batch = self.actor_inputs(rows)  # state, state_mask, actions, mask (and depth): as at inference
         if train and stage.state_mask_prob > 0:  # the whole current state hidden (public code)
             batch["state_mask"][torch.from_numpy(self.rng.random(len(rows)) < stage.state_mask_prob)] = 0.0

@@ -74,6 +74,20 @@ stage1:                     # Learn to Plan: 1 epoch, constant lr 1e-5, 64 = 2 x
   cache_shard: false
   adapter_lr: 1.0e-4         # the depth mapper and FoV encoder (public code); the VLM at lr
   no_decay_1d: true          # no weight decay on biases and 1-D weights (public code)
+  augment:                  # the public code's view augmentation (augmentation: true; docs/CONFIG.md)
+    enabled: true
+    fov: true
+    fov_degrees: [45.0, 150.0]
+    fov_relative: [0.05, 1.0]
+    centre: 1.0
+    aspect: [1.0, 2.0]
+    rotation_degrees: 30.0
+    flip: 0.5
+    colour: 0.8
+    hue: 0.3
+    hue_named: 0.04
+    in_view: 0.95
+    margin: 0.05
   resources: {workers: 8, cpus: 1.0, gpus: 1}   # 8x A40
 stage2:                     # Learn to Act: 4 epochs, lr 1e-4, 64 = 4 x 2 x 8, planner frozen
   epochs: 4
@@ -93,8 +107,22 @@ stage2:                     # Learn to Act: 4 epochs, lr 1e-4, 64 = 4 x 2 x 8, p
   repeats: 8                # public code
   loss_weighting: component # public code
   state_mask_prob: 0.1      # public code
-  flip_prob: 0.5            # public code (needs the re-encoded condition: plan_cache.keep_hidden false)
+  flip_prob: 0.0            # the flip is the view augmentation's (stage2.augment.flip)
   no_decay_1d: true         # no weight decay on biases and 1-D weights (public code, every stage)
+  augment:                  # the public code's view augmentation (needs the re-encoded condition: plan_cache.keep_hidden false)
+    enabled: true
+    fov: true
+    fov_degrees: [45.0, 150.0]
+    fov_relative: [0.05, 1.0]
+    centre: 1.0
+    aspect: [1.0, 2.0]
+    rotation_degrees: 30.0
+    flip: 0.5
+    colour: 0.8
+    hue: 0.3
+    hue_named: 0.04
+    in_view: 0.95
+    margin: 0.05
   resources: {workers: 8, cpus: 1.0, gpus: 1}
 plan_cache:                # the frozen planner's plan for every training window (Stage II's condition)
   splits: []               # = data.train_splits

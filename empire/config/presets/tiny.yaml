@@ -57,6 +57,7 @@ stage1:
   final_eval_windows: 0
   cache_shard: true
   adapter_lr: 1.0e-2        # the public code's ratio: the depth mapper and FoV encoder at 10 x lr
+  augment: {enabled: false} # off: the tiny runs compare against fixed views
   resources: {workers: 2, cpus: 0.5, gpus: 0}   # 2 workers on 2 cores still leave Ray Data its read tasks
 stage2:
   epochs: 1000
@@ -71,6 +72,7 @@ stage2:
   final_eval_windows: 0
   cache_shard: true
   flip_prob: 0.0            # the tiny plan cache keeps H_plan, which a flip cannot change
+  augment: {enabled: false} # the tiny plan cache keeps H_plan, which a new view cannot change
   resources: {workers: 2, cpus: 0.5, gpus: 0}
 plan_cache:
   splits: [part1, test]     # the held-out windows too: Stage II's held-out flow loss and eval.json
