@@ -10,9 +10,11 @@ import torch
 
 from empire.config import load_config
 from empire.config.schema import Stage2Config, ViewAugmentation
-from empire.data.augment import (augment_row, homography, in_view_share, jitter_colour, map_pixels, names_colour,
-                                 project, sample_camera, swap_sides, trajectory_uv, view_states, warp_image)
+from empire.data.augment import (augment_row, augment_rows, check_view_depth, homography, in_view_share, jitter_colour,
+                                 map_pixels, names_colour, project, sample_camera, swap_sides, trajectory_uv,
+                                 view_states, warp_image)
 from empire.data.synthetic.scene import scaled_intrinsics
+from empire.errors import UserError
 from empire.hands.state import load_two_hands, state_to_joints
 
 SIZE = (320, 180)
@@ -45,7 +47,9 @@ def synthetic_window(seed: int = 0) -> dict:
     # The two wrists at the observation as a red (left) and a green (right) dot.
     for hand, colour in ((0, (255, 0, 0)), (1, (0, 255, 0))):
         u, v = project(states[0, hand, 0:3], intrinsics)
-        cv2.circle(image, (int(round(u * 8)), int(round(v * 8))), 3 * 8, colour, -1, cv2.LINE_AA, shift=3)
+        # OpenCV draws with pixel centres on integers, the intrinsics put pixel edges there.
+        cv2.circle(image, (int(round((u - 0.5) * 8)), int(round((v - 0.5) * 8))), 3 * 8, colour, -1, cv2.LINE_AA,
+                   shift=3)
     return {"window_id": f"test/synthetic/{seed}.hdf5:0", "image_jpeg": image, "intrinsics": intrinsics,
             "fov": np.array([2 * np.arctan(SIZE[0] / 2 / intrinsics[0, 0]),
                              2 * np.arctan(SIZE[1] / 2 / intrinsics[1, 1])], np.float32),
@@ -145,7 +149,6 @@ def test_the_trajectory_stays_in_view_and_the_view_inside_the_image():
     stored image, so it has no border."""
     cfg = ViewAugmentation(enabled=True, colour=0.0)
     grid = np.stack(np.meshgrid(np.linspace(0, 1, 41), np.linspace(0, 1, 41)), -1).reshape(-1, 2)
-    shares = []
     for seed in range(40):
         row = synthetic_window(seed)
         k = row["intrinsics"].astype(np.float64)
@@ -161,8 +164,6 @@ def test_the_trajectory_stays_in_view_and_the_view_inside_the_image():
         assert share >= cfg.in_view - 0.01, f"seed {seed}: {share:.3f} of the wrists' box in view"
         corners = map_pixels(np.array([[0.0, 0.0], [w, 0.0], [w, ht], [0.0, ht]]), np.linalg.inv(h))
         assert corners.min() >= -0.01 and (corners <= np.array(SIZE) + 0.01).all()
-        shares.append(share)
-    assert min(shares) < 1.0 or True  # the constraint binds on some draws, not asserted: it depends on the data
 
 
 def test_in_view_share_measures_the_covered_part_of_the_box():
@@ -179,7 +180,7 @@ def _hue(image: np.ndarray) -> float:
 def test_colour_jitter_keeps_the_hue_when_the_caption_names_a_colour():
     cfg = ViewAugmentation(enabled=True, colour=1.0)
     image = np.zeros((8, 8, 3), np.uint8)
-    image[:] = (150, 100, 60)  # an orange-brown away from clipping
+    image[:] = (149, 128, 106)  # a colour that no brightness and contrast draw clips
     base = _hue(image)
 
     def shift(keep: bool, seed: int) -> float:
@@ -190,19 +191,19 @@ def test_colour_jitter_keeps_the_hue_when_the_caption_names_a_colour():
         and not names_colour("a redundant step")
     kept = [shift(True, s) for s in range(50)]
     free = [shift(False, s) for s in range(50)]
-    assert max(kept) <= cfg.hue_named * 180 + 3  # a small shift (the public code's), plus rounding
+    assert max(kept) <= cfg.hue_named * 180 + 4  # a small shift (the public code's), plus uint8 rounding
     assert max(free) > 20
 
 
 def test_a_caption_naming_a_colour_keeps_its_hue_through_augment_row():
     row = synthetic_window(1)
     row["caption"] = "The left hand lifts the blue bowl."
-    row["image_jpeg"] = np.full((SIZE[1], SIZE[0], 3), (150, 100, 60), np.uint8)
+    row["image_jpeg"] = np.full((SIZE[1], SIZE[0], 3), (149, 128, 106), np.uint8)
     cfg = ViewAugmentation(enabled=True, colour=1.0)
     for seed in range(20):
         out = augment_row(row, cfg, np.random.default_rng(seed))
         d = abs(_hue(np.asarray(out["image_jpeg"])[SIZE[1] // 2:]) - _hue(row["image_jpeg"]))
-        assert min(d, 180 - d) <= cfg.hue_named * 180 + 3
+        assert min(d, 180 - d) <= cfg.hue_named * 180 + 4
 
 
 def test_warp_with_the_identity_camera_keeps_the_image():
@@ -227,3 +228,32 @@ def test_the_presets_and_the_double_flip():
         Stage2Config(flip_prob=0.5, augment=ViewAugmentation(enabled=True))
     with pytest.raises(ValueError, match="augment.rotation_degrees"):
         ViewAugmentation(rotation_degrees=120)
+
+
+def test_the_new_view_gets_its_own_depth_features():
+    rows = [synthetic_window(s) for s in range(3)]
+    cfg = ViewAugmentation(enabled=True)
+    seen = []
+
+    def encoder(images):  # a stand-in DepthFeatureEncoder: (N, H, W, 3) -> (N, tokens, dim)
+        seen.append(images.shape)
+        return np.full((len(images), 16, 8), 2.0, np.float32)
+
+    encoded = augment_rows(rows, cfg, np.random.default_rng(0), encoder, depth=True)
+    assert all((r["depth_features"] == 2).all() and r["depth_features"].dtype == np.float16 for r in encoded)
+    assert [s[1:3] for s in seen] == [np.asarray(r["image_jpeg"]).shape[:2] for r in encoded]
+    unread = augment_rows(rows, cfg, np.random.default_rng(0), None, depth=False)
+    assert all(r["depth_features"].shape == (16, 8) and not r["depth_features"].any() for r in unread)
+    with pytest.raises(ValueError, match="depth encoder"):
+        augment_rows(rows, cfg, np.random.default_rng(0), None, depth=True)
+
+
+def test_a_run_that_reads_depth_and_names_no_encoder_is_refused():
+    cfg = load_config("tiny", ["stage1.augment.enabled=true", "planner.depth_encoder=''"])
+    with pytest.raises(UserError, match="stage1.augment.enabled .* planner.depth_encoder"):
+        check_view_depth(cfg, "stage1", {})
+    check_view_depth(cfg, "stage1", {"depth_encoder": {"path": "/data/depth_encoder"}})  # the dataset's encoder
+    check_view_depth(cfg, "stage2", {})  # stage2's augmentation is off
+    no_depth = load_config("tiny", ["stage1.augment.enabled=true", "planner.depth_encoder=''",
+                                    "planner.prefix=[rgb,caption,fov]"])
+    check_view_depth(no_depth, "stage1", {})

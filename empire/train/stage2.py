@@ -33,7 +33,7 @@ import pyarrow as pa
 from torch import nn
 
 from empire.config import config_to_dict
-from empire.data.augment import augment_rows, reads_depth, swap_sides  # noqa: F401 - swap_sides: the flip's words
+from empire.data.augment import augment_rows, reads_depth, swap_sides
 from empire.data.parts import source_of
 from empire.data.plan_cache import plan_files, read_plan_files
 from empire.data.schema import decode_row
