@@ -42,6 +42,7 @@ from empire.hands.fit import HandFitter, states_from_joints
 from empire.hands.mano import load_mano
 from empire.hands.state import load_two_hands
 from empire.images import as_rgb
+from empire.layout import STATE_DIM
 from empire.models.actor import load_actor
 from empire.models.actor_processor import ActorProcessor
 from empire.models.bundle import planner_fingerprint
@@ -149,7 +150,7 @@ class Acting:
         """(B, 2, 51) s_0 and (B, 2) its validity: `state`/`state_valid`, `states[0]`/`valid[0]`,
         or `state_joints` (2, 21, 3) with `state_valid`, fitted to MANO here."""
         joints = [i for i, r in enumerate(rows) if "state" not in r and "states" not in r]
-        state = np.zeros((len(rows), 2, 51))
+        state = np.zeros((len(rows), 2, STATE_DIM))
         valid = np.stack([np.asarray(r["state_valid"] if "state_valid" in r else r["valid"][0], bool) for r in rows])
         for i, r in enumerate(rows):
             if i not in joints:

@@ -34,11 +34,11 @@ from pathlib import Path
 import numpy as np
 
 from empire.errors import UserError, user_errors
+from empire.layout import FPS, HORIZON  # the forecast's rate and steps: 5 s
 
 logger = logging.getLogger("empire.predict")
 
 FORMAT, VERSION = "empire.forecast", 1  # forecast.json (docs/PREDICT.md)
-FPS, HORIZON = 12, 60  # the forecast's rate and steps: 5 s
 FILES = {"forecast": "forecast.json", "video": "forecast.mp4", "recording": "forecast.rrd"}
 MAX_VIDEO_WIDTH = 1280  # the MP4's width at most (a 4K clip drawn at full size is slow to write and to watch)
 # An estimated angle outside [1, 179] degrees is no camera's (the decoder's ReLU gives 0 when it

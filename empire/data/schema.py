@@ -13,8 +13,9 @@ from typing import Any, Iterator
 import numpy as np
 import pyarrow as pa
 
+from empire.layout import STATE_DIM, WINDOW_FRAMES
+
 SCHEMA_VERSION = 1
-K = 61  # sampled frames per window: the current one and 60 future ones
 
 
 @dataclass(frozen=True)
@@ -39,10 +40,10 @@ COLUMNS: tuple[Column, ...] = (
     Column("image_height", pa.int32()),
     Column("intrinsics", pa.list_(pa.float32()), (3, 3), np.float32, "of the stored image"),
     Column("fov", pa.list_(pa.float32()), (2,), np.float32, "horizontal, vertical (rad)"),
-    Column("states", pa.list_(pa.float32()), (K, 2, 51), np.float32, "hand state at 12 fps; [0] current"),
-    Column("joints", pa.list_(pa.float32()), (K, 2, 21, 3), np.float32, "MANO joints from states (m)"),
-    Column("arkit_joints", pa.list_(pa.float32()), (K, 2, 21, 3), np.float32, "tracked ARKit joints (m)"),
-    Column("valid", pa.list_(pa.bool_()), (K, 2), np.bool_, "per frame, per hand"),
+    Column("states", pa.list_(pa.float32()), (WINDOW_FRAMES, 2, STATE_DIM), np.float32, "hand state at 12 fps; [0] current"),
+    Column("joints", pa.list_(pa.float32()), (WINDOW_FRAMES, 2, 21, 3), np.float32, "MANO joints from states (m)"),
+    Column("arkit_joints", pa.list_(pa.float32()), (WINDOW_FRAMES, 2, 21, 3), np.float32, "tracked ARKit joints (m)"),
+    Column("valid", pa.list_(pa.bool_()), (WINDOW_FRAMES, 2), np.bool_, "per frame, per hand"),
     Column("fit_error_mm", pa.list_(pa.float32()), (2,), np.float32, "mean MANO-vs-ARKit joint error"),
     Column("depth_features", pa.list_(pa.float16()), None, np.float16, "(tokens, dim), see depth_shape"),
     Column("depth_shape", pa.list_(pa.int32()), (2,), np.int32),

@@ -22,9 +22,9 @@ import numpy as np
 import pyarrow as pa
 
 from empire.eval.motion import METRICS, constant_pose_baseline, oracle_index, sample_errors, scored_pairs
+from empire.layout import HORIZON
 
 PREDICTIONS_VERSION = 1
-HORIZON = 60
 ARRAYS = {  # column -> per-row shape
     "pred_joints": (HORIZON, 2, 21, 3),  # the best-of-K (oracle) sample, metres, camera frame
     "deployable_joints": (HORIZON, 2, 21, 3),  # the deployable sample (medoid; no ground truth)

@@ -31,7 +31,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from empire.data.statistics import Moments, NormalisationStatistics
-from empire.hands.state import STATE_DIM
+from empire.layout import STATE_DIM
 
 REPRESENTATIONS = ("absolute", "rot6d", "delta_euler")
 EULER = "xyz"  # scipy's lowercase: extrinsic x, then y, then z (the public code's)

@@ -18,7 +18,6 @@ from empire.geometry import axis_angle_to_matrix_np, matrix_to_axis_angle_np, sl
 from empire.hands.kinematics import ManoJoints
 from empire.hands.mano import load_mano
 
-STATE_DIM = 51
 
 
 def hand_state(wrist: np.ndarray, wrist_to_mano: np.ndarray, hand_pose: np.ndarray) -> np.ndarray:

@@ -30,10 +30,10 @@ from empire.config import ActorConfig, config_to_dict
 from empire.config.loader import build_dataclass
 from empire.data.statistics import KINDS, NormalisationStatistics
 from empire.hands.representation import Representation, representation
+from empire.layout import HORIZON
 from empire.models import flow_matching
 from empire.models.bundle import read_bundle_meta
 
-HORIZON = 60  # future frames at 12 fps: 5 s
 COMPONENT_NAMES = ("left_wrist", "left_fingers", "right_wrist", "right_fingers")
 BUNDLE_FORMAT, BUNDLE_VERSION = "empire-actor", 2
 

@@ -15,12 +15,13 @@ from pathlib import Path
 
 import yaml
 
+from empire.layout import FPS
+
 CARD = "README.md"
 CARD_VERSION = 1
 FRAME = "camera frame of the observation (OpenCV axes: x right, y down, z forward)"
 HANDS = ["left", "right"]  # hand 0, hand 1 of every (..., 2, ...) axis
 JOINTS = "21 per hand, OpenPose order: 0 wrist, 1-4 thumb, 5-8 index, 9-12 middle, 13-16 ring, 17-20 little"
-HORIZON_FPS = 12
 # The weights are fitted to data under non-commercial terms: EgoDex's recordings and MANO-fitted states.
 LICENSE = {"license": "other", "license_name": "empire-mano-egodex-noncommercial",
            "license_link": "https://mano.is.tue.mpg.de/license.html"}
@@ -232,7 +233,7 @@ def _actor(bundle: Path, meta: dict, statistics: dict, evaluation: dict) -> tupl
                               "depth_dim": meta.get("depth_dim", 0)},
              "frame": FRAME, "units": "metres (translations), radians (rotations)", "hands": HANDS,
              "joints": JOINTS, "representation": meta.get("representation"), "per_hand_dim": per_hand,
-             "horizon": {"frames": horizon, "fps": HORIZON_FPS, "seconds": horizon / HORIZON_FPS},
+             "horizon": {"frames": horizon, "fps": FPS, "seconds": horizon / FPS},
              "sampler": sampler, "condition": meta.get("condition_kind", "plan"),
              "planner": meta.get("planner"), "planner_fingerprint": meta.get("planner_fingerprint"),
              "plan_source": meta.get("plan_source"), "planner_training": meta.get("planner_training"),
@@ -257,7 +258,7 @@ def _actor(bundle: Path, meta: dict, statistics: dict, evaluation: dict) -> tupl
 
 The actor of EMPIRE's plan-then-act model: a flow-matching diffusion transformer (DiT, {cfg.get('depth')}
 layers, width {cfg.get('width')}, {cfg.get('heads')} heads, {_count(facts['architecture']['parameters'])} parameters)
-that samples the next {horizon / HORIZON_FPS:g} s of both hands ({horizon} frames at {HORIZON_FPS} fps) from the
+that samples the next {horizon / FPS:g} s of both hands ({horizon} frames at {FPS} fps) from the
 current two-hand state and {condition}. It was trained against planner `{meta.get('planner')}`
 (fingerprint `{meta.get('planner_fingerprint')}`): serve and evaluate it with that planner.
 

@@ -41,6 +41,7 @@ from empire.eval.predictions import STAGES, score_windows, window_record
 from empire.hands.representation import mirror_states
 from empire.hands.state import load_two_hands
 from empire.images import as_rgb
+from empire.layout import STATE_DIM, WINDOW_FRAMES
 from empire.models.actor import Actor, Normaliser, pad_spans, save_actor
 from empire.models.actor_processor import ActorProcessor
 from empire.models.bundle import planner_fingerprint
@@ -135,7 +136,8 @@ def statistics_batches(pairs: list[dict], batch_rows: int = 1024):
         for batch in file.iter_batches(batch_size=batch_rows, columns=["states", "valid"]):
             states = np.stack([np.asarray(v, np.float32) for v in batch.column("states").to_pylist()])
             valid = np.stack([np.asarray(v, bool) for v in batch.column("valid").to_pylist()])
-            yield states.reshape(len(states), 61, 2, 51), valid.reshape(len(valid), 61, 2)
+            yield (states.reshape(len(states), WINDOW_FRAMES, 2, STATE_DIM),
+                   valid.reshape(len(valid), WINDOW_FRAMES, 2))
 
 
 # --------------------------------------------------------------------------- the flip

@@ -21,14 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
-from empire.eval.predictions import HORIZON
+from empire.layout import FPS, HORIZON
 from empire.eval.render import BONES, COLOURS
 
 logger = logging.getLogger(__name__)
 
 RECORDING_VERSION = 1  # the entity layout below; docs/RERUN.md
 APPLICATION_ID = "empire"
-FPS = 12  # the windows' rate (docs/WINDOWS.md): frame f of the timeline is f / 12 s after the observation
 SIDES = ("left", "right")  # hand 0, hand 1
 SAMPLE_ALPHA = 70  # the other K-1 samples: the deployable sample's colour, mostly transparent
 RADII = {"deployable": 0.004, "ground_truth": 0.003, "current": 0.003, "sample": 0.002}  # metres
