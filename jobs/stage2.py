@@ -52,14 +52,8 @@ from empire.standins.planner import base_checkpoint  # noqa: E402
 from empire.provenance import config_with_assets, dataset_provenance, mano_asset  # noqa: E402
 from empire.tracking import flatten, mlflow_run  # noqa: E402
 from empire.train.engine import fit  # noqa: E402
-from empire.train.stage2 import (  # noqa: E402
-    WINDOW_COLUMNS,
-    Stage2Task,
-    join_batch,
-    plan_coverage,
-    shard_pairs,
-    statistics_batches,
-)
+from empire.data.plan_join import WINDOW_COLUMNS, join_batch, plan_coverage, shard_pairs, statistics_batches  # noqa: E402
+from empire.train.stage2 import Stage2Task  # noqa: E402
 
 logger = logging.getLogger("empire.stage2")
 

@@ -15,7 +15,8 @@ from empire.models.bundle import planner_fingerprint
 from empire.hands.representation import representation
 from empire.models.actor import Actor, load_actor, save_actor
 from empire.train.engine import WorkerContext
-from empire.train.stage2 import EVAL_COLUMNS, Stage2Task, joined_rows, shard_pairs
+from empire.data.plan_join import EVAL_COLUMNS, joined_rows, shard_pairs
+from empire.train.stage2 import Stage2Task
 
 CPU = WorkerContext(rank=0, world=1, local_rank=0, device=torch.device("cpu"), dtype=None)
 ROWS = REPO / "configs" / "paper"

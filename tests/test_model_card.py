@@ -89,7 +89,8 @@ def test_an_actor_bundle_of_stage2_has_a_card_with_its_eval_json(tmp_path, plann
     from empire.models.bundle import planner_fingerprint
     from empire.provenance import dataset_provenance
     from empire.train.engine import WorkerContext
-    from empire.train.stage2 import EVAL_COLUMNS, Stage2Task, joined_rows, shard_pairs
+    from empire.data.plan_join import EVAL_COLUMNS, joined_rows, shard_pairs
+    from empire.train.stage2 import Stage2Task
 
     cpu = WorkerContext(rank=0, world=1, local_rank=0, device=torch.device("cpu"), dtype=None)
     cfg = load_config("tiny", ["stage2.plan_source=annotated", "data.test_splits=[part1]", "stage2.final_eval_windows=2",

@@ -20,7 +20,9 @@ from empire.config import load_config
 from empire.models.bundle import planner_fingerprint
 from empire.data.schema import write_table
 from empire.train.engine import WorkerContext
-from empire.train.stage2 import EVAL_COLUMNS, Stage2Task, flip_row, joined_rows, shard_pairs, swap_sides
+from empire.data.augment import flip_row, swap_sides
+from empire.data.plan_join import EVAL_COLUMNS, joined_rows, shard_pairs
+from empire.train.stage2 import Stage2Task
 
 sys.path.insert(0, str(REPO / "jobs"))
 from stage2 import Refused, stage2  # noqa: E402

@@ -433,3 +433,25 @@ def check_view_depth(cfg, section: str, provenance: dict) -> None:
         raise UserError(f"{section}.augment.enabled renders each window from a new camera, whose depth features the "
                         f"cached ones of the stored view are not, and no depth encoder is named to encode it; set "
                         f"planner.depth_encoder (the one jobs/build_dataset.py used) or {section}.augment.enabled=false")
+
+
+# ---- the hand-swapping horizontal flip alone (stage2.flip_prob): the stored depth-token grid mirrored too
+def flip_row(row: dict) -> dict:
+    """The horizontally mirrored window: image, depth-token grid, left/right words in caption
+    and plans, and the states mirrored with the hands swapped (empire.hands.representation).
+    The public code swaps the words of the instruction only; the plan names hands too."""
+    out = dict(row)
+    out["image_jpeg"] = np.ascontiguousarray(as_rgb(row["image_jpeg"])[:, ::-1])
+    depth = np.asarray(row["depth_features"])
+    grid = int(round(np.sqrt(depth.shape[0])))
+    if grid * grid != depth.shape[0]:
+        raise ValueError(f"window {row['window_id']}: {depth.shape[0]} depth tokens are not a square grid to flip")
+    out["depth_features"] = depth.reshape(grid, grid, -1)[:, ::-1].reshape(depth.shape).copy()
+    out["caption"] = swap_sides(row["caption"])
+    out["plan"] = swap_sides(row["plan"])
+    if "predicted_plan" in row:
+        out["predicted_plan"] = swap_sides(row["predicted_plan"])
+        out["plan_token_ids"] = None  # re-tokenised from the mirrored text
+    out["states"], out["valid"] = mirror_states(row["states"], row["valid"])
+    out["flipped"] = True
+    return out

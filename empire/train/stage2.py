@@ -16,7 +16,8 @@ the frozen Stage-I planner's plan-span hidden states (paper, Stage II):
   =prefix`: no plan, the VLM's prefix states condition the actor, VLM and actor trained together
   from the base checkpoint: VITRA's row), and the actor's depth cross-attention (Table 4).
 
-Its parts: the joined window + plan rows, the batch (representation, normalisation, masks,
+Its parts (the joined window + plan rows: empire.data.plan_join; the flip and the view
+augmentation: empire.data.augment): the batch (representation, normalisation, masks,
 condition), L_act, the held-out flow loss, the actor bundle and eval.json (the evaluation's
 scores of K samples on held-out windows: sampled by `empire.inference.Acting`, scored by
 `empire.eval.predictions`, with the plan and with the null condition).
@@ -29,138 +30,19 @@ import shutil
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
 from torch import nn
 
 from empire.config import config_to_dict
-from empire.data.augment import augment_rows, reads_depth, swap_sides
-from empire.data.parts import source_of
-from empire.data.plan_cache import plan_files, read_plan_files
-from empire.data.schema import decode_row
+from empire.data.augment import augment_rows, flip_row, reads_depth
+from empire.data.plan_join import EVAL_COLUMNS, WINDOW_COLUMNS, join_shard, joined_rows
 from empire.eval.predictions import STAGES, score_windows, window_record
-from empire.hands.representation import mirror_states
 from empire.hands.state import load_two_hands
-from empire.images import as_rgb
-from empire.layout import STATE_DIM, WINDOW_FRAMES
 from empire.models.actor import Actor, Normaliser, pad_spans, save_actor
 from empire.models.actor_processor import ActorProcessor
 from empire.models.bundle import planner_fingerprint
 from empire.models.card import write_card
 from empire.models.planner import Planner
-from empire.storage import as_store, parquet_file, read_table
 from empire.train.engine import Task, WorkerContext, parameter_groups
-
-WINDOW_COLUMNS = ["window_id", "split", "task", "image_jpeg", "intrinsics", "fov", "depth_features", "depth_shape",
-                  "caption", "plan", "states", "valid"]  # intrinsics: the view augmentation's camera
-EVAL_COLUMNS = WINDOW_COLUMNS + ["joints", "arkit_joints"]  # what the evaluation's predictions record holds
-# Plan-cache columns as they appear in a joined row (the window's own `plan` is the annotated one).
-PLAN_FIELDS = {"plan": "predicted_plan", "token_ids": "plan_token_ids", "closed": "plan_closed", "hidden": "hidden",
-               "hidden_dim": "hidden_dim"}
-
-
-# --------------------------------------------------------------------------- windows joined with plans
-PLAN_FILE_SEPARATOR = "\n"  # between a pair's plan files: no path or URI holds one (`:` and `;` may)
-
-
-def shard_pairs(dataset, plans, splits) -> list[dict]:
-    """Each window shard of the dataset (a folder, URI or Store) with the plan files the plan
-    cache (likewise) wrote for it (plans/<split>/<shard>/, docs/PLAN_CACHE.md), "" when there
-    are none or no cache (annotated plans). Both as local paths or file URIs (`Store.file_uri`);
-    several plan files are joined by PLAN_FILE_SEPARATOR, so a pair stays a row of strings for
-    Ray Data."""
-    dataset = as_store(dataset)
-    pairs = []
-    for split in splits:
-        for windows in dataset.list(f"windows/{split}", ".parquet"):
-            files = plan_files(plans, source_of(windows)) if plans else []
-            pairs.append({"windows": dataset.file_uri(windows), "plans": PLAN_FILE_SEPARATOR.join(files)})
-    return pairs
-
-
-def _plan_table(plans: str, columns: list[str]) -> pa.Table:
-    return read_plan_files([f for f in plans.split(PLAN_FILE_SEPARATOR) if f], columns)
-
-
-def join_shard(windows: str, plans: str, columns: list[str], with_hidden: bool) -> pa.Table:
-    """One window shard joined with its plans on window_id (inner: windows without a plan are
-    left out; `plan_coverage` counts and names them before training)."""
-    table = read_table(windows, columns=columns)
-    if not plans:
-        return table
-    plan_columns = [c for c in PLAN_FIELDS if with_hidden or c not in ("hidden", "hidden_dim")]
-    cached = _plan_table(plans, ["window_id", *[c for c in plan_columns if c != "window_id"]])
-    index = {w: i for i, w in enumerate(cached.column("window_id").to_pylist())}
-    rows = [i for i, w in enumerate(table.column("window_id").to_pylist()) if w in index]
-    take = pa.array([index[w] for w in table.column("window_id").take(pa.array(rows, pa.int64())).to_pylist()],
-                    pa.int64())
-    joined = table.take(pa.array(rows, pa.int64()))
-    for name in plan_columns:
-        if name != "window_id":
-            joined = joined.append_column(PLAN_FIELDS[name], cached.column(name).take(take))
-    return joined
-
-
-def join_batch(batch: dict, columns: list[str], with_hidden: bool) -> pa.Table:
-    """Ray Data map: a batch of shard pairs -> their joined rows."""
-    return pa.concat_tables([join_shard(str(w), str(p), columns, with_hidden)
-                             for w, p in zip(batch["windows"], batch["plans"])])
-
-
-def joined_rows(pairs: list[dict], columns: list[str], with_hidden: bool, limit: int | None = None) -> list[dict]:
-    """Decoded joined rows of some shard pairs, in order (the driver's held-out windows)."""
-
-    rows: list[dict] = []
-    for pair in pairs:
-        rows += [decode_row(r) for r in join_shard(pair["windows"], pair["plans"], columns, with_hidden).to_pylist()]
-        if limit and len(rows) >= limit:
-            return rows[:limit]
-    return rows
-
-
-def plan_coverage(pairs: list[dict]) -> dict:
-    """Windows with and without a cached plan, by id (read from the window_id columns only)."""
-    total, missing = 0, []
-    for pair in pairs:
-        ids = read_table(pair["windows"], columns=["window_id"]).column("window_id").to_pylist()
-        total += len(ids)
-        have = set(_plan_table(pair["plans"], ["window_id"]).column("window_id").to_pylist())
-        missing += [w for w in ids if w not in have]
-    return {"windows": total, "with_plan": total - len(missing), "share": (total - len(missing)) / max(total, 1),
-            "missing": missing}
-
-
-def statistics_batches(pairs: list[dict], batch_rows: int = 1024):
-    """(states (N, 61, 2, 51), valid (N, 61, 2)) of the training windows, streamed shard by shard."""
-    for pair in pairs:
-        file = parquet_file(pair["windows"])
-        for batch in file.iter_batches(batch_size=batch_rows, columns=["states", "valid"]):
-            states = np.stack([np.asarray(v, np.float32) for v in batch.column("states").to_pylist()])
-            valid = np.stack([np.asarray(v, bool) for v in batch.column("valid").to_pylist()])
-            yield (states.reshape(len(states), WINDOW_FRAMES, 2, STATE_DIM),
-                   valid.reshape(len(valid), WINDOW_FRAMES, 2))
-
-
-# --------------------------------------------------------------------------- the flip
-def flip_row(row: dict) -> dict:
-    """The horizontally mirrored window: image, depth-token grid, left/right words in caption
-    and plans, and the states mirrored with the hands swapped (empire.hands.representation).
-    The public code swaps the words of the instruction only; the plan names hands too."""
-    out = dict(row)
-    out["image_jpeg"] = np.ascontiguousarray(as_rgb(row["image_jpeg"])[:, ::-1])
-    depth = np.asarray(row["depth_features"])
-    grid = int(round(np.sqrt(depth.shape[0])))
-    if grid * grid != depth.shape[0]:
-        raise ValueError(f"window {row['window_id']}: {depth.shape[0]} depth tokens are not a square grid to flip")
-    out["depth_features"] = depth.reshape(grid, grid, -1)[:, ::-1].reshape(depth.shape).copy()
-    out["caption"] = swap_sides(row["caption"])
-    out["plan"] = swap_sides(row["plan"])
-    if "predicted_plan" in row:
-        out["predicted_plan"] = swap_sides(row["predicted_plan"])
-        out["plan_token_ids"] = None  # re-tokenised from the mirrored text
-    out["states"], out["valid"] = mirror_states(row["states"], row["valid"])
-    out["flipped"] = True
-    return out
-
 
 # --------------------------------------------------------------------------- the task
 class Stage2Model(nn.Module):
