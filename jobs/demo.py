@@ -62,7 +62,7 @@ from build_dataset import build, quarantine_line, recordings
 from plan_cache import plan_cache
 from stage1 import stage1
 from evaluate import evaluate
-from evaluate import summary_line as evaluation_line
+from empire.eval.report import summary_line as evaluation_line
 from stage2 import stage2, summary_line
 
 logger = logging.getLogger("empire.demo")
