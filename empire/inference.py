@@ -42,7 +42,7 @@ from empire.hands.fit import HandFitter, states_from_joints
 from empire.hands.mano import load_mano
 from empire.hands.state import load_two_hands
 from empire.images import as_rgb
-from empire.layout import STATE_DIM
+from empire.layout import STATE_DIM, WINDOW_FRAMES
 from empire.models.actor import load_actor
 from empire.models.actor_processor import ActorProcessor
 from empire.models.bundle import planner_fingerprint
@@ -167,9 +167,18 @@ class Acting:
     @torch.no_grad()
     def act(self, rows: list[dict], hidden: list[torch.Tensor], k: int = 8, steps: int | None = None,
             cfg_scale: float | None = None, seeds: list[int] | None = None, null: bool = False,
-            state: tuple[np.ndarray, np.ndarray] | None = None) -> torch.Tensor:
-        """K normalised trajectories per window (B, K, 60, 2d) from H and s_0 (seeds: one per window)."""
+            state: tuple[np.ndarray, np.ndarray] | None = None, leak_future_mask: bool = False) -> torch.Tensor:
+        """K normalised trajectories per window (B, K, 60, 2d) from H and s_0 (seeds: one per window).
+        The actor's action mask is all ones (nothing known of the future), or with
+        `leak_future_mask` the rows' own future validity, as the public evaluation gives it: a
+        leak of the ground truth, off by default (docs/EVALUATION.md)."""
         s0, state_valid = state if state is not None else self.current_state(rows)
+        future = None
+        if leak_future_mask:
+            if not all("valid" in r and np.shape(r["valid"]) == (WINDOW_FRAMES, 2) for r in rows):
+                raise ValueError(f"eval.leak_future_mask needs each row's ground-truth validity `valid` "
+                                 f"({WINDOW_FRAMES}, 2); an observation without its future has none")
+            future = self.inputs.future_mask(np.stack([r["valid"] for r in rows])).to(self.device)
         z_state, mask = (t.to(self.device) for t in self.inputs.state(s0, state_valid))
         plan, plan_mask = (t.to(self.device) for t in self.inputs.condition(hidden, self.actor.plan_dim))
         depth = self.inputs.depth(rows)  # the depth cross-attention ablation reads the features directly
@@ -178,14 +187,16 @@ class Acting:
         if seeds is not None:
             noise = initial_noise(seeds, k, (self.actor.horizon, self.actor.action_dim), self.device)
         return self.actor.sample(z_state, mask, plan, plan_mask, num_samples=k, steps=steps, cfg_scale=cfg_scale,
-                                 null=null, depth=depth, noise=noise)
+                                 null=null, depth=depth, noise=noise, mask=future)
 
     def __call__(self, rows: list[dict], hidden: list[torch.Tensor], k: int = 8, steps: int | None = None,
-                 cfg_scale: float | None = None, seeds: list[int] | None = None, lap=None, null: bool = False):
+                 cfg_scale: float | None = None, seeds: list[int] | None = None, lap=None, null: bool = False,
+                 leak_future_mask: bool = False):
         """-> (states (B, K, 60, 2, 51), joints (B, K, 60, 2, 21, 3), deployable (B,)); `null`: the
         actor sampled with the null condition instead of H (Stage II's held-out comparison)."""
         state = self.current_state(rows)
-        samples = self.act(rows, hidden, k, steps, cfg_scale, seeds, null=null, state=state)
+        samples = self.act(rows, hidden, k, steps, cfg_scale, seeds, null=null, state=state,
+                           leak_future_mask=leak_future_mask)
         if lap:
             lap("actor")
         states, joints = self.inputs.trajectories(samples, *state, self.hands)
@@ -211,7 +222,7 @@ class PlanThenAct:
         return cls(planning, acting, info)
 
     def __call__(self, rows: list[dict], k: int = 8, steps: int | None = None, cfg_scale: float | None = None,
-                 seed: int | None = 0, seeds: list[int] | None = None) -> Forecast:
+                 seed: int | None = 0, seeds: list[int] | None = None, leak_future_mask: bool = False) -> Forecast:
         """Plan then act on a batch; window i's noise comes from `seeds[i]` (default: seed + i)."""
         seconds, t = {}, time.perf_counter()
 
@@ -231,7 +242,8 @@ class PlanThenAct:
         lap("plan")  # for the caption-only baseline: the prefix encoding
         if seeds is None and seed is not None:
             seeds = [seed + i for i in range(len(rows))]
-        states, joints, deployable = self.acting(rows, plans.hidden, k, steps, cfg_scale, seeds, lap)
+        states, joints, deployable = self.acting(rows, plans.hidden, k, steps, cfg_scale, seeds, lap,
+                                                 leak_future_mask=leak_future_mask)
         lap("joints")
         return Forecast(plans.text, plans.closed, plans.hidden, states, joints, deployable, seconds)
 

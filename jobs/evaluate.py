@@ -59,7 +59,7 @@ def protocol(cfg, planner: str, actor: str) -> dict:
         digest.update(f.read(1 << 20))
     return {"planner_fingerprint": planner_fingerprint(planner), "actor_fingerprint": digest.hexdigest()[:16],
             "k": cfg.eval.num_samples, "euler_steps": cfg.eval.euler_steps, "cfg_scale": cfg.eval.cfg_scale,
-            "seed": cfg.eval.seed}
+            "seed": cfg.eval.seed, "leak_future_mask": cfg.eval.leak_future_mask}
 
 
 def trained_planner(actor: Path | str) -> str:
@@ -153,7 +153,7 @@ def evaluate(cfg, dataset: Store | Path | str, planner: Path | str, actor: Path 
                           f"shard); evaluate into a new --out")
         parts = read_parts(folder.store, PREDICTION_FILES)
         for p in parts:  # never mix two evaluations
-            if p["protocol"] != wanted:
+            if {"leak_future_mask": False, **p["protocol"]} != wanted:  # parts written before the switch: off
                 raise Refused(f"{folder.store} holds predictions of another evaluation (parts/{p['part']}.json: "
                               f"{p['protocol']}); this one is {wanted}: use a new --out")
     todo, skip, windows_in = shards_to_do(shards, parts)
@@ -162,7 +162,8 @@ def evaluate(cfg, dataset: Store | Path | str, planner: Path | str, actor: Path 
     resources = cfg.eval.resources
     stage = {"planner": planner, "actor": actor, "mano_dir": mano_dir, "depth_model": depth_model,
              "k": cfg.eval.num_samples, "steps": cfg.eval.euler_steps, "cfg_scale": cfg.eval.cfg_scale,
-             "seed": cfg.eval.seed, "use_gpu": resources.use_gpu, "bf16": cfg.eval.bf16,
+             "seed": cfg.eval.seed, "leak_future_mask": cfg.eval.leak_future_mask, "use_gpu": resources.use_gpu,
+             "bf16": cfg.eval.bf16,
              "threads": 0 if resources.use_gpu else max(1, int(resources.cpus))}
     if cfg.eval.rerun:  # the recordings show all K samples, which the predictions table does not keep
         from empire.viz.rerun import rendered_ids

@@ -285,3 +285,45 @@ def test_stage2_gives_biases_and_1d_weights_no_weight_decay(tmp_path):
     assert all(g["weight_decay"] in (0.0, cfg.train.weight_decay) for g in groups)
     for name, p in model.named_parameters():
         assert (id(p) in decayed) == (p.ndim >= 2 and not name.endswith(".bias")), name
+
+
+def test_the_future_mask_reaches_the_actor_only_under_the_leak_switch(monkeypatch):
+    """eval.leak_future_mask, off by default: the actor's action mask is all ones (nothing known
+    of the future), or, switched on, the rows' ground-truth future validity, exactly training's
+    target mask (the public evaluation's leak). The samples then depend on it where a hand is
+    lost; a row without its future is refused."""
+    from empire.hands.representation import representation
+    from empire.inference import Acting
+    from empire.models.actor import Normaliser
+    from empire.models.actor_processor import ActorProcessor
+
+    cfg = load_config("tiny")
+    assert cfg.eval.leak_future_mask is False
+    rng = np.random.default_rng(0)
+    states = rng.normal(size=(3, 61, 2, 51)) * 0.1
+    valid = np.ones((3, 61, 2), bool)
+    valid[1, 30:, 0] = False  # window 1's left hand is lost after 2.5 s
+    statistics = representation("absolute").statistics([(states, valid)])
+    torch.manual_seed(0)
+    actor = Actor(cfg.actor, plan_dim=16).eval()
+    with torch.no_grad():  # the output layer starts at zero: samples must depend on the inputs
+        actor.out.weight.normal_(0, 0.02)
+    acting = Acting(actor, Normaliser(statistics), hands=None, device=torch.device("cpu"))
+    rows = [{"states": states[i], "valid": valid[i]} for i in range(3)]
+    hidden = [torch.randn(4, 16, generator=torch.Generator().manual_seed(i)) for i in range(3)]
+    seen, original = {}, actor.sample
+
+    def sample(*args, **options):
+        seen["mask"] = options["mask"]
+        return original(*args, **options)
+
+    monkeypatch.setattr(actor, "sample", sample)
+    off = acting.act(rows, hidden, k=2, seeds=[0, 1, 2])
+    assert seen["mask"] is None  # all ones inside Actor.sample
+    on = acting.act(rows, hidden, k=2, seeds=[0, 1, 2], leak_future_mask=True)
+    _, target_mask = ActorProcessor("absolute", Normaliser(statistics)).actions(states, valid)
+    torch.testing.assert_close(seen["mask"], target_mask, rtol=0, atol=0)
+    torch.testing.assert_close(on[[0, 2]], off[[0, 2]], rtol=0, atol=0)  # every frame tracked: no difference
+    assert not torch.allclose(on[1], off[1])  # a hand lost: the leaked mask changes the samples
+    with pytest.raises(ValueError, match="eval.leak_future_mask needs each row's ground-truth validity"):
+        acting.act([{"state": states[0, 0], "state_valid": valid[0, 0]}], hidden[:1], k=1, leak_future_mask=True)

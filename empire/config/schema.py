@@ -401,6 +401,11 @@ class EvalConfig:
     # its inference actors then keep those windows' K samples (OUT/rerun/samples/).
     rerun: bool = False
     seed: int = 0
+    # A LEAK, off by default: give the actor the ground truth's future validity mask, as the public
+    # evaluation script does (its `x_mask`), instead of all ones. A deployed model does not know
+    # which future frames will be tracked; on only to reproduce the public numbers and measure
+    # what the leak is worth (docs/EVALUATION.md).
+    leak_future_mask: bool = False
     # Another method's predictions (jobs/evaluate.py --predictions): the paper's Being-H0 options.
     anchor_wrist: bool = False  # move each hand's first valid wrist onto the ground truth
     joint_order: tuple[int, ...] = ()  # their joint j is our joint joint_order[j] (empty: ours, OpenPose)

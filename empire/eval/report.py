@@ -184,6 +184,8 @@ def summary_line(metrics: dict) -> str:
     d, c = metrics["deployable"], metrics["constant_pose"]
     protocol = f"{metrics['euler_steps']} Euler steps, guidance {metrics['cfg_scale']}" if metrics["euler_steps"] \
         else f"predictions {metrics['predictions']}"
+    if metrics.get("leak_future_mask"):
+        protocol += ", LEAK: the ground truth's future validity mask given to the actor"
     return (f"evaluation ({metrics['num_windows']} windows, K={metrics['k']}, {protocol}): MPJPE best-of-K (oracle) {metrics['mpjpe_mm']:.1f} mm, deployable "
             f"{d['mpjpe_mm']:.1f}, constant pose {c['mpjpe_mm']:.1f}; wrist {metrics['wrist_mpjpe_mm']:.1f}, "
             f"finger-relative {metrics['finger_relative_mpjpe_mm']:.1f}, FDE {metrics['fde_mm']:.1f}; "

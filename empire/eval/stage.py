@@ -26,7 +26,8 @@ INPUT_COLUMNS = ["window_id", "split", "task", "image_jpeg", "fov", "depth_featu
 
 class EvaluateStage:
     def __init__(self, planner: str, actor: str, mano_dir: str, depth_model: str | None = None, k: int = 8,
-                 steps: int | None = None, cfg_scale: float | None = None, seed: int = 0, use_gpu: bool = False,
+                 steps: int | None = None, cfg_scale: float | None = None, seed: int = 0,
+                 leak_future_mask: bool = False, use_gpu: bool = False,
                  bf16: bool = True, threads: int = 0, carry: tuple[str, ...] = (), record: tuple[str, ...] = (),
                  samples_out=None):
         import torch
@@ -39,10 +40,12 @@ class EvaluateStage:
         device = "cuda" if use_gpu and torch.cuda.is_available() else "cpu"
         self.model = PlanThenAct.load(planner, actor, mano_dir, depth_model, device=device, bf16=bf16)
         self.k, self.steps, self.cfg_scale, self.seed = k, steps, cfg_scale, seed
+        self.leak_future_mask = leak_future_mask
 
     def predict(self, rows: list[dict]) -> list[dict]:
         forecast = self.model(rows, k=self.k, steps=self.steps, cfg_scale=self.cfg_scale,
-                              seeds=[window_seed(self.seed, r["window_id"]) for r in rows])
+                              seeds=[window_seed(self.seed, r["window_id"]) for r in rows],
+                              leak_future_mask=self.leak_future_mask)
         seconds = [forecast.seconds.get(stage, 0.0) / len(rows) for stage in STAGES]
         for i, row in enumerate(rows):
             if row["window_id"] in self.record:

@@ -49,8 +49,13 @@ class ActorProcessor:
         (B, 60, 2d) and their mask (B, 60, 2d): the flow-matching target."""
         valid = np.asarray(valid, bool)
         _, actions = self.representation.encode(states, valid)
-        mask = torch.from_numpy(np.repeat(valid[:, 1:], self.dim, axis=-1).astype(np.float32))
-        return self.normaliser.normalise(torch.from_numpy(actions).float(), "action"), mask
+        return self.normaliser.normalise(torch.from_numpy(actions).float(), "action"), self.future_mask(valid)
+
+    def future_mask(self, valid: np.ndarray) -> torch.Tensor:
+        """The action mask (B, 60, 2d) of windows' validity (B, 61, 2): each hand's future frames,
+        tracked or not. Training's target mask; at inference only under `eval.leak_future_mask`
+        (the public evaluation's leak: a deployed model does not know the future's tracking)."""
+        return torch.from_numpy(np.repeat(np.asarray(valid, bool)[:, 1:], self.dim, axis=-1).astype(np.float32))
 
     def depth(self, rows: list[dict]) -> torch.Tensor | None:
         """The depth features the depth cross-attention ablation reads (None for the others)."""

@@ -325,11 +325,12 @@ class Stage2Task(Task):
             seeds = [window_seed(protocol.seed, r["window_id"]) for r in chunk]
             for kind, out in records.items():
                 _, joints, deployable = acting(chunk, spans, protocol.num_samples, protocol.euler_steps,
-                                               protocol.cfg_scale, seeds, null=kind == "null_condition")
+                                               protocol.cfg_scale, seeds, null=kind == "null_condition",
+                                               leak_future_mask=protocol.leak_future_mask)
                 out += [window_record(row, *self.plan_of(row), joints[i], int(deployable[i]), [0.0] * len(STAGES))
                         for i, row in enumerate(chunk)]
         return {"k": protocol.num_samples, "euler_steps": protocol.euler_steps, "cfg_scale": protocol.cfg_scale,
-                "seed": protocol.seed, "plan": score_windows(records["plan"]),
+                "seed": protocol.seed, "leak_future_mask": protocol.leak_future_mask, "plan": score_windows(records["plan"]),
                 "null_condition": score_windows(records["null_condition"]),
                 "choices": "as in the evaluation's metrics.json (docs/EVALUATION.md): top level = best-of-K, the "
                            "oracle; deployable = the medoid; sample_mean; constant_pose; against_arkit",
