@@ -256,8 +256,9 @@ def test_the_actor_receives_the_same_tensors_in_training_and_at_inference(tmp_pa
     acting = Acting(actor, Normaliser(statistics), hands=None, device=torch.device("cpu"))
     seen = {}
 
-    def sample(z_state, mask, plan, plan_mask, **options):
-        seen.update(state=z_state, state_mask=mask, plan_hidden=plan, plan_mask=plan_mask, depth=options["depth"])
+    def sample(z_state, state_mask, plan, plan_mask, **options):  # Actor.sample's own `mask` is the action mask
+        seen.update(state=z_state, state_mask=state_mask, plan_hidden=plan, plan_mask=plan_mask, depth=options["depth"])
+        assert options["mask"] is None  # all ones: nothing known of the future (eval.leak_future_mask off)
         return torch.zeros(len(rows), 1, HORIZON, actor.action_dim)
 
     monkeypatch.setattr(actor, "sample", sample)
