@@ -104,22 +104,22 @@ def plots(rows: list[dict], per_task: dict, folder: Path) -> None:
                                       ("constant pose", lambda m: m["constant_pose"]["mpjpe_mm"]))):
         ax.bar(x + (i - 1) * 0.27, [get(per_task[t]) or 0.0 for t in tasks], 0.27, label=label)
     ax.set_xticks(x, tasks, rotation=30, ha="right", fontsize=8)
-    ax.set_ylabel("MPJPE (mm)")
-    ax.set_title("MPJPE per task")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(folder / "per_task.png", dpi=100)
-    plt.close(fig)
+    _save(plt, fig, ax, "MPJPE per task", folder / "per_task.png")
     fig, ax = plt.subplots(figsize=(5, 3.5))
     seconds = (np.arange(HORIZON) + 1) / FPS
     for which, label in (("pred_joints", "best-of-K (oracle)"), ("deployable_joints", "deployable")):
         ax.plot(seconds, horizon_errors(rows, which), label=label)
     ax.set_xlabel("horizon (s)")
+    _save(plt, fig, ax, "error against the horizon", folder / "horizon.png")
+
+
+def _save(plt, fig, ax, title: str, path: Path) -> None:
+    """A plot of MPJPE, titled, with its legend, written and closed."""
     ax.set_ylabel("MPJPE (mm)")
-    ax.set_title("error against the horizon")
+    ax.set_title(title)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(folder / "horizon.png", dpi=100)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
 
 
