@@ -31,6 +31,9 @@ available_node_types:
 head_node_type: head
 file_mounts:
   ~/empire: .                      # this checkout, synced to every node (run `ray up` from its root)
+  # Ray 2.61 starts clusters with token authentication: every node, and every machine that
+  # submits jobs, needs the same token. Make it once with `ray get-auth-token --generate`.
+  ~/.ray/auth_token: ~/.ray/auth_token
 rsync_exclude: [".venv", "runs", "**/__pycache__"]
 setup_commands:
   # The same environment on every node (README, "GPU clusters"): torch's CUDA build first.

@@ -46,6 +46,24 @@ def pytest_collection_modifyitems(config, items):
 NEEDS_RAY = pytest.StashKey[bool]()
 
 
+def pytest_configure(config):
+    """Ray 2.61 turns token authentication on by default: `ray start --head` refuses to start
+    without a token, and every driver, `ray job submit` and job client must send one. Where the
+    machine has none (RAY_AUTH_TOKEN, RAY_AUTH_TOKEN_PATH, ~/.ray/auth_token), the session makes
+    its own, in a file its processes name through RAY_AUTH_TOKEN_PATH, as a user's cluster nodes
+    share theirs (docs/JOBS.md); the user's home is left alone."""
+    import secrets
+    import tempfile
+
+    if os.environ.get("RAY_AUTH_MODE") == "disabled" or os.environ.get("RAY_AUTH_TOKEN") or \
+            os.environ.get("RAY_AUTH_TOKEN_PATH") or (Path.home() / ".ray" / "auth_token").exists():
+        return
+    folder = Path(tempfile.mkdtemp(prefix="empire-ray-token-"))
+    (folder / "auth_token").write_text(secrets.token_hex(32))
+    (folder / "auth_token").chmod(0o600)
+    os.environ["RAY_AUTH_TOKEN_PATH"] = str(folder / "auth_token")
+
+
 def pytest_collection_finish(session):
     """The session's Ray cluster is started only where a selected test is `slow`."""
     session.config.stash[NEEDS_RAY] = any(item.get_closest_marker("slow") for item in session.items)
