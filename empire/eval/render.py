@@ -14,6 +14,8 @@ an MP4 of the 61 steps (`write_mp4`, which `empire predict`'s forecast.mp4 also 
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from empire.layout import FPS, HORIZON
@@ -51,18 +53,19 @@ def draw_hands(image: np.ndarray, joints: np.ndarray, intrinsics: np.ndarray, va
 
     out = np.ascontiguousarray(image.copy())
     pixels, in_front = project(np.asarray(joints, np.float64), intrinsics)
+    drawable = (in_front & np.isfinite(pixels).all(-1)).tolist()  # (2, 21): in front, and a finite pixel
+    points = np.where(np.isfinite(pixels), pixels, 0).astype(np.int64).tolist()  # (one conversion, not per joint)
     thickness, radius = _style(kind, scale)
     for hand in range(2):
         if valid is not None and not valid[hand]:
             continue
-        colour = COLOURS[kind][hand]
-        p = pixels[hand]
+        colour, p, ok = COLOURS[kind][hand], points[hand], drawable[hand]
         for a, b in BONES:
-            if in_front[hand, a] and in_front[hand, b] and np.isfinite(p[[a, b]]).all():
-                cv2.line(out, tuple(int(v) for v in p[a]), tuple(int(v) for v in p[b]), colour, thickness, cv2.LINE_AA)
+            if ok[a] and ok[b]:
+                cv2.line(out, p[a], p[b], colour, thickness, cv2.LINE_AA)
         for j in range(21):
-            if in_front[hand, j] and np.isfinite(p[j]).all():
-                cv2.circle(out, tuple(int(v) for v in p[j]), radius, colour, -1, cv2.LINE_AA)
+            if ok[j]:
+                cv2.circle(out, p[j], radius, colour, -1, cv2.LINE_AA)
     return out
 
 
@@ -245,12 +248,21 @@ def compose(panels: list[np.ndarray], caption: str | None = None, plan: str | No
         strip[:, x - 1:x + 1] = 0
     blocks = ([("caption", caption or "(no caption)", CAPTION_LINES)] if caption is not None else []) + \
         ([("plan", plan, PLAN_LINES)] if plan is not None else [])
-    parts = [strip, legend_band(strip.shape[1], scale)] + ([text_band(strip.shape[1], blocks, scale)] if blocks else [])
-    out = np.concatenate(parts, axis=0)
+    out = np.concatenate([strip, _bands(strip.shape[1], scale, tuple(blocks))], axis=0)
     pad = (out.shape[0] % 2, out.shape[1] % 2)
     if any(pad):
         out = np.pad(out, ((0, pad[0]), (0, pad[1]), (0, 0)))
     return out
+
+
+@functools.lru_cache(maxsize=8)
+def _bands(width: int, scale: float, blocks: tuple) -> np.ndarray:
+    """The legend band over the text band (if any blocks), for `compose`: the same for every frame
+    of a window's MP4, so drawn once (read-only: callers concatenate, never draw into it)."""
+    bands = np.concatenate([legend_band(width, scale)] + ([text_band(width, list(blocks), scale)] if blocks else []),
+                           axis=0)
+    bands.flags.writeable = False
+    return bands
 
 
 # --------------------------------------------------------------------------- renders

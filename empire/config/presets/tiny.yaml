@@ -82,6 +82,7 @@ plan_cache:
   keep_hidden: true
 eval:
   num_samples: 8            # the paper's K (the tiny actor samples 8 in milliseconds)
+  renders: 4                # windows drawn (PNGs and a 61-frame MP4 each, about 0.5 s a window on 2 cores)
   resources: {workers: 1, cpus: 0.5, gpus: 0}
   batch_size: 8
   part_windows: 8
