@@ -62,6 +62,15 @@ def pytest_configure(config):
     (folder / "auth_token").write_text(secrets.token_hex(32))
     (folder / "auth_token").chmod(0o600)
     os.environ["RAY_AUTH_TOKEN_PATH"] = str(folder / "auth_token")
+    config.stash[TOKEN_FOLDER] = folder
+
+
+TOKEN_FOLDER = pytest.StashKey[Path]()
+
+
+def pytest_unconfigure(config):
+    if TOKEN_FOLDER in config.stash:
+        shutil.rmtree(config.stash[TOKEN_FOLDER], ignore_errors=True)
 
 
 def pytest_collection_finish(session):
