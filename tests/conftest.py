@@ -30,7 +30,7 @@ SAMPLE_RECORDINGS = {
 # session's built artefacts (a dataset, trained models, a Ray cluster, model servers), and the
 # modules whose every test runs a job, a cluster or a served app as a user would.
 EXPENSIVE_FIXTURES = {"synthetic_root", "built_dataset", "annotated_dataset", "dataset_with_a_corrupt_window",
-                      "tiny_base", "planner_bundle", "stage1_run", "plan_cache", "actor_bundle", "ray_head",
+                      "tiny_base", "planner_bundle", "stage1_run", "plan_cache", "actor_bundle", "ray_head", "stage2_run",
                       "tiny_qwen", "openai_server", "scripted_chat"}
 SLOW_MODULES = {"test_demo", "test_first_hour", "test_multinode", "test_storage", "test_serve", "test_device_check",
                 "test_stage1", "test_stage2", "test_evaluate", "test_plan_cache", "test_build_dataset"}
@@ -269,6 +269,36 @@ def actor_bundle(tmp_path_factory, planner_bundle, annotated_dataset):
     statistics = json.loads((annotated_dataset / "statistics.json").read_text())
     return save_actor(actor, tmp_path_factory.mktemp("actor") / "actor", {**statistics, "representation": "absolute"},
                       extra={"planner_fingerprint": planner_fingerprint(planner_bundle)})
+
+
+# Stage II as test_stage2 runs it (max_failures 1: a killed worker is replaced), with the frozen
+# planner re-encoding the cached plan (stage2.condition=reencode) in float32, as the evaluation's
+# planner computes H_plan while decoding it (a cached H_plan is float16, which moves the samples by
+# more than the numerics of two passes do): test_scoring scores its actor with jobs/evaluate.py.
+STAGE2_ARGS = ["--config", "tiny", "train.max_failures=1", "stage2.max_steps=60", "stage2.checkpoint_every_steps=10",
+               "stage2.eval_every_steps=10", "stage2.log_every_steps=5", "stage2.condition=reencode",
+               "data.test_splits=[part1]"]
+
+
+@pytest.fixture(scope="session")
+def stage2_run(tmp_path_factory, ray_head, annotated_dataset, plan_cache, planner_bundle, mano_dir) -> dict:
+    """The session's one Stage II job, interrupted both ways a user's is: submitted with `ray job
+    submit`, one training worker killed after the first checkpoint (Ray Train restarts the group
+    from it), the job then stopped with `ray job stop` and resubmitted. Returns {"out", the step of
+    the checkpoint before the kill ("killed_after"), the newest once stopped ("interrupted"), and
+    the resubmission's "log"}. test_stage2 checks the run, test_scoring its scores."""
+    ray_cli, address = ray_head
+    out = tmp_path_factory.mktemp("stage2_run") / "stage2"
+    args = ["jobs/stage2.py", *STAGE2_ARGS, "--dataset", str(annotated_dataset), "--plans", str(plan_cache),
+            "--planner", str(planner_bundle), "--out", str(out), "--mano-dir", str(mano_dir)]
+    started = submit(ray_head, *args, wait=False)
+    killed_after, interrupted = kill_a_worker_then_stop(ray_cli, address, started,
+                                                        out / "ray" / "stage2" / "checkpoint_manager_snapshot.json")
+    assert not (out / "actor").exists()  # stopped before the end
+    done = submit(ray_head, *args)
+    log = done.stdout + done.stderr
+    assert done.returncode == 0 and "succeeded" in log.lower(), log[-4000:]
+    return {"out": out, "killed_after": killed_after, "interrupted": interrupted, "log": log}
 
 
 def _first_checkpoint(ray_cli: str, address: str, started, snapshot: Path, timeout: float) -> tuple[str, int]:

@@ -10,12 +10,10 @@ import pytest
 
 from conftest import REPO
 
-# Every held-out window (part1, cached by the plan cache fixture) scored by both; the frozen
-# planner re-encodes the cached plan (stage2.condition=reencode) in float32, as the evaluation's
-# planner computes H_plan while decoding it: a cached H_plan is float16, which moves the samples
-# by more than the numerics of two passes do.
-STAGE2_ARGS = ["--config", "tiny", "stage2.max_steps=6", "stage2.checkpoint_every_steps=6", "stage2.eval_every_steps=0",
-               "stage2.condition=reencode", "stage2.final_eval_windows=0", "data.test_splits=[part1]"]
+# Every held-out window (part1, cached by the plan cache fixture) scored by both: Stage II's own
+# held-out scores at the end of the session's Stage II job (conftest.stage2_run: the frozen planner
+# re-encodes the cached plan, stage2.condition=reencode, in float32 as the evaluation's planner
+# computes H_plan while decoding), and the evaluation job's of the actor that job exported.
 EVAL_ARGS = ["--config", "tiny", "eval.splits=[part1]"]
 BLOCKS = ("deployable", "sample_mean", "constant_pose")
 METRICS = ("mpjpe_mm", "wrist_mpjpe_mm", "finger_relative_mpjpe_mm", "fde_mm")
@@ -27,12 +25,10 @@ def _run(*args: str) -> str:
     return done.stdout
 
 
-def test_stage2_heldout_scores_are_the_evaluations(tmp_path, annotated_dataset, plan_cache, planner_bundle, mano_dir):
+def test_stage2_heldout_scores_are_the_evaluations(tmp_path, annotated_dataset, stage2_run, mano_dir):
     from empire.data.schema import load_windows
 
-    stage2_out, eval_out = tmp_path / "stage2", tmp_path / "evaluation"
-    _run(str(REPO / "jobs" / "stage2.py"), *STAGE2_ARGS, "--dataset", str(annotated_dataset), "--plans",
-         str(plan_cache), "--planner", str(planner_bundle), "--out", str(stage2_out), "--mano-dir", str(mano_dir))
+    stage2_out, eval_out = stage2_run["out"], tmp_path / "evaluation"
     _run(str(REPO / "jobs" / "evaluate.py"), *EVAL_ARGS, "--dataset", str(annotated_dataset), "--actor",
          str(stage2_out / "actor"), "--mano-dir", str(mano_dir), "--out", str(eval_out))
     held_out = json.loads((stage2_out / "eval.json").read_text())["motion"]

@@ -14,7 +14,7 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from conftest import kill_a_worker_then_stop, run_job, submit
+from conftest import run_job
 from empire.config import load_config
 from empire.models.bundle import planner_fingerprint
 from empire.data.schema import write_table
@@ -131,29 +131,13 @@ def test_refusals_name_the_input_and_the_fix(tmp_path, annotated_dataset, plan_c
 
 
 # --------------------------------------------------------------------------- the job
-def _submit(cluster, out, dataset, plans, planner, mano_dir, *extra, wait=True):
-    return submit(cluster, "jobs/stage2.py", "--config", "tiny", "--dataset", str(dataset), "--plans", str(plans),
-                  "--planner", str(planner), "--out", str(out), "--mano-dir", str(mano_dir), "train.max_failures=1",
-                  "stage2.max_steps=60", "stage2.checkpoint_every_steps=10", "stage2.eval_every_steps=10",
-                  "stage2.log_every_steps=5", "data.test_splits=[part1]", *extra, wait=wait)
-
-
-def test_stage2_survives_a_killed_worker_and_a_stopped_job(tmp_path, annotated_dataset, plan_cache, planner_bundle,
-                                                           mano_dir, ray_head):
-    """A training worker killed after the first checkpoint (Ray Train restarts the group from it),
-    then the job stopped once the group has resumed, and resubmitted: it ends at stage2.max_steps (60)."""
-    ray_cli, address = ray_head
-    out = tmp_path / "stage2"
-    args = (annotated_dataset, plan_cache, planner_bundle, mano_dir)
-    started = _submit(ray_head, out, *args, wait=False)
+def test_stage2_survives_a_killed_worker_and_a_stopped_job(stage2_run, planner_bundle, mano_dir):
+    """The session's Stage II job (conftest.stage2_run): a training worker killed after the first
+    checkpoint (Ray Train restarts the group from it), then the job stopped once the group has
+    resumed, and resubmitted: it ends at stage2.max_steps (60)."""
+    out, killed_after, interrupted, log = (stage2_run[k] for k in ("out", "killed_after", "interrupted", "log"))
     snapshot = out / "ray" / "stage2" / "checkpoint_manager_snapshot.json"
-    killed_after, interrupted = kill_a_worker_then_stop(ray_cli, address, started, snapshot)
     assert 10 <= killed_after <= interrupted < 60
-    assert not (out / "actor").exists()
-
-    done = _submit(ray_head, out, *args)
-    log = done.stdout + done.stderr
-    assert done.returncode == 0 and "succeeded" in log.lower(), log[-4000:]
     assert f"at step {interrupted}" in log  # the workers loaded the checkpoint, not step 0
     final = json.loads(snapshot.read_text())["latest_checkpoint_result"]["metrics"]
     assert final["step"] == 60 and final["final"]
