@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import REPO, kill_after_first_part, submit, windows_in_parts
+from conftest import REPO, kill_after_first_part, run_job, submit, windows_in_parts
 from empire.errors import UserError
 from empire.config import load_config
 from empire.data.schema import load_windows
@@ -118,8 +118,9 @@ def test_a_killed_evaluation_resumes_under_ray_job_submit_and_every_metric_comes
     again = _submit(ray_head, dataset, planner_bundle, actor_bundle, mano_dir, out)
     assert again.returncode == 0 and "already evaluated" in again.stdout + again.stderr
     assert {p: p.stat().st_mtime_ns for p in (out / "predictions.parquet").glob("*.parquet")} == files
-    refused = _submit(ray_head, dataset, planner_bundle, actor_bundle, mano_dir, out, "eval.euler_steps=10")
-    assert refused.returncode != 0 and "use a new --out" in refused.stdout + refused.stderr
+    # (In this process: a refusal at the job's checks starts no work, conftest.run_job.)
+    refused = run_job("evaluate.py", *_args(dataset, planner_bundle, actor_bundle, mano_dir, out, "eval.euler_steps=10"))
+    assert refused.returncode == 2 and "use a new --out" in refused.stderr and "Traceback" not in refused.stderr
     import mlflow
 
     run_id = json.loads((out / "mlflow_run.json").read_text())["run_id"]

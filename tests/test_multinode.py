@@ -11,14 +11,13 @@ import os
 import re
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from conftest import REPO, STAGE1_ARGS, _free_port, job_status, ray_cluster, submit
+from conftest import STAGE1_ARGS, _free_port, job_status, ray_cluster, submit
 from empire.data.schema import load_windows
 
 
@@ -92,7 +91,7 @@ def _raylet_pid(node_manager_port: int) -> int:
 
 
 def test_a_build_that_loses_a_node_finishes_and_stage1_runs_on_the_nodes_left(
-        tmp_path, stage1_run, three_nodes, synthetic_root, mano_dir, depth_model, built_dataset):
+        tmp_path, stage1_run, three_nodes, synthetic_root, mano_dir, depth_model, built_dataset, annotated_dataset):
     ray_cli, address, env, port = three_nodes
     nodes = _list(ray_cli, address, env, "nodes")
     doomed = next(n["node_id"] for n in nodes if "doomed" in (n.get("resources_total") or {}))
@@ -143,15 +142,13 @@ def test_a_build_that_loses_a_node_finishes_and_stage1_runs_on_the_nodes_left(
     counts = json.loads((out / "manifest.json").read_text())["counts"]
     assert counts == json.loads((built_dataset / "manifest.json").read_text())["counts"]
 
-    # Stage I: 2 workers x 1 CPU (STAGE1_ARGS): one on each of the two nodes left.
-    annotated = tmp_path / "annotated"
-    done = subprocess.run([sys.executable, str(REPO / "jobs" / "annotate.py"), "--dataset", str(out), "--out",
-                           str(annotated), f"annotate.sidecar_path={synthetic_root}"], capture_output=True, text=True,
-                          timeout=600, cwd=REPO, check=False)
-    assert done.returncode == 0, done.stderr[-3000:]
+    # Stage I: 2 workers x 1 CPU (STAGE1_ARGS): one on each of the two nodes left. It trains on the
+    # session's annotation of the single-node build (`annotated_dataset`), whose windows the build
+    # above was just shown to equal bit for bit: annotating them again would run on the session's
+    # cluster and show nothing about this one.
     stage1 = tmp_path / "stage1"
-    submission = _submit(ray_cli, address, env, "jobs/stage1.py", "--dataset", str(annotated), "--out", str(stage1),
-                         *STAGE1_ARGS)
+    submission = _submit(ray_cli, address, env, "jobs/stage1.py", "--dataset", str(annotated_dataset), "--out",
+                         str(stage1), *STAGE1_ARGS)
     assert _nodes_used(ray_cli, address, env, _job_id(ray_cli, address, env, submission)) == left
     snapshot = json.loads((stage1 / "ray" / "stage1" / "checkpoint_manager_snapshot.json").read_text())
     assert snapshot["latest_checkpoint_result"]["metrics"]["step"] == 4

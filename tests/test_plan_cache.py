@@ -10,7 +10,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
-from conftest import REPO, kill_after_first_part, submit, windows_in_parts
+from conftest import REPO, kill_after_first_part, run_job, submit, windows_in_parts
 from empire.data.plan_cache import INPUT_COLUMNS, load_plans
 from empire.data.plan_cache import PlanStage
 from empire.data.schema import load_windows
@@ -87,8 +87,10 @@ def test_a_killed_plan_cache_resumes_under_ray_job_submit_with_the_planners_own_
     with torch.no_grad():
         planner.fov_encoder.mlp[0].weight.add_(1.0)
     other = planner.save_pretrained(tmp_path / "other", processor, statistics)
-    refused = _submit(ray_head, dataset, other, out)
-    assert refused.returncode != 0 and "use a new --out" in refused.stdout + refused.stderr
+    # (In this process: a refusal at the job's checks starts no work, conftest.run_job.)
+    refused = run_job("plan_cache.py", "--config", "tiny", "--dataset", str(dataset), "--planner", str(other),
+                      "--out", str(out))
+    assert refused.returncode == 2 and "use a new --out" in refused.stderr and "Traceback" not in refused.stderr
 
 
 def test_plan_stage_quarantines_only_the_bad_rows(planner_bundle, annotated_dataset):
