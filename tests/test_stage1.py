@@ -1,13 +1,12 @@
-"""Stage I by `ray job submit` against a real `ray start --head`: DeepSpeed ZeRO-3 on 2 CPU
-workers; a training worker killed after the first checkpoint, replaced by Ray Train from it
-within the job; the job then stopped with `ray job stop`, resubmitted, resumed from its newest
-checkpoint, and ended at its step count."""
+"""Stage I: the DeepSpeed config, each rank's windows, and the session's finished Stage I (its
+bundle and its tracking). The interrupted runs are elsewhere: a training worker and then the
+driver killed, resumed from the bucket (ZeRO-3, test_storage); the job under `ray job submit` on
+two nodes (test_multinode)."""
 
 import json
 
 import pytest
 
-from conftest import job_logs, job_status, kill_a_worker, submit
 from empire.config import load_config
 from empire.train.deepspeed import deepspeed_config, gradient_accumulation
 
@@ -49,38 +48,18 @@ def test_each_rank_trains_on_windows_fixed_by_their_ids():
     assert windows_of_rank([], 0, 2) == []
 
 
-def _submit(cluster, out, dataset, *extra, wait=True):
-    return submit(cluster, "jobs/stage1.py", "--config", "tiny", "--dataset", str(dataset), "--out", str(out),
-                  "train.zero_stage=3", "train.max_failures=1", "stage1.max_steps=16", "stage1.checkpoint_every_steps=4",
-                  "stage1.eval_every_steps=8", "stage1.final_eval_windows=4", "stage1.log_every_steps=2",
-                  "data.test_splits=[part1]", *extra, wait=wait)
-
-
-def test_stage1_survives_a_killed_worker(tmp_path, annotated_dataset, ray_head):
-    """A training worker killed after the first checkpoint: Ray Train restarts the group from it
-    within the job, which ends at the uninterrupted run's step count. (A stopped or killed job
-    resubmitted resumes from its checkpoint: test_storage does it for Stage I, test_stage2 for
-    Stage II, through the same engine.)"""
-    ray_cli, address = ray_head
-    out = tmp_path / "stage1"
-    started = _submit(ray_head, out, annotated_dataset, wait=False)
-    snapshot = out / "ray" / "stage1" / "checkpoint_manager_snapshot.json"
-    job_id, killed_after, resumed_at = kill_a_worker(ray_cli, address, started, snapshot)
-    assert 4 <= killed_after <= resumed_at < 16
-    status = job_status(ray_cli, address, job_id)
-    assert status == "SUCCEEDED", (status, job_logs(ray_cli, address, job_id)[-4000:])
-    final = json.loads(snapshot.read_text())["latest_checkpoint_result"]["metrics"]
-    assert final["step"] == 16 and final["final"]  # the uninterrupted run's step count
-
-    # The exported bundle loads with nothing else and decodes plans.
+def test_a_finished_stage1_exports_a_bundle_that_loads_alone_and_tracks_beside_the_run(stage1_run, annotated_dataset):
+    """The session's Stage I (conftest.stage1_run, jobs/stage1.py run directly). Stage I under
+    `ray job submit` is test_multinode's; a training worker killed, the driver killed and the run
+    resumed elsewhere from its checkpoints (ZeRO-3), test_storage's."""
     from empire.models.planner import Planner
+    from empire.provenance import dataset_provenance
 
+    out = stage1_run
     planner, processor, statistics = Planner.from_pretrained(out / "planner")
     meta = json.loads((out / "planner" / "planner.json").read_text())
     assert "state" in statistics and meta["stage"] == "stage1"
     # The bundle names the depth encoder its features came from (through the annotated dataset).
-    from empire.provenance import dataset_provenance
-
     provenance = dataset_provenance(annotated_dataset)
     assert meta["provenance"] == provenance and provenance["depth_encoder"]["fingerprint"]
     assert meta["planner"]["depth_encoder"] == provenance["depth_encoder"]["path"]
@@ -90,18 +69,14 @@ def test_stage1_survives_a_killed_worker(tmp_path, annotated_dataset, ray_head):
     assert targets["plans"] > 0 and targets["generation_limit"] == 96 and 0 <= targets["over_limit"] <= targets["plans"]
     assert targets["max_tokens"] >= targets["mean_tokens"] > 0
 
-    # One MLflow run across the restart: losses from both sides of the interruption.
+    # Its MLflow run, in the default store: a SQLite file beside the run, artifacts beside it.
     import mlflow
 
     tracking = json.loads((out / "mlflow_run.json").read_text())
-    assert tracking["tracking_uri"] == f"sqlite:///{out.resolve() / 'mlflow.db'}"  # the default: beside the run
-    run_id = tracking["run_id"]
+    assert tracking["tracking_uri"] == f"sqlite:///{out.resolve() / 'mlflow.db'}"
     client = mlflow.MlflowClient(tracking_uri=tracking["tracking_uri"])
-    steps = [m.step for m in client.get_metric_history(run_id, "loss")]
-    assert min(steps) < resumed_at < max(steps) == 16
-    resumed = [m.value for m in client.get_metric_history(run_id, "resumed_at_step")]
-    assert resumed == [0, resumed_at]
-    run = client.get_run(run_id)
-    assert run.data.params["train.zero_stage"] == "3" and "eval.planner.template" in run.data.metrics
-    assert any(a.path.startswith("plans") for a in client.list_artifacts(run_id))
-    assert run.info.artifact_uri.startswith((out / "mlartifacts").resolve().as_uri())  # beside its database
+    run = client.get_run(tracking["run_id"])
+    assert [m.value for m in client.get_metric_history(tracking["run_id"], "resumed_at_step")] == [0]  # uninterrupted
+    assert "eval.planner.template" in run.data.metrics
+    assert any(a.path.startswith("plans") for a in client.list_artifacts(tracking["run_id"]))
+    assert run.info.artifact_uri.startswith((out / "mlartifacts").resolve().as_uri())

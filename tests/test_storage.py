@@ -4,10 +4,11 @@ server, reached through pyarrow's S3 filesystem as Ray Data and Ray Train reach 
 the dataset build reads the recordings, the MANO folder and the depth encoder from it and writes
 its windows there (equal to the local build's), the annotation reads them from it and writes the
 annotated dataset there, the plan cache loads the planner bundle from it and writes its plans
-there (equal to the local cache's), Stage I trains into an --out in the bucket (its checkpoints
-under it; each worker fed by Ray Data from the bucket, as the paper preset's `cache_shard:
-false` does), is killed after the first, and a rerun with no local trace of the first (another
-node) resumes from the bucket and leaves its bundle there; Stage II trains on the planner and
+there (equal to the local cache's), Stage I (ZeRO-3) trains into an --out in the bucket (its
+checkpoints under it; each worker fed by Ray Data from the bucket, as the paper preset's
+`cache_shard: false` does), loses a training worker after the first (Ray Train restarts the
+group from it), then its driver, and a rerun with no local trace of the first (another node)
+resumes from the bucket, ends at the step count and leaves its bundle there; Stage II trains on the planner and
 plans in the bucket into an --out there (Ray Data-fed too); the evaluation loads that actor, the planner it names
 and the MANO folder from the bucket and writes its report there. Every job's run
 (params, metrics, artifacts) is on the tracking server, none in a local SQLite file."""
@@ -141,11 +142,12 @@ def test_the_jobs_use_the_bucket_and_the_tracking_server(tmp_path, monkeypatch, 
     url, _ = mlflow_server
     cluster_env = ray_session[2]
     _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, mano_dir, depth_model,
-                     built_dataset, planner_bundle, plan_cache, {**cluster_env, "MLFLOW_TRACKING_URI": url})
+                     built_dataset, planner_bundle, plan_cache, {**cluster_env, "MLFLOW_TRACKING_URI": url},
+                     ray_session[:2])
 
 
 def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, mano_dir, depth_model, built_dataset,
-                     planner_bundle, plan_cache, env):
+                     planner_bundle, plan_cache, env, cluster):
     import shutil
     import signal
     import time
@@ -202,23 +204,53 @@ def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, m
     assert Store(plans).read_json("manifest.json")["planner_fingerprint"] == \
         json.loads((plan_cache / "manifest.json").read_text())["planner_fingerprint"]
 
+    # Stage I (ZeRO-3, each worker fed by Ray Data as at paper scale) into the bucket, interrupted
+    # both ways: a training worker killed after the first checkpoint (Ray Train restarts the group
+    # from it, within the job), then the job's driver killed; a rerun with no local trace of the
+    # first (another node) resumes from the bucket and ends at the uninterrupted run's step count.
     stage1_out = _uri(endpoint, "stage1")
     cmd = [sys.executable, str(REPO / "jobs" / "stage1.py"), "--config", "tiny", "--dataset", annotated,
-           "--out", stage1_out, "stage1.max_steps=8", "stage1.checkpoint_every_steps=2",
-           "stage1.eval_every_steps=0", "stage1.log_every_steps=2", "stage1.final_eval_windows=2",
-           "data.test_splits=[part1]", "stage1.cache_shard=false"]  # each worker fed by Ray Data, as at paper scale
+           "--out", stage1_out, "train.zero_stage=3", "train.max_failures=1", "stage1.max_steps=12",
+           "stage1.checkpoint_every_steps=4", "stage1.eval_every_steps=6", "stage1.log_every_steps=2",
+           "stage1.final_eval_windows=4", "data.test_splits=[part1]", "stage1.cache_shard=false"]
     snapshot = f"{BUCKET}/stage1/ray/stage1/checkpoint_manager_snapshot.json"  # the checkpoints under OUT
-    started = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                               start_new_session=True)
+
+    def step_of_snapshot() -> int:
+        for _ in range(50):  # Ray Train rewrites it in place
+            try:
+                with fs.open_input_stream(snapshot) as f:
+                    return json.loads(f.read())["latest_checkpoint_result"]["metrics"]["step"]
+            except (OSError, ValueError, KeyError, TypeError):
+                time.sleep(0.1)
+        raise AssertionError(f"{snapshot} did not parse")
+
+    first_log = tmp_path / "stage1_first.log"
+    with open(first_log, "w") as log_file:
+        started = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=log_file, stderr=subprocess.STDOUT,
+                                   start_new_session=True)
     deadline = time.monotonic() + 600
     while fs.get_file_info(snapshot).type != pafs.FileType.File and started.poll() is None \
             and time.monotonic() < deadline:
         time.sleep(0.5)
+    assert started.poll() is None, first_log.read_text()[-4000:]
+    killed_after = step_of_snapshot()
+    ray_cli, address = cluster
+    actors = json.loads(subprocess.run(
+        [ray_cli, "list", "actors", "--address", address, "--format", "json", "--detail", "--filter", "state=ALIVE",
+         "--limit", "1000"], capture_output=True, text=True, timeout=120, check=True).stdout)
+    workers = [a for a in actors if a.get("class_name") == "RayTrainWorker" and a.get("pid")]
+    assert len(workers) == 2, [a.get("class_name") for a in actors]
+    os.kill(int(workers[-1]["pid"]), signal.SIGKILL)
+    resumed_at = []
+    while not resumed_at and started.poll() is None and time.monotonic() < deadline:
+        time.sleep(1)  # the restarted group has loaded a checkpoint
+        resumed_at = [int(n) for n in re.findall(r"resumed from \S+ at step (\d+)", first_log.read_text())]
+    assert resumed_at and 4 <= killed_after <= resumed_at[0] < 12, first_log.read_text()[-4000:]
+    resumed_at = resumed_at[0]
     os.killpg(started.pid, signal.SIGKILL)  # the job's driver: the cluster ends its workers
     started.wait()
-    with fs.open_input_stream(snapshot) as f:
-        interrupted = json.loads(f.read())["latest_checkpoint_result"]["metrics"]["step"]
-    assert 2 <= interrupted < 8 and fs.get_file_info(f"{BUCKET}/stage1/planner").type == pafs.FileType.NotFound
+    interrupted = step_of_snapshot()
+    assert resumed_at <= interrupted < 12 and fs.get_file_info(f"{BUCKET}/stage1/planner").type == pafs.FileType.NotFound
     assert fs.get_file_info(f"{BUCKET}/stage1/config.yaml").type == pafs.FileType.File  # pushed before training
     runs, models = Path(env["EMPIRE_RUN_CACHE"]), Path(env["EMPIRE_MODEL_CACHE"])  # this node's caches
     working = next(runs.iterdir())  # OUT's working copy on this node
@@ -230,7 +262,7 @@ def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, m
     assert resumed and int(resumed[0]) >= interrupted, log[-4000:]
     with fs.open_input_stream(snapshot) as f:
         final = json.loads(f.read())["latest_checkpoint_result"]
-    assert final["metrics"]["step"] == 8 and final["metrics"]["final"]
+    assert final["metrics"]["step"] == 12 and final["metrics"]["final"]  # the uninterrupted run's step count
     files = fs.get_file_info(pafs.FileSelector(f"{BUCKET}/stage1/ray/stage1/{final['checkpoint_dir_name']}",
                                                recursive=True))
     assert any(f.path.endswith("trainer_state.json") for f in files) and any(f.path.endswith(".pt") for f in files)
@@ -238,6 +270,25 @@ def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, m
     assert trained.read_json("planner/planner.json")["dataset"] == annotated and trained.is_file("eval.json")
     assert trained.is_file("planner/vlm/model.safetensors") and trained.is_file("targets.json")
     assert f"planner: {trained.file_uri('planner')}" in log
+    # The exported bundle loads with nothing else and names the depth encoder its features came
+    # from (through the annotated dataset and the build).
+    from empire.models.planner import Planner
+    from empire.provenance import dataset_provenance
+
+    bundle = tmp_path / "planner_from_the_bucket"
+    pafs.copy_files(f"{BUCKET}/stage1/planner", str(bundle), source_filesystem=fs,
+                    destination_filesystem=pafs.LocalFileSystem())
+    _, _, statistics = Planner.from_pretrained(bundle)
+    meta = trained.read_json("planner/planner.json")
+    assert "state" in statistics and meta["stage"] == "stage1"
+    provenance = dataset_provenance(annotated)
+    assert meta["provenance"] == provenance and provenance["depth_encoder"]["fingerprint"]
+    assert meta["planner"]["depth_encoder"] == provenance["depth_encoder"]["path"]
+    held_out = trained.read_json("eval.json")
+    assert held_out["planner"]["windows"] > 0 and "template" in held_out["chance"]
+    targets = trained.read_json("targets.json")
+    assert targets["plans"] > 0 and targets["generation_limit"] == 96 and 0 <= targets["over_limit"] <= targets["plans"]
+    assert targets["max_tokens"] >= targets["mean_tokens"] > 0
 
     # Stage II into the bucket, on the planner, its plan cache and MANO there.
     stage2_out = _uri(endpoint, "stage2")
@@ -275,7 +326,12 @@ def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, m
     assert found["build_dataset"].data.metrics["windows_written"] == len(local_windows)
     assert found["annotate"].data.metrics["consistent"] > 0 and found["annotate"].data.params["preset"] == "tiny"
     assert found["plan_cache"].data.metrics["plans_written"] == len(local)
-    assert max(m.step for m in client.get_metric_history(found["stage1"].info.run_id, "loss")) == 8
+    stage1_run = found["stage1"].info.run_id  # one run across the worker restart, the killed driver and the rerun
+    steps = [m.step for m in client.get_metric_history(stage1_run, "loss")]
+    assert min(steps) < resumed_at < max(steps) == 12
+    assert [m.value for m in client.get_metric_history(stage1_run, "resumed_at_step")] == [0, resumed_at, int(resumed[0])]
+    assert found["stage1"].data.params["train.zero_stage"] == "3" and "eval.planner.template" in found["stage1"].data.metrics
+    assert any(a.path.startswith("plans") for a in client.list_artifacts(stage1_run))
     assert found["stage1"].data.params["stage1.cache_shard"] == found["stage2"].data.params["stage2.cache_shard"] \
         == "False"  # the runs above were Ray Data-fed
     artifacts = {a.path for a in client.list_artifacts(found["build_dataset"].info.run_id)}
