@@ -33,7 +33,7 @@ EXPENSIVE_FIXTURES = {"synthetic_root", "built_dataset", "annotated_dataset", "d
                       "tiny_base", "planner_bundle", "stage1_run", "plan_cache", "actor_bundle", "ray_head", "stage2_run",
                       "tiny_qwen", "openai_server", "scripted_chat"}
 SLOW_MODULES = {"test_demo", "test_first_hour", "test_multinode", "test_storage", "test_serve", "test_device_check",
-                "test_stage1", "test_stage2", "test_evaluate", "test_plan_cache", "test_build_dataset"}
+                "test_stage2", "test_evaluate", "test_plan_cache", "test_build_dataset"}
 
 
 def pytest_collection_modifyitems(config, items):
