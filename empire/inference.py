@@ -37,7 +37,7 @@ from empire.device import device_and_dtype
 from empire.eval.motion import medoid
 from empire.hands.fit import HandFitter, states_from_joints
 from empire.hands.mano import load_mano
-from empire.hands.state import load_two_hands
+from empire.hands.state import load_two_hands, state_to_joints
 from empire.images import as_rgb
 from empire.layout import STATE_DIM, WINDOW_FRAMES
 from empire.models.actor import load_actor
@@ -60,6 +60,9 @@ class Forecast:
     joints: np.ndarray  # (B, K, 60, 2, 21, 3) metres, camera frame of the observation
     deployable: np.ndarray  # (B,) the sample index to deploy (medoid of the K)
     seconds: dict[str, float] = field(default_factory=dict)  # per stage, for the whole batch
+    # Other samplers on the same plans, depth features and seeds (`also` of PlanThenAct.__call__):
+    # name -> (joints (B, K, 60, 2, 21, 3), deployable (B,), seconds of its actor and joints).
+    also: dict[str, tuple[np.ndarray, np.ndarray, float]] = field(default_factory=dict)
 
 
 class PlanDecoder:
@@ -186,12 +189,23 @@ class Acting:
         return self.actor.sample(z_state, mask, plan, plan_mask, num_samples=k, steps=steps, cfg_scale=cfg_scale,
                                  null=null, depth=depth, noise=noise, mask=future)
 
+    @torch.no_grad()
+    def current_joints(self, state: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        """`current_state`'s (s_0, valid) -> (B, 2, 21, 3) joints of the current hands, zeros for a
+        hand not given (its zero state would otherwise draw MANO's template)."""
+        s0, valid = state
+        joints = state_to_joints(self.hands, torch.from_numpy(np.asarray(s0)).float()).numpy()
+        joints[~np.asarray(valid, bool)] = 0.0
+        return joints
+
     def __call__(self, rows: list[dict], hidden: list[torch.Tensor], k: int = 8, steps: int | None = None,
                  cfg_scale: float | None = None, seeds: list[int] | None = None, lap=None, null: bool = False,
-                 leak_future_mask: bool = False):
+                 leak_future_mask: bool = False, state: tuple[np.ndarray, np.ndarray] | None = None):
         """-> (states (B, K, 60, 2, 51), joints (B, K, 60, 2, 21, 3), deployable (B,)); `null`: the
-        actor sampled with the null condition instead of H (Stage II's held-out comparison)."""
-        state = self.current_state(rows)
+        actor sampled with the null condition instead of H (Stage II's held-out comparison);
+        `state`: `current_state(rows)` when the caller has it already (a fit of given joints is
+        not repeated)."""
+        state = state if state is not None else self.current_state(rows)
         samples = self.act(rows, hidden, k, steps, cfg_scale, seeds, null=null, state=state,
                            leak_future_mask=leak_future_mask)
         if lap:
@@ -219,8 +233,11 @@ class PlanThenAct:
         return cls(planning, acting, info)
 
     def __call__(self, rows: list[dict], k: int = 8, steps: int | None = None, cfg_scale: float | None = None,
-                 seed: int | None = 0, seeds: list[int] | None = None, leak_future_mask: bool = False) -> Forecast:
-        """Plan then act on a batch; window i's noise comes from `seeds[i]` (default: seed + i)."""
+                 seed: int | None = 0, seeds: list[int] | None = None, leak_future_mask: bool = False,
+                 also: dict[str, tuple[int, float]] | None = None) -> Forecast:
+        """Plan then act on a batch; window i's noise comes from `seeds[i]` (default: seed + i).
+        `also`: name -> (steps, cfg_scale) of more samplers, run on the same plans and noise
+        (the evaluation's protocols, empire.eval.protocols)."""
         seconds, t = {}, time.perf_counter()
 
         def lap(name: str) -> None:
@@ -239,10 +256,17 @@ class PlanThenAct:
         lap("plan")  # for the caption-only baseline: the prefix encoding
         if seeds is None and seed is not None:
             seeds = [seed + i for i in range(len(rows))]
+        state = self.acting.current_state(rows)
         states, joints, deployable = self.acting(rows, plans.hidden, k, steps, cfg_scale, seeds, lap,
-                                                 leak_future_mask=leak_future_mask)
+                                                 leak_future_mask=leak_future_mask, state=state)
         lap("joints")
-        return Forecast(plans.text, plans.closed, plans.hidden, states, joints, deployable, seconds)
+        others = {}
+        for name, (other_steps, other_cfg) in (also or {}).items():
+            started = time.perf_counter()
+            _, other, choice = self.acting(rows, plans.hidden, k, other_steps, other_cfg, seeds,
+                                           leak_future_mask=leak_future_mask, state=state)
+            others[name] = (other, choice, time.perf_counter() - started)
+        return Forecast(plans.text, plans.closed, plans.hidden, states, joints, deployable, seconds, others)
 
 
 def load_planning(planner_bundle: str | Path, actor_bundle: str | Path, depth_model: str | None = None,

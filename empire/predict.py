@@ -269,17 +269,13 @@ def predict(caption: str, *, planner: str | Path | None = None, actor: str | Pat
                   observation_size=list(seen))
 
     forecast = model([row], k=num_samples, seed=seed)  # seed + 0: the service's seeding of one request
-    from empire.hands.state import state_to_joints
     from serve.api import forecast_answer
 
-    import torch
-
     s0, valid = model.acting.current_state([row])
-    with torch.no_grad():
-        current = state_to_joints(model.acting.hands, torch.from_numpy(s0).float()).numpy()[0]
-    current[~valid[0]] = 0.0  # a hand not given has no pose (its zero state would draw MANO's template)
+    current = model.acting.current_joints((s0, valid))[0]
     plan = {"plan": forecast.plans[0], "closed": forecast.closed[0], "condition": model.condition}
-    acted = {"states": forecast.states[0], "joints": forecast.joints[0], "deployable": int(forecast.deployable[0])}
+    acted = {"states": forecast.states[0], "joints": forecast.joints[0], "deployable": int(forecast.deployable[0]),
+             "current_joints": current}
     answer = {"format": FORMAT, "version": VERSION,
               "frame": "the camera frame of the observation: OpenCV axes, x right, y down, z forward, origin at the "
                        "camera centre",
@@ -290,7 +286,6 @@ def predict(caption: str, *, planner: str | Path | None = None, actor: str | Pat
               "caption": row["caption"], "seed": seed, "source": observation.source(), "camera": camera,
               **forecast_answer(row, plan, acted, forecast.seconds),
               "deployable_joints": np.round(acted["joints"][acted["deployable"]], 5).tolist(),
-              "current_joints": np.round(current, 5).tolist(),
               "models": {"planner": planner, "actor": actor, "mano_dir": str(mano_dir), "depth_model": depth_model,
                          "planner_fingerprint": model.info.get("planner_fingerprint")}}
     files: dict[str, Path] = {}

@@ -114,7 +114,17 @@ def recording_frames(observation: Observation, size: tuple[int, int]):
 
 def write_recording(path: Path, observation: Observation, row: dict, answer: dict, joints: np.ndarray,
                     current: np.ndarray, current_valid: np.ndarray) -> Path:
-    """forecast.rrd: the forecast as a predictions-like row without ground truth (docs/RERUN.md)."""
+    """forecast.rrd: the forecast over the observation and, for a video, its following frames."""
+    name = Path(observation.path).stem + (f"@{observation.at_s:g}s" if observation.kind == "video" else "")
+    return forecast_recording(path, name, row, answer["plan"], int(answer["deployable"]), joints, current,
+                              current_valid, recording_frames(observation, row["image_jpeg"].shape[1::-1]))
+
+
+def forecast_recording(path: Path, name: str, row: dict, plan: str, deployable: int, joints: np.ndarray,
+                       current: np.ndarray, current_valid: np.ndarray, video=None) -> Path:
+    """A forecast's `.rrd` (docs/RERUN.md): a predictions-like row without ground truth, over the
+    observation row's RGB image (`image_jpeg` (H, W, 3), `intrinsics`, `caption`) and the later
+    `video` frames if any. `empire predict` and the service's `recording: true` both write it."""
     import cv2
 
     from empire.viz.rerun import write_recording as record
@@ -123,11 +133,9 @@ def write_recording(path: Path, observation: Observation, row: dict, answer: dic
     ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 92])
     if not ok:
         raise RuntimeError("OpenCV could not encode the observation as JPEG")
-    best = int(answer["deployable"])
-    name = Path(observation.path).stem + (f"@{observation.at_s:g}s" if observation.kind == "video" else "")
-    recorded = {"window_id": name, "task": "", "split": "", "plan": answer["plan"], "deployable": best,
-                "deployable_joints": joints[best], "gt_joints": None, "valid": None, "current_joints": current,
+    recorded = {"window_id": name, "task": "", "split": "", "plan": plan, "deployable": deployable,
+                "deployable_joints": joints[deployable], "gt_joints": None, "valid": None, "current_joints": current,
                 "current_valid": current_valid}
     window = {"window_id": name, "image_jpeg": jpeg.tobytes(), "intrinsics": row["intrinsics"],
               "caption": row["caption"]}
-    return record(path, recorded, window, joints, recording_frames(observation, image.shape[1::-1]))
+    return record(path, recorded, window, joints, video)

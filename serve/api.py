@@ -27,8 +27,10 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 HANDS = ("left", "right")  # hand 0 = left, as everywhere in EMPIRE
-FIELDS = ("image", "caption", "intrinsics", "fov_deg", "hand_state", "num_samples", "seed", "arrays", "deadline_s")
+FIELDS = ("image", "caption", "intrinsics", "fov_deg", "hand_state", "num_samples", "seed", "arrays", "deadline_s",
+          "recording")
 ARRAYS = ("lists", "base64")  # how the answer's trajectories are written
+RECORDING_FILE = "forecast.rrd"  # the name `recording: true`'s .rrd is offered under (empire predict's too)
 MIN_DEADLINE_S = 1.0  # the shortest deadline a client may ask for (the config's may be shorter)
 # A 32 x 24 PNG, the image of the schema's example request.
 EXAMPLE_IMAGE = ("iVBORw0KGgoAAAANSUhEUgAAACAAAAAYCAIAAAAUMWhjAAAAN0lEQVRIx2OMiopioCVgYqAxGLVg1ALKAQt+6Ty5cwSNmPTIa"
@@ -226,6 +228,9 @@ def check_request(request: dict, limits: Limits, admission: Admission, image) ->
     arrays = request.get("arrays", "lists")
     if arrays not in ARRAYS:
         raise ApiError(422, "arrays", f"must be one of {list(ARRAYS)}")
+    recording = request.get("recording", False)
+    if not isinstance(recording, bool):
+        raise ApiError(422, "recording", "must be true or false")
     deadline = request.get("deadline_s", admission.deadline_s)
     low, high = admission.min_deadline_s, admission.deadline_s
     if isinstance(deadline, bool) or not isinstance(deadline, (int, float)) or not low <= deadline <= high:
@@ -258,7 +263,7 @@ def check_request(request: dict, limits: Limits, admission: Admission, image) ->
         k3[:2] *= np.array([[size[0] / width], [size[1] / height]])
     row = {"window_id": "request", "image_jpeg": np.ascontiguousarray(rgb), "fov": np.array(fov, np.float32),
            "caption": caption, "intrinsics": k3, "state_valid": valid, **hands}
-    return row, {"num_samples": k, "seed": seed, "arrays": arrays, "deadline_s": float(deadline)}
+    return row, {"num_samples": k, "seed": seed, "arrays": arrays, "deadline_s": float(deadline), "recording": recording}
 
 
 def pixels(joints: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
@@ -282,7 +287,8 @@ def encode_array(array: np.ndarray, arrays: str = "lists"):
     return np.round(array, 5).tolist()
 
 
-def answer_json(row: dict, plan: dict, acted: dict, seconds: dict, arrays: str = "lists") -> bytes:
+def answer_json(row: dict, plan: dict, acted: dict, seconds: dict, arrays: str = "lists",
+                recording: bytes | None = None) -> bytes:
     """The JSON answer of /v1/forecast as bytes, by orjson, which writes the trajectories' numpy
     arrays directly: K = 32 as lists in some 25 ms where `json.dumps` of the nested lists takes
     most of a second, holding the ingress's interpreter (and its health probes) all along."""
@@ -291,8 +297,26 @@ def answer_json(row: dict, plan: dict, acted: dict, seconds: dict, arrays: str =
     def direct(array: np.ndarray, how: str):
         return encode_array(array, how) if how == "base64" else np.ascontiguousarray(np.round(array, 5))
 
-    return orjson.dumps(forecast_answer(row, plan, acted, seconds, arrays, encode=direct),
-                        option=orjson.OPT_SERIALIZE_NUMPY)
+    answer = forecast_answer(row, plan, acted, seconds, arrays, encode=direct)
+    if recording is not None:
+        answer["recording"] = {"file_name": RECORDING_FILE, "media_type": "application/octet-stream",
+                               "base64": base64.b64encode(recording).decode()}
+    return orjson.dumps(answer, option=orjson.OPT_SERIALIZE_NUMPY)
+
+
+def recording_bytes(row: dict, plan: dict, acted: dict) -> bytes:
+    """`recording: true`'s `.rrd` (docs/RERUN.md): the answer's K samples, the deployable one and
+    the given hands over the resized observation, as `empire predict` writes forecast.rrd."""
+    import tempfile
+    from pathlib import Path
+
+    from empire.predict_outputs import forecast_recording
+
+    with tempfile.TemporaryDirectory(prefix="empire-rrd-") as folder:
+        path = forecast_recording(Path(folder) / RECORDING_FILE, "request", row, plan["plan"],
+                                  int(acted["deployable"]), acted["joints"], acted["current_joints"],
+                                  np.asarray(row["state_valid"], bool))
+        return path.read_bytes()
 
 
 def decode_array(value) -> np.ndarray:
@@ -313,12 +337,15 @@ def forecast_answer(row: dict, plan: dict, acted: dict, seconds: dict, arrays: s
         "hands_given": {side: bool(v) for side, v in zip(HANDS, row["state_valid"])},
         "trajectories": {"states": encode(acted["states"], arrays), "joints": encode(acted["joints"], arrays)},
         "deployable_pixels": project(acted["joints"][best], row["intrinsics"]),
+        "current_joints": encode(acted["current_joints"], arrays),
         "image_size": [int(row["image_jpeg"].shape[1]), int(row["image_jpeg"].shape[0])],
+        "intrinsics": np.round(np.asarray(row["intrinsics"], np.float64), 6).tolist(),
         "seconds": {name: round(float(v), 6) for name, v in seconds.items()},
         "units": "metres, camera frame of the observation; hand 0 = left; trajectories (K, 60, 2, 51) MANO "
-                 "states and (K, 60, 2, 21, 3) joints at 12 fps; deployable_pixels (60, 2, 21, [u, v]) of the "
-                 "deployable sample in the resized image (image_size); with arrays=base64 each trajectory array "
-                 "is {dtype, shape, base64} of little-endian float32",
+                 "states and (K, 60, 2, 21, 3) joints at 12 fps; current_joints (2, 21, 3) the given hands (zeros for a "
+                 "hand not given: hands_given); deployable_pixels (60, 2, 21, [u, v]) of the deployable sample in "
+                 "the resized image (image_size, whose 3 x 3 camera matrix is intrinsics); with arrays=base64 each "
+                 "trajectory array is {dtype, shape, base64} of little-endian float32",
     }
 
 
@@ -378,6 +405,8 @@ def request_model(limits: Limits, admission: Admission) -> type[BaseModel]:
                                   description="seconds from arrival by which the planner and the actor must have "
                                               "started the request, or it is dropped with 503 (at most the "
                                               "service's admission.deadline_s)")
+        recording: bool = Field(False, description="also answer the forecast as a Rerun recording (`recording`: "
+                                                   "the .rrd's bytes in base64; docs/RERUN.md)")
 
     return ForecastRequest
 
@@ -412,6 +441,13 @@ class HandsGiven(BaseModel):
     right: bool
 
 
+class Recording(BaseModel):
+    """The forecast as a Rerun recording (open the file with `rerun forecast.rrd`)."""
+    file_name: Literal["forecast.rrd"]
+    media_type: Literal["application/octet-stream"]
+    base64: str
+
+
 class ForecastAnswer(BaseModel):
     """The plan and K trajectories of both hands for the next 5 s."""
     plan: str | None = Field(description="the plan the planner decoded (empty for the caption-only baseline)")
@@ -424,7 +460,12 @@ class ForecastAnswer(BaseModel):
     deployable_pixels: list[list[list[list[float | None]]]] = Field(
         description="(60, 2, 21, [u, v]) the deployable sample's joints in pixels of the resized image "
                     "(null behind the camera)")
+    current_joints: list[list[list[float]]] | Base64Array = Field(
+        description="(2, 21, 3) the current hands as given (fitted to MANO), zeros for a hand not given")
     image_size: list[int] = Field(min_length=2, max_length=2, description="[width, height] of the resized image")
+    intrinsics: list[list[float]] = Field(min_length=3, max_length=3,
+                                          description="the 3 x 3 camera matrix of the resized image (deployable_pixels')")
+    recording: Recording | None = Field(None, description="with `recording: true`: the forecast's .rrd")
     seconds: dict[str, float] = Field(description="validate, depth, plan, actor, total (batched stages: the "
                                                   "batch's time divided among its requests)")
     units: str

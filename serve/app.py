@@ -58,7 +58,7 @@ from empire.models.bundle import planner_fingerprint
 from empire.storage import is_uri, local_copy
 from serve import openpi
 from serve.api import (Admission, ApiError, ErrorBody, ForecastAnswer, Health, Info, Limits, Stats, answer_json,
-                       observation_width, parse_forecast, request_schema)
+                       observation_width, parse_forecast, recording_bytes, request_schema)
 
 PAGE = Path(__file__).with_name("page.html")
 KEY_ENV, KEY_FILE_ENV = "EMPIRE_API_KEY", "EMPIRE_API_KEY_FILE"
@@ -270,13 +270,16 @@ class Actor(_Loading):
             started = time.perf_counter()
             rows = [requests[i]["row"] for i in index]
             hidden = [torch.from_numpy(requests[i]["hidden"]) for i in index]
+            state = self.acting.current_state(rows)  # once: given joints are fitted to MANO here
             states, joints, deployable = self.acting(rows, hidden, k, self.steps, self.cfg_scale,
-                                                     [requests[i]["seed"] for i in index])
+                                                     [requests[i]["seed"] for i in index], state=state)
+            current = self.acting.current_joints(state)
             seconds = time.perf_counter() - started
             self._count(compute_s=seconds)
             for j, i in enumerate(index):
                 out[i] = {"states": states[j], "joints": joints[j], "deployable": int(deployable[j]),
-                          "seconds": {"actor": seconds / len(index)}, "batch": len(index)}
+                          "current_joints": current[j], "seconds": {"actor": seconds / len(index)},
+                          "batch": len(index)}
         return out
 
 
@@ -489,8 +492,9 @@ class Forecaster:
                 seconds = {"validate": parsed - started, **planned["seconds"], **acted["seconds"]}
 
                 def encode() -> bytes:  # orjson directly: FastAPI's encoder walks 100k floats 30x slower
+                    recording = recording_bytes(row, planned, acted) if options["recording"] else None
                     return answer_json(row, planned, acted, {**seconds, "total": time.perf_counter() - started},
-                                       options["arrays"])
+                                       options["arrays"], recording)
 
                 answer = Response(await asyncio.to_thread(encode), media_type="application/json")
                 self.counts["answered"] += 1

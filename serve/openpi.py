@@ -32,7 +32,7 @@ from serve.api import FIELDS, Admission, ApiError, Limits, check_request, foreca
 
 # The keys of an observation: the HTTP request's fields, with the image as an array and the
 # answer always arrays (no `arrays`), and openpi's `prompt` as another name for the caption.
-OBSERVATION_KEYS = tuple(f for f in FIELDS if f != "arrays") + ("prompt",)
+OBSERVATION_KEYS = tuple(f for f in FIELDS if f not in ("arrays", "recording")) + ("prompt",)  # answers are msgpack: no .rrd
 NUMERIC_KINDS = "biuf"  # what an observation's arrays may hold: no objects, structs, strings or complex
 PROTOCOL = "openpi websocket policy (openpi-client 0.1.2: WebsocketClientPolicy); msgpack-numpy frames"
 OBSERVATION_DOC = {
@@ -52,6 +52,8 @@ ANSWER_DOC = {
     "actions": "{'states': float32 (60, 2, 51), 'joints': float32 (60, 2, 21, 3)}: the deployable trajectory",
     "deployable_pixels": "float32 (60, 2, 21, 2), [u, v] in the resized image (NaN behind the camera)",
     "hands_given": "{'left': bool, 'right': bool}", "image_size": "[width, height] of the resized image",
+    "current_joints": "float32 (2, 21, 3), the given hands (zeros for a hand not given)",
+    "intrinsics": "(3, 3) the camera matrix of the resized image",
     "seconds": "per stage", "server_timing": "{'infer_ms': float} (openpi's server reports it too)",
 }
 UNITS = ("metres, camera frame of the observation; hand 0 = left; 12 fps over 5 s (60 steps); MANO states in "

@@ -484,6 +484,7 @@ def test_malformed_requests_get_a_4xx_naming_the_field_and_the_service_keeps_ans
         (json.dumps({**good, "deadline_s": 0.5}).encode(), 422, "deadline_s"),
         (json.dumps({**good, "deadline_s": 1000}).encode(), 422, "deadline_s"),
         (json.dumps({**good, "deadline_s": "soon"}).encode(), 422, "deadline_s"),
+        (json.dumps({**good, "recording": "yes"}).encode(), 422, "recording"),
     ]
     for body, status, field in cases:
         got, answer = service.forecast_raw(body)
@@ -611,12 +612,23 @@ def _devtools(port: int, timeout: float = 30.0) -> str:
     raise TimeoutError("Chromium's DevTools endpoint did not come up")
 
 
-def test_the_page_draws_a_forecast_in_a_real_browser(service, annotated_dataset, tmp_path):
-    """Headless Chromium opens GET /, a script puts an image in the form and submits it as a
-    person would; the plan appears and the hands are drawn (blue left, red right)."""
+def _canvas_pixels(data_url: str) -> np.ndarray:
+    return cv2.imdecode(np.frombuffer(base64.b64decode(data_url.split(",", 1)[1]), np.uint8), cv2.IMREAD_COLOR)
+
+
+def test_the_page_plays_a_forecast_in_a_real_browser(service, annotated_dataset, tmp_path):
+    """Headless Chromium opens GET /, a script puts an image and the current hands (a JSON file of
+    joints) in the form and submits it as a person would; the plan appears, the hands are drawn
+    (blue left, red right, the given hands green at 0 s), the slider and the play button move
+    through the 5 s, the other samples can be hidden, and the .rrd offered for download holds
+    the answer's trajectories."""
     from websockets.sync.client import connect
 
+    from test_rerun import positions, read_rrd
+
     window = _observation(annotated_dataset)
+    hands = {side: {"joints": np.asarray(window["joints"][0][h]).tolist()} for h, side in enumerate(("left", "right"))}
+    assert all(window["valid"][0])
     port = free_port()
     browser = subprocess.Popen([_chromium(), "--headless", "--no-sandbox", "--disable-gpu",
                                 f"--remote-debugging-port={port}", f"--user-data-dir={tmp_path / 'profile'}",
@@ -654,6 +666,11 @@ def test_the_page_draws_a_forecast_in_a_real_browser(service, annotated_dataset,
                 transfer.items.add(new File([blob], 'frame.jpg', {{type: 'image/jpeg'}}));
                 input.files = transfer.files;
                 input.dispatchEvent(new Event('change'));
+                const hands = document.getElementById('hands');
+                const json = new DataTransfer();
+                json.items.add(new File([{json.dumps(json.dumps(hands))}], 'hands.json', {{type: 'application/json'}}));
+                hands.files = json.files;
+                hands.dispatchEvent(new Event('change'));
                 await new Promise(r => setTimeout(r, 500));
                 document.getElementById('caption').value = {json.dumps(window['caption'])};
                 document.getElementById('go').click();
@@ -665,6 +682,32 @@ def test_the_page_draws_a_forecast_in_a_real_browser(service, annotated_dataset,
             plan = evaluate("document.getElementById('plan').textContent")
             shot = call("Page.captureScreenshot", format="png", captureBeyondViewport=True)
             canvas = evaluate("document.getElementById('canvas').toDataURL('image/png')")
+
+            def at(step: int, others: bool = True) -> np.ndarray:  # the slider moved as a person drags it
+                evaluate(f"""(() => {{ const s = document.getElementById('time'); s.value = {step};
+                    s.dispatchEvent(new Event('input'));
+                    const o = document.getElementById('others');
+                    if (o.checked !== {json.dumps(others)}) {{ o.checked = {json.dumps(others)};
+                                                             o.dispatchEvent(new Event('change')); }}
+                    return true; }})()""")
+                return _canvas_pixels(evaluate("document.getElementById('canvas').toDataURL('image/png')"))
+
+            timeline = {step: (at(step), evaluate("document.getElementById('clock').textContent"))
+                        for step in (0, 30, 60)}
+            alone = at(60, others=False)
+            evaluate("document.getElementById('others').click()")  # back on, for the play
+            evaluate("document.getElementById('play').click()")
+            time.sleep(2.0)
+            playing = (evaluate("document.body.dataset.playing"), int(evaluate("document.getElementById('time').value")))
+            deadline = time.monotonic() + 30
+            while evaluate("document.body.dataset.playing") != "0" and time.monotonic() < deadline:
+                time.sleep(0.3)
+            played = int(evaluate("document.getElementById('time').value"))
+            k, best = evaluate("[forecast.answer.num_samples, forecast.deployable]")
+            rrd = evaluate("""(async () => {
+                const bytes = new Uint8Array(await (await fetch(document.getElementById('download').href)).arrayBuffer());
+                let text = ''; for (const b of bytes) text += String.fromCharCode(b);
+                return [document.getElementById('download').download, btoa(text)]; })()""")
     finally:  # the wrapper script and the browser it starts: the whole group
         os.killpg(browser.pid, signal.SIGTERM)
         browser.wait(timeout=30)
@@ -674,8 +717,44 @@ def test_the_page_draws_a_forecast_in_a_real_browser(service, annotated_dataset,
     if saved:
         shutil.copy(screenshot, Path(saved) / "serve_page.png")
     assert cv2.imread(str(screenshot)) is not None
-    drawn = cv2.imdecode(np.frombuffer(base64.b64decode(canvas.split(",", 1)[1]), np.uint8), cv2.IMREAD_COLOR)
-    blue = (drawn[..., 0] > 200) & (drawn[..., 2] < 80) & (drawn[..., 1] < 140)
-    red = (drawn[..., 2] > 200) & (drawn[..., 0] < 80) & (drawn[..., 1] < 80)
-    assert blue.sum() > 20 and red.sum() > 20, (blue.sum(), red.sum())
+    def colours(drawn):
+        blue = (drawn[..., 0] > 200) & (drawn[..., 2] < 80) & (drawn[..., 1] < 140)
+        red = (drawn[..., 2] > 200) & (drawn[..., 0] < 80) & (drawn[..., 1] < 80)
+        green = (drawn[..., 1] > 130) & (drawn[..., 0] < 100) & (drawn[..., 2] < 60)
+        return int(blue.sum()), int(red.sum()), int(green.sum())
+
+    blue, red, green = colours(_canvas_pixels(canvas))
+    assert blue > 20 and red > 20 and green > 20, (blue, red, green)
     assert plan and plan != "forecasting ..."
+    # The slider: at 0 s only the given hands, then the forecast as it unfolds; each step its own picture.
+    assert [clock for _, clock in timeline.values()] == ["0.00 s", "2.50 s", "5.00 s"]
+    start = colours(timeline[0][0])
+    assert start[2] > 20 and start[0] < blue / 4 and start[1] < red / 4, (start, blue, red)
+    assert np.abs(timeline[30][0].astype(int) - timeline[60][0]).sum() > 0
+    np.testing.assert_array_equal(timeline[60][0], _canvas_pixels(canvas))  # the slider's 60 is what the answer first showed
+    assert k == 8 and 0 <= best < k
+    assert np.abs(alone.astype(int) - timeline[60][0]).sum() > 0  # the faint K-1 samples are drawn, and can be hidden
+    # Play: real time (12 steps a second), from the start, to the end.
+    assert playing[0] == "1" and 5 <= playing[1] <= 45, playing
+    assert played == 60
+    # The download: the answer's .rrd, read back with Rerun's reader.
+    assert rrd[0] == "forecast.rrd"
+    (tmp_path / "forecast.rrd").write_bytes(base64.b64decode(rrd[1]))
+    recorded = read_rrd(tmp_path / "forecast.rrd")
+    assert {e.split("/")[3] for e in recorded if e.startswith("/world/hands/sample_")} == \
+        {f"sample_{s}" for s in range(k) if s != best}
+    assert not [e for e in recorded if "ground_truth" in e]
+    body = {"image": base64.b64encode(window["image_jpeg"]).decode(), "caption": window["caption"],
+            "fov_deg": [80, 50], "num_samples": 8, "hand_state": hands}  # what the page sent, in lists
+    status, answer = service.forecast_raw(body)
+    assert status == 200 and answer["deployable"] == best and answer["plan"] == plan
+    joints, current = np.asarray(answer["trajectories"]["joints"]), np.asarray(answer["current_joints"])
+    for h, side in enumerate(("left", "right")):
+        frames = recorded[f"/world/hands/deployable/{side}"]["frames"]
+        assert sorted(frames) == list(range(1, 61))
+        for f in (0, 59):
+            np.testing.assert_allclose(positions(frames[f + 1]["Points3D:positions"]), joints[best, f, h], atol=1e-4)
+        np.testing.assert_allclose(positions(recorded[f"/world/hands/current/{side}"]["static"]["Points3D:positions"]),
+                                   current[h], atol=1e-4)
+        # The given joints, fitted to MANO: near where they were given.
+        assert np.linalg.norm(current[h] - np.asarray(hands[side]["joints"]), axis=-1).mean() < 0.02
