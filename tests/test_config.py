@@ -99,3 +99,19 @@ def test_actor_pools_autoscale_between_their_bounds_and_training_groups_stay_fix
     for stage in ("stage1", "stage2"):
         with pytest.raises(ConfigError, match="a training stage's worker group is fixed"):
             load_config("tiny", [f"{stage}.resources.max_workers=4"])
+
+
+def test_the_evaluation_scores_the_paper_and_the_public_sampler_by_name():
+    from empire.eval import protocols
+
+    cfg = load_config("paper")
+    assert cfg.eval.protocols == ("paper", "public") and (cfg.eval.euler_steps, cfg.eval.cfg_scale) == (4, 0.0)
+    # The configured sampler is the paper's: only the public one is sampled besides it.
+    assert protocols.extra(cfg.eval.protocols, 4, 0.0) == {"public": {"euler_steps": 10, "cfg_scale": 5.0}}
+    assert protocols.extra(cfg.eval.protocols, 10, 5.0) == {"paper": {"euler_steps": 4, "cfg_scale": 0.0}}
+    assert protocols.extra(cfg.eval.protocols, 6, 2.0) == {"paper": {"euler_steps": 4, "cfg_scale": 0.0},
+                                                           "public": {"euler_steps": 10, "cfg_scale": 5.0}}
+    assert protocols.configured_name(6, 2.0) == "configured"
+    assert protocols.extra((), 4, 0.0) == {}
+    with pytest.raises(ConfigError, match="eval.protocols must name each of"):
+        load_config("tiny", ["eval.protocols=[paper,openpi]"])

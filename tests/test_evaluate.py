@@ -28,8 +28,13 @@ def test_plan_then_act_on_a_batch(planner_bundle, actor_bundle, mano_dir, annota
     assert len(forecast.plans) == len(forecast.hidden) == 3
     assert set(forecast.seconds) == {"preprocess", "depth", "plan", "actor", "joints"}
     assert all(0 <= d < 4 for d in forecast.deployable)
-    again = model(rows, k=4, seed=1)
+    again = model(rows, k=4, seed=1, also={"public": (10, 5.0)})
     np.testing.assert_array_equal(again.joints, forecast.joints)  # seeded: the same trajectories
+    # Another sampler on the same plans and noise (the evaluation's protocols): the same as asking for it.
+    public = model(rows, k=4, seed=1, steps=10, cfg_scale=5.0)
+    np.testing.assert_allclose(again.also["public"][0], public.joints, atol=1e-5)
+    np.testing.assert_array_equal(again.also["public"][1], public.deployable)
+    assert not np.allclose(public.joints, forecast.joints)
     # The first frame continues from the current hands: joints of sample states = MANO of those states.
     from empire.hands.state import load_two_hands, state_to_joints
 
@@ -105,6 +110,26 @@ def test_a_killed_evaluation_resumes_under_ray_job_submit_and_every_metric_comes
                 json.dumps(metrics[key], sort_keys=True) == json.dumps(value, sort_keys=True), key
     for row in rows:  # the oracle is the sample with the lowest MPJPE, and its joints are that sample's
         assert row["oracle"] == int(np.argmin(row["sample_mpjpe"]))
+    # Both samplers side by side (empire.eval.protocols): the paper's, which is the top level, and
+    # the public script's, scored from its own predictions of the same windows, plans and seeds.
+    from empire.eval.predictions import with_protocol
+
+    blocks = metrics["protocols"]
+    assert list(blocks) == ["paper", "public"]
+    assert (blocks["paper"]["euler_steps"], blocks["paper"]["cfg_scale"]) == (4, 0.0)
+    assert (blocks["public"]["euler_steps"], blocks["public"]["cfg_scale"]) == (10, 5.0)
+    assert "eval_mse.py" in blocks["public"]["source"]
+    for key in ("mpjpe_mm", "fde_mm", "deployable", "constant_pose", "num_windows"):
+        assert blocks["paper"][key] == metrics[key], key
+    public = json.loads(json.dumps(score_predictions(with_protocol(rows, out / "protocols" / "public" /
+                                                                   "predictions.parquet"))))
+    for key in ("mpjpe_mm", "wrist_mpjpe_mm", "fde_mm", "deployable", "sample_mean", "per_task"):
+        assert json.dumps(blocks["public"][key], sort_keys=True) == json.dumps(public[key], sort_keys=True), key
+    assert blocks["public"]["constant_pose"] == metrics["constant_pose"]  # the same windows
+    assert blocks["public"]["num_windows"] == metrics["num_windows"]
+    assert blocks["public"]["mpjpe_mm"] != metrics["mpjpe_mm"]  # another sampler: other samples
+    assert blocks["public"]["seconds_per_window"]["plan"] == pytest.approx(metrics["seconds_per_window"]["plan"])
+    assert "public sampler (10 Euler steps, guidance 5.0)" in log
     with open(out / "per_task.csv") as f:
         table = list(csv.DictReader(f))
     assert {r["task"] for r in table} == {w["task"] for w in windows if w["window_id"] != corrupt_id}

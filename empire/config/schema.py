@@ -28,6 +28,12 @@ class SyntheticConfig:
     episodes_per_recording: tuple[int, int] = (1, 2)
     # Frames with both hands out of view between two episodes (longer than episode_gap_frames).
     gap_frames: int = 24
+    # Tasks whose recordings go only to data.test_splits: the held-out windows' "unseen" tasks
+    # (metrics.json analysis.seen_unseen). Off by default; the tiny preset holds one task out.
+    unseen_tasks: tuple[str, ...] = ()
+    # The fraction of episodes that are one window cut out of a task, its hands moving at the
+    # observation, at the horizon and when the episode ends (docs/SYNTHETIC.md). Off by default.
+    mid_motion_episodes: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -223,9 +229,18 @@ class EvalConfig:
     # which future frames will be tracked; on only to reproduce the public numbers and measure
     # what the leak is worth (docs/EVALUATION.md).
     leak_future_mask: bool = False
+    # Named samplers scored besides the configured one (euler_steps, cfg_scale) on the same windows,
+    # plans and seeds, each a block of metrics.json's `protocols` (empire.eval.protocols: "paper",
+    # 4 steps without guidance; "public", the public evaluation script's 10 steps with guidance 5).
+    protocols: tuple[str, ...] = ("paper", "public")
     # Another method's predictions (jobs/evaluate.py --predictions): the paper's Being-H0 options.
     anchor_wrist: bool = False  # move each hand's first valid wrist onto the ground truth
     joint_order: tuple[int, ...] = ()  # their joint j is our joint joint_order[j] (empty: ours, OpenPose)
+
+    def __post_init__(self) -> None:
+        from empire.eval.protocols import check
+
+        check(self.protocols)
 
 
 @dataclass(frozen=True)

@@ -47,6 +47,13 @@ SCHEMA = pa.schema(
 
 STAGES = ("preprocess", "depth", "plan", "actor", "joints")  # empire.inference.PlanThenAct's
 
+# What another sampler changes in a window's row (empire.eval.protocols): its table
+# (OUT/protocols/<name>/predictions.parquet) keeps these beside the window id; the rest (ground
+# truth, validity, the plan) is the main table's, joined by window id (`with_protocol`).
+SAMPLED = ("pred_joints", "deployable_joints", *(f"sample_{m}" for m in METRICS), "oracle", "deployable",
+           "stage_seconds")
+SAMPLED_SCHEMA = pa.schema([SCHEMA.field("window_id")] + [SCHEMA.field(n) for n in SAMPLED], metadata=SCHEMA.metadata)
+
 
 def window_record(row: dict, plan: str, closed: bool, joints: np.ndarray, deployable: int,
                   stage_seconds: list[float]) -> dict:
@@ -93,11 +100,21 @@ def load_predictions(path) -> Iterator[dict]:
             raise ValueError(f"{store}/{file} has predictions version {version}; this code reads {PREDICTIONS_VERSION}")
         for row in table.to_pylist():
             for name, shape in ARRAYS.items():
-                row[name] = np.asarray(row[name], bool if "valid" in name else np.float32).reshape(shape)
+                if name in row:
+                    row[name] = np.asarray(row[name], bool if "valid" in name else np.float32).reshape(shape)
             for m in METRICS:
                 row[f"sample_{m}"] = np.asarray(row[f"sample_{m}"], np.float64)
             row["stage_seconds"] = dict(zip(STAGES, row["stage_seconds"]))
             yield row
+
+
+def with_protocol(rows: list[dict], path) -> list[dict]:
+    """The main table's rows with another sampler's SAMPLED columns (a protocol's
+    predictions.parquet, written for the same windows): the rows that sampler scores."""
+    sampled = {r["window_id"]: r for r in load_predictions(path)}
+    if set(sampled) != {r["window_id"] for r in rows}:
+        raise RuntimeError(f"{path} holds {len(sampled)} windows, the main predictions {len(rows)}: not the same windows")
+    return [{**row, **sampled[row["window_id"]]} for row in rows]
 
 
 # --------------------------------------------------------------------------- scores

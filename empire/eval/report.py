@@ -15,8 +15,9 @@ import numpy as np
 
 from empire.data.parts import read_parts
 from empire.eval.analysis import difficulty, seen_unseen
-from empire.eval.predictions import horizon_errors, load_predictions, per_window, score_predictions
-from empire.eval.stage import PREDICTION_FILES
+from empire.eval import protocols
+from empire.eval.predictions import horizon_errors, load_predictions, per_window, score_predictions, with_protocol
+from empire.eval.stage import PREDICTION_FILES, PROTOCOL_FILES, protocol_folder
 from empire.images import decode_jpeg
 from empire.layout import FPS, HORIZON
 from empire.storage import RunFolder, Store, local_copy
@@ -50,7 +51,7 @@ def report(cfg, dataset: Store, folder: RunFolder, windows_in: int, wanted: dict
     """metrics.json, per_task.csv, plots and renders (in OUT's local copy), from the predictions
     alone (reconciled with the part summaries: windows in = scored + quarantined, by id)."""
     out = folder.path
-    parts = read_parts(folder.store, PREDICTION_FILES)
+    parts = read_parts(folder.store, PREDICTION_FILES, PROTOCOL_FILES)
     scored = [w for p in parts for ids in p["windows"].values() for w in ids]
     quarantined = sorted((q for p in parts for q in p["quarantined"]), key=lambda q: q["window_id"])
     ids = scored + [q["window_id"] for q in quarantined]
@@ -70,6 +71,8 @@ def report(cfg, dataset: Store, folder: RunFolder, windows_in: int, wanted: dict
     per_task = metrics.pop("per_task")
     if rows:
         metrics["analysis"] = analyses(rows, per_task, dataset, cfg, reference)
+    if wanted.get("euler_steps") is not None:  # sampled here (not another method's predictions)
+        metrics["protocols"] = protocol_blocks(folder, rows, metrics, per_task, wanted)
     (out / "metrics.json").write_text(json.dumps({**metrics, "per_task": per_task}, indent=2))
     with open(out / "per_task.csv", "w", newline="") as f:
         writer = csv.writer(f)
@@ -87,6 +90,27 @@ def report(cfg, dataset: Store, folder: RunFolder, windows_in: int, wanted: dict
 
             record_windows(rendered, dataset, source_root(dataset), out / "rerun", folder.store)
     return {**metrics, "per_task": per_task}
+
+
+SCORES = ("mpjpe_mm", "wrist_mpjpe_mm", "finger_relative_mpjpe_mm", "fde_mm", "deployable", "sample_mean",
+          "constant_pose", "against_arkit", "num_windows", "windows_without_valid_frames", "s_per_window",
+          "seconds_per_window")  # a protocol block's scores: metrics.json's top-level words
+
+
+def protocol_blocks(folder: RunFolder, rows: list[dict], metrics: dict, per_task: dict, wanted: dict) -> dict:
+    """metrics.json `protocols` (empire.eval.protocols): the configured sampler under its name
+    (the top level's scores again), then each other sampler's, scored on its own predictions of
+    the same windows; each block with its settings."""
+    steps, guidance = wanted["euler_steps"], wanted["cfg_scale"]
+    main = protocols.configured_name(steps, guidance)
+    out = {main: {**protocols.settings(main, steps, guidance), **{k: metrics[k] for k in SCORES},
+                  "per_task": per_task}}
+    for name, setting in wanted.get("protocols", {}).items():
+        sampled = with_protocol(rows, folder.store.file_uri(protocol_folder(name))) if rows else []
+        scores = score_predictions(sampled)
+        out[name] = {**protocols.settings(name, setting["euler_steps"], setting["cfg_scale"]),
+                     **{k: scores[k] for k in SCORES}, "per_task": scores["per_task"]}
+    return out
 
 
 def plots(rows: list[dict], per_task: dict, folder: Path) -> None:
@@ -181,7 +205,13 @@ def summary_line(metrics: dict) -> str:
         else f"predictions {metrics['predictions']}"
     if metrics.get("leak_future_mask"):
         protocol += ", LEAK: the ground truth's future validity mask given to the actor"
-    return (f"evaluation ({metrics['num_windows']} windows, K={metrics['k']}, {protocol}): MPJPE best-of-K (oracle) {metrics['mpjpe_mm']:.1f} mm, deployable "
+    line = (f"evaluation ({metrics['num_windows']} windows, K={metrics['k']}, {protocol}): MPJPE best-of-K (oracle) {metrics['mpjpe_mm']:.1f} mm, deployable "
             f"{d['mpjpe_mm']:.1f}, constant pose {c['mpjpe_mm']:.1f}; wrist {metrics['wrist_mpjpe_mm']:.1f}, "
             f"finger-relative {metrics['finger_relative_mpjpe_mm']:.1f}, FDE {metrics['fde_mm']:.1f}; "
             f"{metrics['s_per_window']:.3f} s per window")
+    for name, block in protocols.others(metrics).items():
+        line += (f"\n  {name} sampler ({block['euler_steps']} Euler steps, guidance {block['cfg_scale']}), same windows, "
+                 f"plans and seeds: MPJPE best-of-K (oracle) {block['mpjpe_mm']:.1f} mm, deployable "
+                 f"{block['deployable']['mpjpe_mm']:.1f}; FDE {block['fde_mm']:.1f}; {block['s_per_window']:.3f} s per window")
+    return line
+

@@ -8,15 +8,22 @@ them (it depends on the windows only).
 
 from __future__ import annotations
 
+from empire.eval.protocols import others
+
 COLUMNS = (("MPJPE", "mpjpe_mm"), ("wrist", "wrist_mpjpe_mm"), ("finger-rel.", "finger_relative_mpjpe_mm"),
            ("FDE", "fde_mm"))
 
 
 def method_rows(name: str, metrics: dict) -> list[tuple[str, dict]]:
-    """One evaluation's oracle and deployable rows (mm, and seconds per window)."""
-    seconds = metrics.get("s_per_window")
-    return [(f"{name}: best-of-{metrics['k']} (oracle)", {**{k: metrics[k] for _, k in COLUMNS}, "s": seconds}),
-            (f"{name}: deployable (medoid)", {**metrics["deployable"], "s": seconds})]
+    """One evaluation's oracle and deployable rows (mm, and seconds per window), then the same
+    for each other sampler it scored (metrics.json `protocols`, empire.eval.protocols)."""
+    rows = []
+    for label, block in ((name, metrics), *((f"{name}, {other} sampler ({b['euler_steps']} steps, guidance "
+                                             f"{b['cfg_scale']:g})", b) for other, b in others(metrics).items())):
+        seconds = block.get("s_per_window")
+        rows += [(f"{label}: best-of-{metrics['k']} (oracle)", {**{k: block[k] for _, k in COLUMNS}, "s": seconds}),
+                 (f"{label}: deployable (medoid)", {**block["deployable"], "s": seconds})]
+    return rows
 
 
 def constant_pose_row(metrics: dict) -> tuple[str, dict]:

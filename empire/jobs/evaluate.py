@@ -36,7 +36,8 @@ from empire.storage import RunFolder, Store, as_store, local_copy, location
 from empire.models.bundle import planner_fingerprint
 from empire.eval.motion import medoid
 from empire.eval.predictions import STAGES, anchor_wrists, records_to_table, window_record
-from empire.eval.stage import INPUT_COLUMNS, PREDICTION_FILES, EvaluateStage, PredictionWriter
+from empire.eval import protocols
+from empire.eval.stage import INPUT_COLUMNS, PREDICTION_FILES, PROTOCOL_FILES, EvaluateStage, PredictionWriter
 from empire.eval.report import report, summary_line
 from empire.tracking import flatten, held_run, mlflow_run
 
@@ -56,7 +57,9 @@ def protocol(cfg, planner: str, actor: str) -> dict:
         digest.update(f.read(1 << 20))
     return {"planner_fingerprint": planner_fingerprint(planner), "actor_fingerprint": digest.hexdigest()[:16],
             "k": cfg.eval.num_samples, "euler_steps": cfg.eval.euler_steps, "cfg_scale": cfg.eval.cfg_scale,
-            "seed": cfg.eval.seed, "leak_future_mask": cfg.eval.leak_future_mask}
+            "seed": cfg.eval.seed, "leak_future_mask": cfg.eval.leak_future_mask,
+            # The named samplers beside the configured one (empire.eval.protocols): name -> settings.
+            "protocols": protocols.extra(cfg.eval.protocols, cfg.eval.euler_steps, cfg.eval.cfg_scale)}
 
 
 def trained_planner(actor: Path | str) -> str:
@@ -148,9 +151,10 @@ def evaluate(cfg, dataset: Store | Path | str, planner: Path | str, actor: Path 
         if folder.store.is_dir("shards"):
             raise Refused(f"{folder.store} was written by an older version (shards/, one Ray Data execution per "
                           f"shard); evaluate into a new --out")
-        parts = read_parts(folder.store, PREDICTION_FILES)
+        parts = read_parts(folder.store, PREDICTION_FILES, PROTOCOL_FILES)
         for p in parts:  # never mix two evaluations
-            if {"leak_future_mask": False, **p["protocol"]} != wanted:  # parts written before the switch: off
+            # Parts written before a setting existed had its default then: no leak, no other sampler.
+            if {"leak_future_mask": False, "protocols": {}, **p["protocol"]} != wanted:
                 raise Refused(f"{folder.store} holds predictions of another evaluation (parts/{p['part']}.json: "
                               f"{p['protocol']}); this one is {wanted}: use a new --out")
     todo, skip, windows_in = shards_to_do(shards, parts)
@@ -160,7 +164,7 @@ def evaluate(cfg, dataset: Store | Path | str, planner: Path | str, actor: Path 
     stage = {"planner": planner, "actor": actor, "mano_dir": mano_dir, "depth_model": depth_model,
              "k": cfg.eval.num_samples, "steps": cfg.eval.euler_steps, "cfg_scale": cfg.eval.cfg_scale,
              "seed": cfg.eval.seed, "leak_future_mask": cfg.eval.leak_future_mask, "use_gpu": resources.use_gpu,
-             "bf16": cfg.eval.bf16,
+             "bf16": cfg.eval.bf16, "protocols": wanted["protocols"],
              "threads": 0 if resources.use_gpu else max(1, int(resources.cpus))}
     if cfg.eval.rerun:  # the recordings show all K samples, which the predictions table does not keep
         from empire.viz.rerun import rendered_ids
@@ -251,7 +255,8 @@ def score_external(cfg, dataset: Store | Path | str, predictions: Path | str, ou
               "joint_order": list(order)}
     write_summary(folder.store, {"part": "external", "protocol": wanted, "files": files, "windows": {"external": ids},
                         "quarantined": [], "not_predicted": sorted(set(windows) - set(ids))})
-    metrics = report(cfg, dataset, folder, len(ids), {**wanted, "euler_steps": None, "cfg_scale": None}, reference)
+    metrics = report(cfg, dataset, folder, len(ids), {**wanted, "euler_steps": None, "cfg_scale": None,
+                                                      "protocols": {}}, reference)
     track(cfg, folder, metrics)
     return metrics
 
