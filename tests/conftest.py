@@ -104,12 +104,13 @@ def tiny_config():
 
 @pytest.fixture(scope="session")
 def synthetic_root(tmp_path_factory, tiny_config) -> Path:
-    """Four recordings (one per task), two splits, at the tiny preset's resolution."""
+    """Four recordings (one per task), one split, at the tiny preset's resolution; whole tasks
+    from rest to rest (the preset's held-out task and mid-motion episodes are the demo's)."""
     from empire.data.synthetic import generate
 
     root = tmp_path_factory.mktemp("synthetic")
     cfg = SyntheticConfig(**{**tiny_config.data.synthetic.__dict__, "recordings": 4, "seed": 7,
-                             "splits": ("part1",)})
+                             "splits": ("part1",), "unseen_tasks": (), "mid_motion_episodes": 0.0})
     generate(root, cfg, tiny_config.data)
     return root
 

@@ -122,3 +122,41 @@ def test_cli(tmp_path):
     summary = json.loads((tmp_path / "synthetic.json").read_text())
     assert summary["recordings"] == 1 and summary["splits"] == ["test"]
     assert len(list_recordings(tmp_path)) == 1
+
+
+def test_unseen_tasks_and_mid_motion_episodes(tmp_path, tiny_config):
+    """The held-out split's benchmark: a task the training split never holds, and episodes that
+    are one window cut out of a task (the hands move at the observation and at the horizon, so
+    holding the pose still has a real final-frame error); the windowing finds exactly the
+    generator's windows."""
+    from empire.data.windows import windows_from_recording
+
+    cfg = SyntheticConfig(recordings=6, seed=2, splits=("part1", "test"), width=64, height=36,
+                          unseen_tasks=("handover",), mid_motion_episodes=1.0)
+    generate(tmp_path, cfg, tiny_config.data)
+    annotations = load_annotations(tmp_path)
+    tasks = {split: {a["task"] for a in annotations.values() if a["split"] == split} for split in cfg.splits}
+    assert "handover" in tasks["test"] and "handover" not in tasks["part1"] and tasks["part1"]
+    made, moving_now, moved = set(), [], []
+    for path in list_recordings(tmp_path):
+        result = windows_from_recording(path, tiny_config.data, root=tmp_path)
+        assert all(e1 - e0 <= 150 + 20 for e0, e1 in result.episodes)  # one window, a few frames after it
+        made |= {w.window_id for w in result.windows}
+        with read_recording(path) as rec:
+            wrists = rec.hand_joints()[:, :, 0]  # (frames, 2, 3)
+        for w in result.windows:
+            start = annotations[w.window_id]["start_frame"]
+            moving_now.append((np.linalg.norm(wrists[start + 1] - wrists[start], axis=-1) * 30).max())  # m/s
+            moved.append(np.linalg.norm(wrists[start + 150] - wrists[start], axis=-1).max())  # m, the faster hand
+    assert made == set(annotations) and len(made) >= 6
+    # A whole task returns to rest: its wrists end within 1-5 cm of where they started (the
+    # tremor and the head's sway) and move at about 0.01 m/s at the observation.
+    assert min(moved) > 0.08 and np.mean(moving_now) > 0.1, (moved, moving_now)
+    # Off (the default), nothing changes: whole tasks from rest to rest, every task in every split.
+    assert SyntheticConfig().unseen_tasks == () and SyntheticConfig().mid_motion_episodes == 0.0
+    try:
+        generate(tmp_path / "bad", SyntheticConfig(recordings=1, unseen_tasks=("juggle",)), tiny_config.data)
+    except ValueError as e:
+        assert "juggle" in str(e)
+    else:
+        raise AssertionError("an unknown unseen task was accepted")

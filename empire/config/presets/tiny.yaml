@@ -13,6 +13,8 @@ data:
     splits: [part1, test]
     width: 256
     height: 144
+    unseen_tasks: [handover]   # the test split's unseen task (metrics.json analysis.seen_unseen)
+    mid_motion_episodes: 0.5   # half the episodes start and end with the hands moving
 hands:
   fit_iterations: 100
 planner:

@@ -39,6 +39,21 @@ class _Segment:
     instance: Instance | None  # None: rest (episode tail) or gap (hands out of view)
     length: int
     gap: bool = False
+    # A mid-motion episode's one window (SyntheticConfig.mid_motion_episodes): its task played over
+    # `stretch` x its 150 frames and entered `lead` frames in, so the hands move at the
+    # observation, at the horizon and when the episode ends (hands out of view or the recording's end).
+    lead: int = 0
+    stretch: float = 1.0
+
+    def keys(self, side: str) -> list[tuple[int, np.ndarray, float]]:
+        """The instance's keyframes on this segment's task timeline (frame 0 = the task's start,
+        `lead` frames before the segment's first frame)."""
+        return [(int(round(t * self.stretch)), p, g) for t, p, g in self.instance.keys[side]]
+
+    def attach(self) -> list[tuple[str, str, int, int]]:
+        """The instance's attachments on the same timeline."""
+        return [(name, hand, int(round(t0 * self.stretch)), int(round(t1 * self.stretch)))
+                for name, hand, t0, t1 in self.instance.attach]
 
 
 def _body_transforms(camera_to_world: np.ndarray, wrists: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -76,10 +91,21 @@ def generate_recording(path: Path, rng: np.random.Generator, task: str, split: s
     segments: list[_Segment] = []
     frame = 0
     num_episodes = int(rng.integers(cfg.episodes_per_recording[0], cfg.episodes_per_recording[1] + 1))
+    window = data_cfg.window_frames
     for episode in range(num_episodes):
         if episode:
             segments.append(_Segment(frame, None, cfg.gap_frames, gap=True))
             frame += cfg.gap_frames
+        # (The draw only when asked for: data generated without mid-motion episodes stays as it was.)
+        if cfg.mid_motion_episodes and rng.random() < cfg.mid_motion_episodes:
+            # One window, its task entered 10-25% in and left 17-27% before its end: at rest
+            # nowhere (a constant pose has a real final-frame error), and the episode ends as the
+            # hands move (a few more frames of the task, then out of view or the recording's end).
+            lead, trail, tail = int(rng.integers(15, 38)), int(rng.integers(25, 41)), 1 + int(rng.integers(0, 20))
+            segments.append(_Segment(frame, TASKS[task](rng), window + tail, lead=lead,
+                                     stretch=(window + lead + trail) / window))
+            frame += window + tail
+            continue
         for _ in range(int(rng.integers(cfg.windows_per_episode[0], cfg.windows_per_episode[1] + 1))):
             segments.append(_Segment(frame, TASKS[task](rng), data_cfg.window_frames))
             frame += data_cfg.window_frames
@@ -102,22 +128,26 @@ def generate_recording(path: Path, rng: np.random.Generator, task: str, split: s
             visible[frames] = not seg.gap
             continue
         inst = seg.instance
+        # The task from its start; the segment holds its frames from `lead` on (objects moved
+        # before then are where the hands left them).
+        track = {s: wrist_track(seg.keys(s), seg.lead + seg.length) for s in SIDES}
         for s in SIDES:
-            p, g = wrist_track(inst.keys[s], seg.length)
-            wrist_pos[s][frames], grip[s][frames] = p, g
+            wrist_pos[s][frames], grip[s][frames] = track[s][0][seg.lead:], track[s][1][seg.lead:]
         state = {o.name: o.position.copy() for o in inst.objects}
-        for local_t, t in enumerate(frames):
-            for name, hand, t0, t1 in inst.attach:
+        for local_t in range(seg.lead + seg.length):
+            t = seg.start + local_t - seg.lead
+            for name, hand, t0, t1 in seg.attach():
                 if t0 <= local_t < t1:
                     # Held objects follow the grasp point; the lid keeps its offset to the knob.
-                    anchor = grasp_point(hand, wrist_pos[hand][t])
+                    anchor = grasp_point(hand, track[hand][0][local_t])
                     knob0 = next((o.position for o in inst.objects if o.name == "knob"), None)
                     if name == "lid" and knob0 is not None:
                         lid0 = next(o.position for o in inst.objects if o.name == "lid")
                         state[name] = anchor + (lid0 - knob0)
                     else:
                         state[name] = anchor
-            scene[t] = [SceneObject(o.name, o.kind, o.color, o.size, state[o.name].copy()) for o in inst.objects]
+            if local_t >= seg.lead:
+                scene[t] = [SceneObject(o.name, o.kind, o.color, o.size, state[o.name].copy()) for o in inst.objects]
     for t in range(num_frames):  # rest frames keep the last scene
         if not scene[t] and t:
             scene[t] = scene[t - 1]
@@ -221,11 +251,19 @@ def generate(out: Path | str, cfg: SyntheticConfig | None = None, data_cfg: Data
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tasks = sorted(TASKS)
+    unknown = sorted(set(cfg.unseen_tasks) - set(tasks))
+    if unknown:
+        raise ValueError(f"data.synthetic.unseen_tasks: {unknown} are not tasks of the synthetic data ({tasks})")
+    seen = [t for t in tasks if t not in cfg.unseen_tasks]
+    if not seen:
+        raise ValueError("data.synthetic.unseen_tasks holds every task: the training splits would have none")
     annotations = []
     counts: dict[str, int] = {}
     for i in range(recordings):
         split = cfg.splits[i % len(cfg.splits)]
-        task = tasks[(i // len(cfg.splits)) % len(tasks)]
+        # A test split's recordings go over every task, a training split's over the seen ones.
+        allowed = tasks if split in data_cfg.test_splits else seen
+        task = allowed[(i // len(cfg.splits)) % len(allowed)]
         index = counts.get(f"{split}/{task}", 0)
         counts[f"{split}/{task}"] = index + 1
         rng = np.random.default_rng([seed, i])
@@ -235,7 +273,8 @@ def generate(out: Path | str, cfg: SyntheticConfig | None = None, data_cfg: Data
     with open(out / ANNOTATIONS_FILE, "w") as f:
         f.writelines(json.dumps(row) + "\n" for row in annotations)
     summary = {"recordings": recordings, "seed": seed, "windows": len(annotations),
-               "width": cfg.width, "height": cfg.height, "tasks": tasks, "splits": list(cfg.splits)}
+               "width": cfg.width, "height": cfg.height, "tasks": tasks, "splits": list(cfg.splits),
+               "unseen_tasks": list(cfg.unseen_tasks), "mid_motion_episodes": cfg.mid_motion_episodes}
     with open(out / "synthetic.json", "w") as f:
         json.dump(summary, f, indent=2)
     return summary
