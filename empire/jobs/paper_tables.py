@@ -150,6 +150,24 @@ def commit(repo: Path = REPO) -> str:
     return head + (" (with uncommitted changes to tracked files)" if changed else "")
 
 
+def benchmark_words(demo: Path) -> str:
+    """What the demo's synthetic test split holds (its synthetic.json: docs/SYNTHETIC.md)."""
+    made = demo / "egodex" / "synthetic.json"
+    meta = json.loads(made.read_text()) if made.exists() else {}
+    unseen, cut = meta.get("unseen_tasks") or [], meta.get("mid_motion_episodes") or 0.0
+    words = (f"The test split holds {', '.join(unseen)}, a task part 1 never holds (the unseen column), beside "
+             "tasks part 1 holds. " if unseen else "The test split holds only tasks part 1 also holds: the unseen "
+             "column is empty. ")
+    if cut:
+        words += (f"{cut:.0%} of the episodes are one window cut out of a task, the hands moving at the observation "
+                  "and at the horizon; in the others the hands start and end each task at rest, where holding the "
+                  "pose still is hard to beat at the final frame (FDE).")
+    else:
+        words += ("The hands start and end each task at rest, so the constant pose has a near-zero final-frame "
+                  "error (FDE) and a strong MPJPE.")
+    return words
+
+
 def results_markdown(results: dict, demo: Path, seconds: dict) -> str:
     def measured(row):
         m = results[row]["metrics"]
@@ -161,16 +179,16 @@ def results_markdown(results: dict, demo: Path, seconds: dict) -> str:
              "file of `configs/paper/` of that name, run on the `tiny` preset (its own fields on top of tiny; its "
              "`data.*` fields left out, Table 6's sizes scaled to the tiny actor) on the synthetic benchmark of "
              f"`make demo` ({_shown(demo)}), then scored by `jobs/evaluate.py` on the held-out windows with the paper's "
-             f"protocol (K = 8 samples, 4 Euler steps). Made from git commit {commit()}.", "",
+             "sampler (K = 8 samples, 4 Euler steps, no guidance) and, on the same windows, plans and seeds, the "
+             "public evaluation script's (10 steps, guidance 5: `eval.protocols`, docs/EVALUATION.md). "
+             f"Made from git commit {commit()}.", "",
              "What this is and is not: tiny random-initialised models trained for a few hundred steps on a few dozen "
              "synthetic windows. The numbers test that every row is a real, different configuration that trains "
              "and is scored by the same code; they are not a reproduction of the paper's numbers, which need "
-             "EMPIRE-651K and the paper preset on GPUs. On the synthetic benchmark the hands start and end each "
-             "task at rest, so the constant pose has a near-zero final-frame error (FDE) and a strong MPJPE. The "
-             "synthetic test split holds only tasks that part 1 also holds, so every test task is \"seen\": the "
-             "unseen column is empty here.", "",
+             "EMPIRE-651K and the paper preset on GPUs. " + benchmark_words(demo), "",
              "Columns: `deployable` is the medoid of the K samples (chosen without ground truth); `best-of-K` is "
-             "the oracle selection the paper reports (the sample nearest the ground truth).", ""]
+             "the oracle selection the paper reports (the sample nearest the ground truth); `public` the "
+             "deployable MPJPE with the public script's sampler.", ""]
     first = results.get("table1_empire")
     if first and results.get("table1_vitra_caption_only"):
         rows = comparison({"EMPIRE (tiny)": first["metrics"], "caption-only (tiny)":
@@ -178,7 +196,8 @@ def results_markdown(results: dict, demo: Path, seconds: dict) -> str:
         lines += ["## All metrics, EMPIRE vs caption-only vs constant pose", "", markdown(rows), ""]
     for title, rows in TABLES.items():
         lines += [f"## {title}", "", "| row (configs/paper/) | paper (mm) | best-of-K (mm) | deployable (mm) | "
-                  "seen, deployable (mm) | unseen, deployable (mm) |", "|---|---|---|---|---|---|"]
+                  "seen, deployable (mm) | unseen, deployable (mm) | public, deployable (mm) |",
+                  "|---|---|---|---|---|---|---|"]
         for row in rows:
             if row not in results:
                 continue
@@ -191,8 +210,9 @@ def results_markdown(results: dict, demo: Path, seconds: dict) -> str:
                 paper = f"{paper[0]:.2f} (seen {paper[1]:.2f}, unseen {paper[2]:.2f})"
             else:
                 paper = f"{paper:.2f}"
+            public = m.get("protocols", {}).get("public", {}).get("deployable", {}).get("mpjpe_mm")
             lines.append(f"| `{row}` | {paper} | {_mm(m['mpjpe_mm'])} | {_mm(m['deployable']['mpjpe_mm'])} | "
-                         f"{_mm(su['seen']['mpjpe_mm'])} | {_mm(su['unseen']['mpjpe_mm'])} |")
+                         f"{_mm(su['seen']['mpjpe_mm'])} | {_mm(su['unseen']['mpjpe_mm'])} | {_mm(public)} |")
         lines.append("")
     ours, ref = results.get("table1_empire"), results.get("table1_vitra_caption_only")
     if ours and ref:
