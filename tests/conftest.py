@@ -332,24 +332,32 @@ def _snapshot_step(snapshot: Path) -> int:
     raise AssertionError(f"{snapshot} did not parse")
 
 
+def kill_a_training_worker(ray_cli: str, address: str) -> int:
+    """SIGKILL one of the cluster's Ray Train worker processes (the state API's alive
+    `RayTrainWorker` actors of the one training job running there); -> how many were alive."""
+    import json
+    import signal
+    import subprocess
+
+    actors = json.loads(subprocess.run(
+        [ray_cli, "list", "actors", "--address", address, "--format", "json", "--detail", "--filter",
+         "state=ALIVE", "--limit", "1000"], capture_output=True, text=True, timeout=120, check=True).stdout)
+    alive = [a for a in actors if a.get("class_name") == "RayTrainWorker" and a.get("pid")]
+    assert alive, [a.get("class_name") for a in actors]
+    os.kill(int(alive[-1]["pid"]), signal.SIGKILL)
+    return len(alive)
+
+
 def kill_a_worker(ray_cli: str, address: str, started, snapshot: Path, timeout: float = 600) -> tuple[str, int, int]:
     """Once a --no-wait training job (train.max_failures >= 1) registered its first checkpoint,
     one of its training worker processes is killed (SIGKILL): Ray Train must restart the worker
     group from a checkpoint at or after that one, within the job (its log says "resumed from ...
     at step N"). Returns (the job id, the step of the checkpoint before the kill, N)."""
-    import json
     import re
-    import signal
-    import subprocess
     import time
 
     job_id, killed_after = _first_checkpoint(ray_cli, address, started, snapshot, timeout)
-    actors = json.loads(subprocess.run(
-        [ray_cli, "list", "actors", "--address", address, "--format", "json", "--detail", "--filter",
-         "state=ALIVE", "--limit", "1000"], capture_output=True, text=True, timeout=120, check=True).stdout)
-    workers = [a for a in actors if a.get("class_name") == "RayTrainWorker" and a.get("pid")]
-    assert len(workers) >= 2, [a.get("class_name") for a in actors]
-    os.kill(int(workers[-1]["pid"]), signal.SIGKILL)
+    assert kill_a_training_worker(ray_cli, address) >= 2  # a group of training workers, one of them killed
     deadline, resumed = time.time() + timeout, []
     while not resumed and time.time() < deadline:  # the restarted group has loaded a checkpoint
         time.sleep(2)

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import REPO, STORE_CREDENTIALS as CREDENTIALS, _free_port
+from conftest import REPO, STORE_CREDENTIALS as CREDENTIALS, _free_port, kill_a_training_worker
 
 BUCKET = "empire"
 
@@ -234,13 +234,7 @@ def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, m
         time.sleep(0.5)
     assert started.poll() is None, first_log.read_text()[-4000:]
     killed_after = step_of_snapshot()
-    ray_cli, address = cluster
-    actors = json.loads(subprocess.run(
-        [ray_cli, "list", "actors", "--address", address, "--format", "json", "--detail", "--filter", "state=ALIVE",
-         "--limit", "1000"], capture_output=True, text=True, timeout=120, check=True).stdout)
-    workers = [a for a in actors if a.get("class_name") == "RayTrainWorker" and a.get("pid")]
-    assert len(workers) == 2, [a.get("class_name") for a in actors]
-    os.kill(int(workers[-1]["pid"]), signal.SIGKILL)
+    assert kill_a_training_worker(*cluster[:2]) == 2  # ZeRO-3's two workers, one of them killed
     resumed_at = []
     while not resumed_at and started.poll() is None and time.monotonic() < deadline:
         time.sleep(1)  # the restarted group has loaded a checkpoint
