@@ -151,6 +151,9 @@ def test_a_killed_evaluation_resumes_under_ray_job_submit_and_every_metric_comes
     run_id = json.loads((out / "mlflow_run.json").read_text())["run_id"]
     run = mlflow.MlflowClient(tracking_uri=f"sqlite:///{out / 'mlflow.db'}").get_run(run_id)
     assert run.data.metrics["mpjpe_mm"] == pytest.approx(metrics["mpjpe_mm"])
+    assert run.data.metrics["protocols.public.deployable.mpjpe_mm"] == \
+        pytest.approx(metrics["protocols"]["public"]["deployable"]["mpjpe_mm"])
+    assert not [k for k in run.data.metrics if "per_task" in k]  # per_task.csv holds those
 
 
 def test_refusals(tmp_path, planner_bundle, actor_bundle, mano_dir, annotated_dataset):

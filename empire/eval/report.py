@@ -214,4 +214,3 @@ def summary_line(metrics: dict) -> str:
                  f"plans and seeds: MPJPE best-of-K (oracle) {block['mpjpe_mm']:.1f} mm, deployable "
                  f"{block['deployable']['mpjpe_mm']:.1f}; FDE {block['fde_mm']:.1f}; {block['s_per_window']:.3f} s per window")
     return line
-

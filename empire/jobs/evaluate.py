@@ -194,8 +194,9 @@ def track(cfg, folder: RunFolder, metrics: dict) -> None:
     saved = folder.store.read_json("mlflow_run.json") if folder.store.is_file("mlflow_run.json") else {}
     run_id = held_run(cfg, out, saved.get("run_id"), str(folder.store.file_uri("mlflow_run.json")))
     with mlflow_run(cfg, out, run_name="evaluate", run_id=run_id) as run:
+        # Every number but the per-task tables (the top level's and each sampler's): per_task.csv has them.
         numbers = {k: v for k, v in flatten({k: v for k, v in metrics.items() if k != "per_task"}).items()
-                   if isinstance(v, (int, float)) and not isinstance(v, bool)}
+                   if isinstance(v, (int, float)) and not isinstance(v, bool) and "per_task" not in k.split(".")}
         mlflow.log_metrics(numbers)
         for path in [out / "metrics.json", out / "per_task.csv", *sorted((out / "plots").glob("*.png")),
                      *sorted((out / "renders").glob("*.png")), *sorted((out / "renders").glob("*.mp4")),
