@@ -492,8 +492,12 @@ class Forecaster:
                 seconds = {"validate": parsed - started, **planned["seconds"], **acted["seconds"]}
 
                 def encode() -> bytes:  # orjson directly: FastAPI's encoder walks 100k floats 30x slower
-                    recording = recording_bytes(row, planned, acted) if options["recording"] else None
-                    return answer_json(row, planned, acted, {**seconds, "total": time.perf_counter() - started},
+                    recording, spent = None, {}
+                    if options["recording"]:
+                        began = time.perf_counter()
+                        recording = recording_bytes(row, planned, acted)
+                        spent["recording"] = time.perf_counter() - began
+                    return answer_json(row, planned, acted, {**seconds, **spent, "total": time.perf_counter() - started},
                                        options["arrays"], recording)
 
                 answer = Response(await asyncio.to_thread(encode), media_type="application/json")

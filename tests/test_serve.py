@@ -680,6 +680,7 @@ def test_the_page_plays_a_forecast_in_a_real_browser(service, annotated_dataset,
                 time.sleep(0.3)
             assert evaluate("document.getElementById('error').textContent") == ""
             plan = evaluate("document.getElementById('plan').textContent")
+            timing = evaluate("document.getElementById('timing').textContent")
             shot = call("Page.captureScreenshot", format="png", captureBeyondViewport=True)
             canvas = evaluate("document.getElementById('canvas').toDataURL('image/png')")
 
@@ -726,6 +727,9 @@ def test_the_page_plays_a_forecast_in_a_real_browser(service, annotated_dataset,
     blue, red, green = colours(_canvas_pixels(canvas))
     assert blue > 20 and red > 20 and green > 20, (blue, red, green)
     assert plan and plan != "forecasting ..."
+    import re
+
+    assert "K = 8" in timing and re.search(r", recording \d+\.\d{3} s", timing), timing  # the .rrd's writing time
     # The slider: at 0 s only the given hands, then the forecast as it unfolds; each step its own picture.
     assert [clock for _, clock in timeline.values()] == ["0.00 s", "2.50 s", "5.00 s"]
     start = colours(timeline[0][0])
@@ -748,6 +752,7 @@ def test_the_page_plays_a_forecast_in_a_real_browser(service, annotated_dataset,
             "fov_deg": [80, 50], "num_samples": 8, "hand_state": hands}  # what the page sent, in lists
     status, answer = service.forecast_raw(body)
     assert status == 200 and answer["deployable"] == best and answer["plan"] == plan
+    assert "recording" not in answer and "recording" not in answer["seconds"]  # opt-in: the page asked for it
     joints, current = np.asarray(answer["trajectories"]["joints"]), np.asarray(answer["current_joints"])
     for h, side in enumerate(("left", "right")):
         frames = recorded[f"/world/hands/deployable/{side}"]["frames"]
