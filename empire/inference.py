@@ -63,6 +63,8 @@ class Forecast:
     # Other samplers on the same plans, depth features and seeds (`also` of PlanThenAct.__call__):
     # name -> (joints (B, K, 60, 2, 21, 3), deployable (B,), seconds of its actor and joints).
     also: dict[str, tuple[np.ndarray, np.ndarray, float]] = field(default_factory=dict)
+    # The current hands the actor started from: `Acting.current_state`'s (s_0 (B, 2, 51), valid (B, 2)).
+    state: tuple[np.ndarray, np.ndarray] | None = None
 
 
 class PlanDecoder:
@@ -266,7 +268,7 @@ class PlanThenAct:
             _, other, choice = self.acting(rows, plans.hidden, k, other_steps, other_cfg, seeds,
                                            leak_future_mask=leak_future_mask, state=state)
             others[name] = (other, choice, time.perf_counter() - started)
-        return Forecast(plans.text, plans.closed, plans.hidden, states, joints, deployable, seconds, others)
+        return Forecast(plans.text, plans.closed, plans.hidden, states, joints, deployable, seconds, others, state)
 
 
 def load_planning(planner_bundle: str | Path, actor_bundle: str | Path, depth_model: str | None = None,

@@ -271,8 +271,8 @@ def predict(caption: str, *, planner: str | Path | None = None, actor: str | Pat
     forecast = model([row], k=num_samples, seed=seed)  # seed + 0: the service's seeding of one request
     from serve.api import forecast_answer
 
-    s0, valid = model.acting.current_state([row])
-    current = model.acting.current_joints((s0, valid))[0]
+    valid = forecast.state[1]  # what the actor started from (given joints fitted to MANO once)
+    current = model.acting.current_joints(forecast.state)[0]
     plan = {"plan": forecast.plans[0], "closed": forecast.closed[0], "condition": model.condition}
     acted = {"states": forecast.states[0], "joints": forecast.joints[0], "deployable": int(forecast.deployable[0]),
              "current_joints": current}
