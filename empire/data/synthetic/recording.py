@@ -107,8 +107,8 @@ def generate_recording(path: Path, rng: np.random.Generator, task: str, split: s
             frame += window + tail
             continue
         for _ in range(int(rng.integers(cfg.windows_per_episode[0], cfg.windows_per_episode[1] + 1))):
-            segments.append(_Segment(frame, TASKS[task](rng), data_cfg.window_frames))
-            frame += data_cfg.window_frames
+            segments.append(_Segment(frame, TASKS[task](rng), window))
+            frame += window
         tail = 1 + int(rng.integers(0, 20))  # the last window's final pose, then a short rest
         segments.append(_Segment(frame, None, tail))
         frame += tail
@@ -134,9 +134,10 @@ def generate_recording(path: Path, rng: np.random.Generator, task: str, split: s
         for s in SIDES:
             wrist_pos[s][frames], grip[s][frames] = track[s][0][seg.lead:], track[s][1][seg.lead:]
         state = {o.name: o.position.copy() for o in inst.objects}
+        attach = seg.attach()
         for local_t in range(seg.lead + seg.length):
             t = seg.start + local_t - seg.lead
-            for name, hand, t0, t1 in seg.attach():
+            for name, hand, t0, t1 in attach:
                 if t0 <= local_t < t1:
                     # Held objects follow the grasp point; the lid keeps its offset to the knob.
                     anchor = grasp_point(hand, track[hand][0][local_t])
