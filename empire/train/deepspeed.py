@@ -12,6 +12,20 @@ from __future__ import annotations
 from empire.config.training import TrainConfig
 
 
+def skip_cpu_inference_ops() -> None:
+    """Before the first `deepspeed.initialize` of a CPU worker. DeepSpeed's torch backend then
+    JIT-compiles its shared-memory all-reduce op (`deepspeed_shm_comm`): 42 s of both cores at
+    the first start on a machine (measured here; the op is cached in ~/.cache/torch_extensions),
+    after a probe of every op's compiler at every start. The op serves only
+    `deepspeed.comm.inference_all_reduce` (tensor-parallel inference), which training never
+    calls: ZeRO reduces through torch.distributed (gloo on CPU). `deepspeed.ops.__compatible_ops__`
+    is what that build asks (deepspeed/comm/torch.py, `build_shm_op`, its only reader); naming
+    the op incompatible skips the probe and the build, and the engine is the same."""
+    import deepspeed.ops
+
+    deepspeed.ops.__compatible_ops__ = {"deepspeed_shm_comm": False}
+
+
 def gradient_accumulation(global_batch: int, micro_batch: int, workers: int) -> int:
     per_step = micro_batch * workers
     if global_batch % per_step:

@@ -35,7 +35,7 @@ from empire.data.schema import decode_row
 from empire.device import device_and_dtype
 from empire.errors import UserError
 from empire.storage import RunFolder, Store, push
-from empire.train.deepspeed import deepspeed_config
+from empire.train.deepspeed import deepspeed_config, skip_cpu_inference_ops
 
 logger = logging.getLogger("empire.train")
 STATE_FILE = "trainer_state.json"
@@ -218,6 +218,8 @@ def train_loop_per_worker(loop: dict) -> None:
     optimizer = torch.optim.AdamW(groups, lr=stage.lr, betas=tuple(train.betas), weight_decay=train.weight_decay)
     ds_config = deepspeed_config(train, stage.global_batch_size, stage.micro_batch, ctx.world, ctx.on_gpu)
     started = time.time()
+    if not ctx.on_gpu:
+        skip_cpu_inference_ops()
     engine, _, _, _ = deepspeed.initialize(model=model, optimizer=optimizer, config=ds_config)
     if rank == 0:
         logger.info("%s: DeepSpeed ZeRO-%d engine on %d workers in %.1f s (accumulation %d)", task.name,
