@@ -1,7 +1,8 @@
 """Stage I: the DeepSpeed config, each rank's windows, and the session's finished Stage I (its
-bundle and its tracking). The interrupted runs are elsewhere: a training worker and then the
-driver killed, resumed from the bucket (ZeRO-3, test_storage); the job under `ray job submit` on
-two nodes (test_multinode)."""
+bundle and its tracking). The interrupted runs are elsewhere: the driver killed and the run
+resumed from the bucket (ZeRO-3, test_storage), a training worker killed and the job stopped
+(the same engine, Stage II: test_stage2); the job under `ray job submit` on two nodes
+(test_multinode)."""
 
 import json
 
@@ -50,8 +51,8 @@ def test_each_rank_trains_on_windows_fixed_by_their_ids():
 
 def test_a_finished_stage1_exports_a_bundle_that_loads_alone_and_tracks_beside_the_run(stage1_run, annotated_dataset):
     """The session's Stage I (conftest.stage1_run, jobs/stage1.py run directly). Stage I under
-    `ray job submit` is test_multinode's; a training worker killed, the driver killed and the run
-    resumed elsewhere from its checkpoints (ZeRO-3), test_storage's."""
+    `ray job submit` is test_multinode's; the driver killed and the run resumed elsewhere from its
+    checkpoints (ZeRO-3), test_storage's."""
     from empire.models.planner import Planner
     from empire.provenance import dataset_provenance
 

@@ -6,8 +6,7 @@ its windows there (equal to the local build's), the annotation reads them from i
 annotated dataset there, the plan cache loads the planner bundle from it and writes its plans
 there (equal to the local cache's), Stage I (ZeRO-3) trains into an --out in the bucket (its
 checkpoints under it; each worker fed by Ray Data from the bucket, as the paper preset's
-`cache_shard: false` does), loses a training worker after the first (Ray Train restarts the
-group from it), then its driver, and a rerun with no local trace of the first (another node)
+`cache_shard: false` does), loses its driver after the first, and a rerun with no local trace of the first (another node)
 resumes from the bucket, ends at the step count and leaves its bundle there; Stage II trains on the planner and
 plans in the bucket into an --out there (Ray Data-fed too); the evaluation loads that actor, the planner it names
 and the MANO folder from the bucket and writes its report there. Every job's run
@@ -22,7 +21,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import REPO, STORE_CREDENTIALS as CREDENTIALS, _free_port, kill_a_training_worker
+from conftest import REPO, STORE_CREDENTIALS as CREDENTIALS, _free_port
 
 BUCKET = "empire"
 
@@ -142,12 +141,11 @@ def test_the_jobs_use_the_bucket_and_the_tracking_server(tmp_path, monkeypatch, 
     url, _ = mlflow_server
     cluster_env = ray_session[2]
     _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, mano_dir, depth_model,
-                     built_dataset, planner_bundle, plan_cache, {**cluster_env, "MLFLOW_TRACKING_URI": url},
-                     ray_session[:2])
+                     built_dataset, planner_bundle, plan_cache, {**cluster_env, "MLFLOW_TRACKING_URI": url})
 
 
 def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, mano_dir, depth_model, built_dataset,
-                     planner_bundle, plan_cache, env, cluster):
+                     planner_bundle, plan_cache, env):
     import shutil
     import signal
     import time
@@ -204,13 +202,14 @@ def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, m
     assert Store(plans).read_json("manifest.json")["planner_fingerprint"] == \
         json.loads((plan_cache / "manifest.json").read_text())["planner_fingerprint"]
 
-    # Stage I (ZeRO-3, each worker fed by Ray Data as at paper scale) into the bucket, interrupted
-    # both ways: a training worker killed after the first checkpoint (Ray Train restarts the group
-    # from it, within the job), then the job's driver killed; a rerun with no local trace of the
-    # first (another node) resumes from the bucket and ends at the uninterrupted run's step count.
+    # Stage I (ZeRO-3, each worker fed by Ray Data as at paper scale) into the bucket, its driver
+    # killed after the first checkpoint (the cluster ends its workers); a rerun with no local trace
+    # of the first (another node) resumes from the bucket and ends at the uninterrupted run's step
+    # count. (A training worker killed within a job, Ray Train restarting the group from its newest
+    # checkpoint, is the same engine code in both stages: conftest.stage2_run.)
     stage1_out = _uri(endpoint, "stage1")
     cmd = [sys.executable, str(REPO / "jobs" / "stage1.py"), "--config", "tiny", "--dataset", annotated,
-           "--out", stage1_out, "train.zero_stage=3", "train.max_failures=1", "stage1.max_steps=12",
+           "--out", stage1_out, "train.zero_stage=3", "stage1.max_steps=12",
            "stage1.checkpoint_every_steps=4", "stage1.eval_every_steps=6", "stage1.log_every_steps=2",
            "stage1.final_eval_windows=4", "data.test_splits=[part1]", "stage1.cache_shard=false"]
     snapshot = f"{BUCKET}/stage1/ray/stage1/checkpoint_manager_snapshot.json"  # the checkpoints under OUT
@@ -233,18 +232,10 @@ def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, m
             and time.monotonic() < deadline:
         time.sleep(0.5)
     assert started.poll() is None, first_log.read_text()[-4000:]
-    killed_after = step_of_snapshot()
-    assert kill_a_training_worker(*cluster[:2]) == 2  # ZeRO-3's two workers, one of them killed
-    resumed_at = []
-    while not resumed_at and started.poll() is None and time.monotonic() < deadline:
-        time.sleep(1)  # the restarted group has loaded a checkpoint
-        resumed_at = [int(n) for n in re.findall(r"resumed from \S+ at step (\d+)", first_log.read_text())]
-    assert resumed_at and 4 <= killed_after <= resumed_at[0] < 12, first_log.read_text()[-4000:]
-    resumed_at = resumed_at[0]
     os.killpg(started.pid, signal.SIGKILL)  # the job's driver: the cluster ends its workers
     started.wait()
     interrupted = step_of_snapshot()
-    assert resumed_at <= interrupted < 12 and fs.get_file_info(f"{BUCKET}/stage1/planner").type == pafs.FileType.NotFound
+    assert 4 <= interrupted < 12 and fs.get_file_info(f"{BUCKET}/stage1/planner").type == pafs.FileType.NotFound
     assert fs.get_file_info(f"{BUCKET}/stage1/config.yaml").type == pafs.FileType.File  # pushed before training
     runs, models = Path(env["EMPIRE_RUN_CACHE"]), Path(env["EMPIRE_MODEL_CACHE"])  # this node's caches
     working = next(runs.iterdir())  # OUT's working copy on this node
@@ -320,10 +311,10 @@ def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, m
     assert found["build_dataset"].data.metrics["windows_written"] == len(local_windows)
     assert found["annotate"].data.metrics["consistent"] > 0 and found["annotate"].data.params["preset"] == "tiny"
     assert found["plan_cache"].data.metrics["plans_written"] == len(local)
-    stage1_run = found["stage1"].info.run_id  # one run across the worker restart, the killed driver and the rerun
+    stage1_run = found["stage1"].info.run_id  # one run across the killed driver and the rerun
     steps = [m.step for m in client.get_metric_history(stage1_run, "loss")]
-    assert min(steps) < resumed_at < max(steps) == 12
-    assert [m.value for m in client.get_metric_history(stage1_run, "resumed_at_step")] == [0, resumed_at, int(resumed[0])]
+    assert min(steps) < int(resumed[0]) < max(steps) == 12
+    assert [m.value for m in client.get_metric_history(stage1_run, "resumed_at_step")] == [0, int(resumed[0])]
     assert found["stage1"].data.params["train.zero_stage"] == "3" and "eval.planner.template" in found["stage1"].data.metrics
     assert any(a.path.startswith("plans") for a in client.list_artifacts(stage1_run))
     assert found["stage1"].data.params["stage1.cache_shard"] == found["stage2"].data.params["stage2.cache_shard"] \
