@@ -31,6 +31,7 @@ SAMPLE_RECORDINGS = {
 # modules whose every test runs a job, a cluster or a served app as a user would.
 EXPENSIVE_FIXTURES = {"synthetic_root", "built_dataset", "annotated_dataset", "dataset_with_a_corrupt_window",
                       "tiny_base", "planner_bundle", "stage1_run", "plan_cache", "actor_bundle", "ray_head", "stage2_run",
+                      "stage2_evaluation",
                       "tiny_qwen", "openai_server", "scripted_chat"}
 SLOW_MODULES = {"test_demo", "test_first_hour", "test_multinode", "test_storage", "test_serve", "test_device_check",
                 "test_stage2", "test_evaluate", "test_plan_cache", "test_build_dataset"}
@@ -300,6 +301,27 @@ def stage2_run(tmp_path_factory, ray_head, annotated_dataset, plan_cache, planne
     log = done.stdout + done.stderr
     assert done.returncode == 0 and "succeeded" in log.lower(), log[-4000:]
     return {"out": out, "killed_after": killed_after, "interrupted": interrupted, "log": log}
+
+
+# The evaluation of stage2_run's actor on every held-out window (part1), with the recordings of
+# its first two rendered windows: test_scoring compares its numbers with Stage II's eval.json,
+# test_rerun reads its recordings (renders and recordings are outputs only: no number moves).
+STAGE2_EVAL_ARGS = ["--config", "tiny", "eval.splits=[part1]", "eval.renders=2", "eval.rerun=true"]
+
+
+@pytest.fixture(scope="session")
+def stage2_evaluation(tmp_path_factory, annotated_dataset, stage2_run, mano_dir) -> dict:
+    """jobs/evaluate.py (STAGE2_EVAL_ARGS, a driver on the session's cluster) on stage2_run's
+    actor and the planner its bundle names. Returns {"out", the job's "stdout"}."""
+    import subprocess
+    import sys
+
+    out = tmp_path_factory.mktemp("stage2_evaluation") / "evaluation"
+    cmd = [sys.executable, str(REPO / "jobs" / "evaluate.py"), *STAGE2_EVAL_ARGS, "--dataset", str(annotated_dataset),
+           "--actor", str(stage2_run["out"] / "actor"), "--mano-dir", str(mano_dir), "--out", str(out)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    return {"out": out, "stdout": done.stdout}
 
 
 def _first_checkpoint(ray_cli: str, address: str, started, snapshot: Path, timeout: float) -> tuple[str, int]:

@@ -5,13 +5,10 @@ job with `eval.rerun=true`, whose recordings hold predictions.parquet's joints."
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 
-from conftest import REPO
 from empire.eval.predictions import HORIZON, load_predictions, records_to_table
 from empire.eval.render import BONES
 from empire.viz import rerun as viz
@@ -168,21 +165,16 @@ def test_a_recording_follows_the_video_and_its_camera(tmp_path, sample_root):
     assert viz.video_frames(Store(sample_root.parent), {**window, "recording": "add_remove_lid/1.hdf5"}, size) is None
 
 
-def test_the_evaluation_writes_a_recording_per_rendered_window(tmp_path, planner_bundle, actor_bundle, mano_dir,
-                                                               annotated_dataset):
-    """jobs/evaluate.py eval.rerun=true (its own local Ray): one .rrd per rendered window, whose
-    hands are predictions.parquet's and whose K samples are the ones the row was chosen from."""
-    out = tmp_path / "eval"
-    cmd = [sys.executable, str(REPO / "jobs" / "evaluate.py"), "--config", "tiny", "--dataset", str(annotated_dataset),
-           "--planner", str(planner_bundle), "--actor", str(actor_bundle), "--mano-dir", str(mano_dir), "--out",
-           str(out), "eval.splits=[part1]", "eval.renders=2", "eval.rerun=true"]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    print(done.stdout)  # what a user sees (pytest -rP shows it)
+def test_the_evaluation_writes_a_recording_per_rendered_window(stage2_evaluation):
+    """jobs/evaluate.py eval.renders=2 eval.rerun=true (conftest.stage2_evaluation: the session's
+    trained actor on part1): one .rrd per rendered window, whose hands are predictions.parquet's
+    and whose K samples are the ones the row was chosen from."""
+    out = stage2_evaluation["out"]
+    print(stage2_evaluation["stdout"])  # what a user sees (pytest -rP shows it)
     rows = sorted(load_predictions(out / "predictions.parquet"), key=lambda r: r["window_id"])
     recordings = sorted((out / "rerun").glob("*.rrd"))
     assert [p.stem for p in recordings] == [viz.file_name(r["window_id"]) for r in rows[:2]]
-    assert f"rerun: 2 recordings in {out / 'rerun'}; open one with: rerun {recordings[0]}" in done.stdout
+    assert f"rerun: 2 recordings in {out / 'rerun'}; open one with: rerun {recordings[0]}" in stage2_evaluation["stdout"]
     assert sorted(p.stem for p in (out / "renders").glob("*.png") if not p.stem.endswith("_video")) == \
         [p.stem for p in recordings]  # the same windows as the renders
     k = 8  # the tiny preset's eval.num_samples

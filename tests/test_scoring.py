@@ -3,34 +3,22 @@ one trained actor on the same windows, K, steps, guidance and seeds through the 
 (empire.inference.Acting, empire.eval.predictions), so they give the same numbers."""
 
 import json
-import subprocess
-import sys
 
 import pytest
-
-from conftest import REPO
 
 # Every held-out window (part1, cached by the plan cache fixture) scored by both: Stage II's own
 # held-out scores at the end of the session's Stage II job (conftest.stage2_run: the frozen planner
 # re-encodes the cached plan, stage2.condition=reencode, in float32 as the evaluation's planner
-# computes H_plan while decoding), and the evaluation job's of the actor that job exported.
-EVAL_ARGS = ["--config", "tiny", "eval.splits=[part1]"]
+# computes H_plan while decoding), and the evaluation job's of the actor that job exported
+# (conftest.stage2_evaluation, eval.splits=[part1]).
 BLOCKS = ("deployable", "sample_mean", "constant_pose")
 METRICS = ("mpjpe_mm", "wrist_mpjpe_mm", "finger_relative_mpjpe_mm", "fde_mm")
 
 
-def _run(*args: str) -> str:
-    done = subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=1200, cwd=REPO, check=False)
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    return done.stdout
-
-
-def test_stage2_heldout_scores_are_the_evaluations(tmp_path, annotated_dataset, stage2_run, mano_dir):
+def test_stage2_heldout_scores_are_the_evaluations(annotated_dataset, stage2_run, stage2_evaluation):
     from empire.data.schema import load_windows
 
-    stage2_out, eval_out = stage2_run["out"], tmp_path / "evaluation"
-    _run(str(REPO / "jobs" / "evaluate.py"), *EVAL_ARGS, "--dataset", str(annotated_dataset), "--actor",
-         str(stage2_out / "actor"), "--mano-dir", str(mano_dir), "--out", str(eval_out))
+    stage2_out, eval_out = stage2_run["out"], stage2_evaluation["out"]
     held_out = json.loads((stage2_out / "eval.json").read_text())["motion"]
     metrics = json.loads((eval_out / "metrics.json").read_text())
     plan = held_out["plan"]
