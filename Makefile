@@ -3,24 +3,21 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-# --no-compile: pip would byte-compile every installed file (70 s of the 127 s install on 2 cores,
-# measured side by side); Python compiles the modules a run imports, once, on first import.
-PIP := $(PY) -m pip install -q --no-compile
 
 .PHONY: demo test test-fast clean browser
 
 $(STAMP): pyproject.toml constraints.txt Makefile
 	$(PYTHON) -m venv $(VENV)
-	$(PIP) --upgrade pip
+	$(PY) -m pip install -q --upgrade pip
 	# The CPU build of torch first (pinned; an unpinned torch pulls a multi-GB CUDA build).
-	$(PIP) torch==2.13.0
+	$(PY) -m pip install -q torch==2.13.0
 	# Every other package at the version the suite passed with (constraints.txt).
-	$(PIP) -c constraints.txt -e '.[test]'
+	$(PY) -m pip install -q -c constraints.txt -e '.[test]'
 	# Depth Anything 3 (the paper's depth encoder) without its declared dependencies (pyproject.toml).
-	$(PIP) --no-deps -c constraints.txt depth-anything-3==0.1.1
+	$(PY) -m pip install -q --no-deps -c constraints.txt depth-anything-3==0.1.1
 	# openpi's client (tests/test_serve.py drives the openpi route with it) without its declared
 	# dependencies: its metadata pins numpy<2; what it imports is installed already (pyproject.toml).
-	$(PIP) --no-deps openpi-client==0.1.2
+	$(PY) -m pip install -q --no-deps openpi-client==0.1.2
 	touch $(STAMP)
 
 demo: $(STAMP)
