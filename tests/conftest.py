@@ -328,7 +328,6 @@ def _first_checkpoint(ray_cli: str, address: str, started, snapshot: Path, timeo
     """(job id, step) of a --no-wait job's first checkpoint, once Ray Train has registered it."""
     import json
     import re
-    import subprocess
     import time
 
     assert started.returncode == 0, started.stdout + started.stderr
@@ -336,8 +335,7 @@ def _first_checkpoint(ray_cli: str, address: str, started, snapshot: Path, timeo
     deadline = time.time() + timeout
     while not snapshot.exists() and time.time() < deadline:
         time.sleep(0.5)
-    assert snapshot.exists(), subprocess.run([ray_cli, "job", "logs", "--address", address, job_id],
-                                             capture_output=True, text=True).stdout[-3000:]
+    assert snapshot.exists(), job_logs(ray_cli, address, job_id)[-3000:]
     return job_id, json.loads(snapshot.read_text())["latest_checkpoint_result"]["metrics"]["step"]
 
 
@@ -402,10 +400,15 @@ def submit(cluster, script: str, *args: str, wait: bool = True, working_dir: boo
 
 
 def job_logs(ray_cli: str, address: str, job_id: str) -> str:
-    import subprocess
+    """The job's driver log so far, asked of the job server at `address` (`JobSubmissionClient`,
+    what `ray job logs` calls): polled while a restarted worker group resumes, where a `ray`
+    CLI process a poll (about 1 s of a core to start) would take the CPU from the restart.
+    `ray_cli` is kept for the callers' signature."""
+    from ray.job_submission import JobSubmissionClient
 
-    return subprocess.run([ray_cli, "job", "logs", "--address", address, job_id], capture_output=True, text=True,
-                          timeout=120).stdout
+    with _without_env("RAY_ADDRESS", "RAY_API_SERVER_ADDRESS"):  # see job_status
+        client = JobSubmissionClient(address)
+    return client.get_job_logs(job_id)
 
 
 def kill_a_worker_then_stop(ray_cli: str, address: str, started, snapshot: Path, timeout: float = 600
@@ -476,14 +479,14 @@ def kill_after_first_part(cmd: list[str], out: Path, finished: str, timeout: flo
     started.wait()
     # Ray's worker processes are not in that process group: they are ended once the cluster sees
     # their driver gone, and a writer may finish the part it was writing first. The parts left
-    # are those present once no more appear.
+    # are those present once none has appeared or changed for 2 s (sampled every 0.5 s).
     parts: dict[Path, int] = {}
-    for _ in range(30):
-        time.sleep(2)
+    changed, deadline = time.monotonic(), time.monotonic() + 60
+    while time.monotonic() - changed < 2 and time.monotonic() < deadline:
+        time.sleep(0.5)
         now = {p: p.stat().st_mtime_ns for p in (out / "parts").glob("*.json")}
-        if now == parts:
-            break
-        parts = now
+        if now != parts:
+            parts, changed = now, time.monotonic()
     assert not (out / finished).exists()  # killed mid-run
     assert parts
     return parts
@@ -645,16 +648,22 @@ def ray_cluster(cpus_per_node: list[float], node_args: dict[int, list[str]] | No
                             *(node_args or {}).get(i, [])], check=True, capture_output=True, timeout=180, env=env)
         address = f"http://127.0.0.1:{dashboard}"
         # `ray start` returns before the job agent answers; a submission then fails with "No
-        # available agent to submit job". Wait until a no-op job is accepted (a user would retry).
-        deadline, accepted = time.time() + 180, None
-        while time.time() < deadline:
-            accepted = subprocess.run([ray_cli, "job", "submit", "--address", address, "--no-wait", "--", "true"],
-                                      capture_output=True, text=True, timeout=60, env=env, check=False)
-            if accepted.returncode == 0:
+        # available agent to submit job". Wait until a no-op job is accepted (a user would retry),
+        # asked through the job server's client (what `ray job submit` calls) rather than a `ray`
+        # CLI process a try, each about 1 s of a core while the cluster is starting.
+        from ray.job_submission import JobSubmissionClient
+
+        deadline, refused = time.time() + 180, None
+        while True:
+            try:
+                with _without_env("RAY_ADDRESS", "RAY_API_SERVER_ADDRESS"):  # see job_status
+                    JobSubmissionClient(address).submit_job(entrypoint="true")
                 break
+            except Exception as error:  # noqa: BLE001 - not up yet: ask again until the deadline
+                refused = error
+            if time.time() >= deadline:
+                raise AssertionError(f"the cluster's job agent did not accept a job in 180 s: {refused}")
             time.sleep(1)
-        if accepted is None or accepted.returncode != 0:
-            raise AssertionError(f"the cluster's job agent did not accept a job in 180 s: {accepted and accepted.stderr}")
         yield ray_cli, address, {**env, "RAY_ADDRESS": gcs}
     finally:
         stop_cluster(temp_dir, port)
