@@ -399,16 +399,21 @@ def submit(cluster, script: str, *args: str, wait: bool = True, working_dir: boo
                            *args], capture_output=True, text=True, timeout=timeout, cwd=REPO, env=env, check=False)
 
 
-def job_logs(ray_cli: str, address: str, job_id: str) -> str:
-    """The job's driver log so far, asked of the job server at `address` (`JobSubmissionClient`,
-    what `ray job logs` calls): polled while a restarted worker group resumes, where a `ray`
-    CLI process a poll (about 1 s of a core to start) would take the CPU from the restart.
-    `ray_cli` is kept for the callers' signature."""
+def job_client(address: str):
+    """The job server at `address` (a dashboard URL), as `ray job submit`, `status` and `logs` ask
+    it, with the cluster's auth token; in this process rather than a `ray` CLI process a call
+    (about 1 s of a core to start, taken from the jobs being polled). The client lets RAY_ADDRESS
+    (here: the session's cluster) override the address it is given, so it is made without it."""
     from ray.job_submission import JobSubmissionClient
 
-    with _without_env("RAY_ADDRESS", "RAY_API_SERVER_ADDRESS"):  # see job_status
-        client = JobSubmissionClient(address)
-    return client.get_job_logs(job_id)
+    with _without_env("RAY_ADDRESS", "RAY_API_SERVER_ADDRESS"):
+        return JobSubmissionClient(address)
+
+
+def job_logs(ray_cli: str, address: str, job_id: str) -> str:
+    """The job's driver log so far (polled while a restarted worker group resumes). `ray_cli` is
+    kept for the callers' signature."""
+    return job_client(address).get_job_logs(job_id)
 
 
 def kill_a_worker_then_stop(ray_cli: str, address: str, started, snapshot: Path, timeout: float = 600
@@ -431,18 +436,13 @@ def job_status(ray_cli: str, address: str, submission_id: str, timeout: float = 
     (`JobSubmissionClient`, what `ray job status` calls, with the cluster's auth token), not
     through the state API's `ray list jobs`, which lists every job of the session's cluster and,
     on a loaded machine, answered nothing for two minutes after a `ray job stop` (CI of a39bb54).
-    The client lets RAY_ADDRESS (here: the session's cluster) override the address it is given,
-    so it is made without it. `ray_cli` and `env` are kept for the callers' signature."""
+    `ray_cli` and `env` are kept for the callers' signature."""
     import time
-
-    from ray.job_submission import JobSubmissionClient
 
     deadline, status, error = time.time() + timeout, "", None
     while True:  # asked at least once (timeout 0: the status now)
         try:
-            with _without_env("RAY_ADDRESS", "RAY_API_SERVER_ADDRESS"):
-                client = JobSubmissionClient(address)
-            status, error = str(client.get_job_status(submission_id)), None
+            status, error = str(job_client(address).get_job_status(submission_id)), None
         except Exception as failed:  # noqa: BLE001 - a busy dashboard: ask again until the deadline
             error = failed
         if status in ("SUCCEEDED", "FAILED", "STOPPED") or time.time() >= deadline:
@@ -648,16 +648,11 @@ def ray_cluster(cpus_per_node: list[float], node_args: dict[int, list[str]] | No
                             *(node_args or {}).get(i, [])], check=True, capture_output=True, timeout=180, env=env)
         address = f"http://127.0.0.1:{dashboard}"
         # `ray start` returns before the job agent answers; a submission then fails with "No
-        # available agent to submit job". Wait until a no-op job is accepted (a user would retry),
-        # asked through the job server's client (what `ray job submit` calls) rather than a `ray`
-        # CLI process a try, each about 1 s of a core while the cluster is starting.
-        from ray.job_submission import JobSubmissionClient
-
+        # available agent to submit job". Wait until a no-op job is accepted (a user would retry).
         deadline, refused = time.time() + 180, None
         while True:
             try:
-                with _without_env("RAY_ADDRESS", "RAY_API_SERVER_ADDRESS"):  # see job_status
-                    JobSubmissionClient(address).submit_job(entrypoint="true")
+                job_client(address).submit_job(entrypoint="true")
                 break
             except Exception as error:  # noqa: BLE001 - not up yet: ask again until the deadline
                 refused = error
