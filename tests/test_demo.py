@@ -101,7 +101,7 @@ def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     readme_snippets_run_on(out)
 
     mp4 = next((out / "egodex").rglob("*.mp4"))
-    before = mp4.stat().st_mtime_ns
+    before, rrd = mp4.stat().st_mtime_ns, (out / "predict" / "forecast.rrd").stat().st_mtime_ns
     done = _run_demo(out, *overrides)
     assert "synthetic data already in" in done.stderr
     assert "0 recordings to build, 3 already built (of 3)" in done.stderr
@@ -110,6 +110,11 @@ def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     assert " already cached (of " in done.stderr
     assert "Stage II already finished" in done.stderr
     assert " already evaluated (of " in done.stderr
+    # Serving and `empire predict` ran with these models already: their records are reused.
+    assert f"serving already done with these models ({out / 'serve' / 'answer.json'}" in done.stderr
+    assert f"empire predict already done with these models ({out / 'predict' / 'demo.json'}" in done.stderr
+    assert json.loads((out / "summary.json").read_text())["serve"] == served
+    assert (out / "predict" / "forecast.rrd").stat().st_mtime_ns == rrd
     stage1_run = json.loads((out / "stage1" / "mlflow_run.json").read_text())["run_id"]
     assert mlflow.get_run(stage1_run).data.metrics["eval.planner.windows"] == stage1["planner"]["windows"]
 

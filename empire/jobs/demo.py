@@ -29,7 +29,8 @@ Steps (each resumable: a rerun reuses what is already written):
      (OUT/evaluation_caption_only); the closing table puts both beside the constant pose;
  10. serving (serve/app.py, docs/SERVING.md): planner and actor as Ray Serve deployments behind
      HTTP on 127.0.0.1, one real request (a held-out window's image, caption, intrinsics and
-     current hands) answered with its plan, K trajectories and per-stage seconds, then shut down;
+     current hands) answered with its plan, K trajectories and per-stage seconds, then shut down
+     (OUT/serve/answer.json; a rerun with the same models reuses it, as it does step 11's);
  11. `empire predict` (empire/predict.py, docs/PREDICT.md) on one held-out window's recording: its
      video at the window's start, its caption, the recording's intrinsics and current hands ->
      OUT/predict/forecast.json, forecast.mp4 and forecast.rrd (a Rerun recording; the demo prints
@@ -98,9 +99,30 @@ def tiny_depth_encoder(cfg, out: Path) -> Path:
     return folder
 
 
+def already_done(record: Path, inputs: dict, what: str, outputs: tuple[Path, ...] = ()) -> dict | None:
+    """What `record` (a step's JSON beside its outputs: {"inputs", "result"}) holds when it was
+    made from these `inputs` (the fingerprints of the models and the window it used) and its
+    `outputs` are all there, else None: a rerun of a finished demo does not serve or predict
+    again with the same models."""
+    if record.is_file() and all(p.is_file() for p in outputs):
+        made = json.loads(record.read_text())
+        if made.get("inputs") == inputs:
+            logger.info("%s already done with these models (%s; remove it to redo)", what, record)
+            return made["result"]
+    return None
+
+
+def step_inputs(out: Path, mano_dir: str, depth_model: str, window_id: str) -> dict:
+    from empire.provenance import asset, fingerprint, mano_asset
+
+    return {"planner": fingerprint(out / "stage1" / "planner"), "actor": fingerprint(out / "stage2" / "actor"),
+            "mano": mano_asset(mano_dir), "depth_model": asset(depth_model), "window_id": window_id}
+
+
 def serve_one_request(out: Path, mano_dir: str, depth_model: str) -> dict:
     """Serve the demo's planner and actor (serve/config.yaml's deployments, on a free loopback
-    port), send one held-out window as a client would, shut Serve down; -> the answer's gist."""
+    port), send one held-out window as a client would, shut Serve down; -> the answer's gist,
+    also in OUT/serve/answer.json (a rerun with the same models reuses it)."""
     import socket
 
     import numpy as np
@@ -119,6 +141,9 @@ def serve_one_request(out: Path, mano_dir: str, depth_model: str) -> dict:
             "actor": str(out / "stage2" / "actor"), "mano_dir": str(mano_dir), "depth_model": str(depth_model)}
     window = next(iter(load_windows(out / "annotated", split="test",
                                     columns=["window_id", "image_jpeg", "intrinsics", "caption", "states", "valid"])))
+    record, inputs = out / "serve" / "answer.json", step_inputs(out, mano_dir, depth_model, window["window_id"])
+    if (result := already_done(record, inputs, "serving")) is not None:
+        return result
     hands = {side: {"mano": np.asarray(window["states"][0][h]).tolist()}
              for h, side in enumerate(("left", "right")) if window["valid"][0][h]}
     ray_serve.start(http_options={"host": "127.0.0.1", "port": port})
@@ -130,13 +155,17 @@ def serve_one_request(out: Path, mano_dir: str, depth_model: str) -> dict:
                                  hand_state=hands, num_samples=8)
     finally:
         ray_serve.shutdown()
-    return {"url": f"http://127.0.0.1:{port}", "window_id": window["window_id"], "caption": window["caption"],
-            "plan": answer["plan"], "num_samples": answer["num_samples"], "deployable": answer["deployable"],
-            "seconds": answer["seconds"]}
+    result = {"url": f"http://127.0.0.1:{port}", "window_id": window["window_id"], "caption": window["caption"],
+              "plan": answer["plan"], "num_samples": answer["num_samples"], "deployable": answer["deployable"],
+              "seconds": answer["seconds"]}
+    record.parent.mkdir(parents=True, exist_ok=True)
+    record.write_text(json.dumps({"inputs": inputs, "result": result}, indent=2))
+    return result
 
 
 def predict_one_window(out: Path, root: Path, mano_dir: str, depth_model: str) -> dict:
-    """`empire predict` on the first held-out window's recording, as a user with its video runs it."""
+    """`empire predict` on the first held-out window's recording, as a user with its video runs it
+    (OUT/predict; OUT/predict/demo.json records the models it used: a rerun with them reuses it)."""
     import cv2
     import numpy as np
 
@@ -146,6 +175,12 @@ def predict_one_window(out: Path, root: Path, mano_dir: str, depth_model: str) -
 
     window = next(iter(load_windows(out / "annotated", split="test", columns=[
         "window_id", "split", "recording", "start_frame", "caption", "states", "valid"])))
+    record, inputs = out / "predict" / "demo.json", step_inputs(out, mano_dir, depth_model, window["window_id"])
+    from empire.predict import FILES
+
+    if (result := already_done(record, inputs, "empire predict",
+                               tuple(out / "predict" / name for name in FILES.values()))) is not None:
+        return result
     hdf5 = next(p for p in (Path(root) / window["split"] / window["recording"], Path(root) / window["recording"])
                 if p.exists())
     capture = cv2.VideoCapture(str(hdf5.with_suffix(".mp4")))
@@ -158,8 +193,10 @@ def predict_one_window(out: Path, root: Path, mano_dir: str, depth_model: str) -
     done = predict(window["caption"], planner=out / "stage1" / "planner", actor=out / "stage2" / "actor",
                    mano_dir=mano_dir, depth_model=depth_model, video=hdf5.with_suffix(".mp4"),
                    at=int(window["start_frame"]) / fps, intrinsics=intrinsics, hands=hands, out=out / "predict")
-    return {"window_id": window["window_id"], **{name: str(path) for name, path in done.files.items()},
-            "plan": done.answer["plan"]}
+    result = {"window_id": window["window_id"], **{name: str(path) for name, path in done.files.items()},
+              "plan": done.answer["plan"]}
+    record.write_text(json.dumps({"inputs": inputs, "result": result}, indent=2))
+    return result
 
 
 @user_errors("jobs/demo.py")
