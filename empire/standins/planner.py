@@ -20,12 +20,12 @@ from empire.standins.tokenizer import build_plan_tokenizer
 
 
 def save_tiny_paligemma(out: Path | str, cfg: PlannerConfig, seed: int = 0) -> Path:
+    out = Path(out)
+    if (out / "config.json").exists():  # before the imports: a rerun's driver needs no model code (~4 s)
+        return out
     import torch
     from transformers import PaliGemmaForConditionalGeneration
 
-    out = Path(out)
-    if (out / "config.json").exists():
-        return out
     torch.manual_seed(seed)
     tokenizer = build_plan_tokenizer(text_corpus(), cfg.vocab_size)
     vlm = PaliGemmaForConditionalGeneration(vlm_config(cfg, tokenizer))
