@@ -171,13 +171,11 @@ def predict_one_window(out: Path, root: Path, mano_dir: str, depth_model: str) -
 
     from empire.data.egodex import read_recording
     from empire.data.schema import load_windows
-    from empire.predict import predict
+    from empire.predict import FILES, predict
 
     window = next(iter(load_windows(out / "annotated", split="test", columns=[
         "window_id", "split", "recording", "start_frame", "caption", "states", "valid"])))
     record, inputs = out / "predict" / "demo.json", step_inputs(out, mano_dir, depth_model, window["window_id"])
-    from empire.predict import FILES
-
     if (result := already_done(record, inputs, "empire predict",
                                tuple(out / "predict" / name for name in FILES.values()))) is not None:
         return result
