@@ -5,6 +5,10 @@ then `tracking.tracking_uri` in the config, then `sqlite:///<run_dir>/mlflow.db`
 refuses the plain file store (unless MLFLOW_ALLOW_FILE_STORE=true), so the local default is SQLite. With a
 SQLite store MLflow would put artifacts in `./mlruns` of whatever the working directory is; an
 experiment created here keeps them beside its database instead (`<db folder>/mlartifacts`).
+
+A new SQLite store starts as a copy of an empty one (`new_sqlite_store`): MLflow builds a new
+database by running every schema migration, 1.5-2.5 s of CPU in each job with a new `--out`,
+where a copy takes milliseconds. docs/JOBS.md ("Tracking") describes the template's file.
 """
 
 from __future__ import annotations
@@ -26,6 +30,47 @@ def tracking_uri(cfg: EmpireConfig, run_dir: Path | str) -> str:
     return f"sqlite:///{Path(run_dir).resolve() / 'mlflow.db'}"
 
 
+def store_template() -> Path:
+    """The empty SQLite store new local stores are copied from, made once per MLflow version:
+    $EMPIRE_MLFLOW_CACHE, default ~/.cache/empire/mlflow, /empty-<version>.db."""
+    import mlflow
+
+    cache = Path(os.environ.get("EMPIRE_MLFLOW_CACHE", Path.home() / ".cache" / "empire" / "mlflow"))
+    return cache / f"empty-{mlflow.__version__}.db"
+
+
+def new_sqlite_store(db: Path) -> None:
+    """Create the SQLite store `db` (absent) as a copy of `store_template()`, making the template
+    first if needed. The template has MLflow's tables at the installed version's schema and no
+    experiment: the store MLflow opens on the copy then creates its Default experiment itself,
+    with this store's artifact root, as it does in a database it built. Where the cache cannot be
+    written, MLflow builds the database as it would without this."""
+    import shutil
+    import sqlite3
+    import tempfile
+
+    from mlflow.store.tracking.sqlalchemy_store import SqlAlchemyStore
+
+    template = store_template()
+    try:
+        if not template.exists():
+            template.parent.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryDirectory(dir=template.parent) as scratch:
+                building = Path(scratch) / template.name
+                store = SqlAlchemyStore(f"sqlite:///{building}", str(Path(scratch) / "mlruns"))
+                store.engine.dispose()
+                with contextlib.closing(sqlite3.connect(building)) as con, con:
+                    con.execute("DELETE FROM experiment_tags")
+                    con.execute("DELETE FROM experiments")
+                os.replace(building, template)  # whole or absent, when two jobs make it at once
+        db.parent.mkdir(parents=True, exist_ok=True)
+        partial = db.with_name(f".{db.name}.{os.getpid()}.partial")
+        shutil.copyfile(template, partial)
+        os.replace(partial, db)  # a job killed mid-copy leaves no half database behind
+    except OSError:
+        return
+
+
 def flatten(tree: dict, prefix: str = "") -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key, value in tree.items():
@@ -42,6 +87,8 @@ def use_experiment(cfg: EmpireConfig, run_dir: Path | str) -> str:
     import mlflow
 
     uri = tracking_uri(cfg, run_dir)
+    if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).exists():
+        new_sqlite_store(Path(uri[len("sqlite:///"):]))
     mlflow.set_tracking_uri(uri)
     name = cfg.tracking.experiment
     if uri.startswith("sqlite:///") and mlflow.get_experiment_by_name(name) is None:
