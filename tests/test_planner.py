@@ -253,3 +253,32 @@ def test_plan_targets_are_uncut_and_captions_enter_in_their_template(planner, tm
     assert loaded.caption_ids(caption) == templated.caption_ids(caption)
     with pytest.raises(ValueError, match="planner.caption_template"):
         load_config("tiny", ["planner.caption_template=fancy"])
+
+
+def test_a_tiny_base_is_built_once_per_machine_and_copied_as_built(tmp_path, monkeypatch, tiny_config):
+    """save_tiny_paligemma builds a base into its cache once; the next base of the same config
+    and seed is a copy of that entry, file for file what a build makes. Another seed or config
+    is another entry, and a cache that cannot be written only means building every time."""
+    from dataclasses import replace
+
+    from empire.data.synthetic import text_corpus
+    from empire.standins.planner import cached_base, save_tiny_paligemma
+
+    cfg, corpus = tiny_config.planner, text_corpus()
+    monkeypatch.setenv("EMPIRE_BASE_CACHE", str(tmp_path / "cache"))
+    built = save_tiny_paligemma(tmp_path / "built", cfg)
+    entry = cached_base(cfg, 0, corpus)
+    assert list((tmp_path / "cache").iterdir()) == [entry] and (entry / "model.safetensors").exists()
+    (entry / "from_the_cache").write_text("")  # what a copy has and a build does not
+    copied = save_tiny_paligemma(tmp_path / "copied", cfg)
+    assert (copied / "from_the_cache").exists() and not (built / "from_the_cache").exists()
+    monkeypatch.setenv("EMPIRE_BASE_CACHE", str(tmp_path / "a_file" / "cache"))  # under a file: not writable
+    (tmp_path / "a_file").touch()
+    rebuilt = save_tiny_paligemma(tmp_path / "rebuilt", cfg)
+    names = sorted(p.name for p in built.iterdir())
+    assert names == sorted(p.name for p in rebuilt.iterdir()) and "model.safetensors" in names
+    for name in names:
+        assert (copied / name).read_bytes() == (built / name).read_bytes() == (rebuilt / name).read_bytes(), name
+    assert len({entry, cached_base(cfg, 1, corpus), cached_base(replace(cfg, vocab_size=cfg.vocab_size + 64), 0, corpus),
+                cached_base(cfg, 0, corpus[1:])}) == 4
+    assert not list(tmp_path.rglob("*.tmp"))
