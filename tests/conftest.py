@@ -56,6 +56,9 @@ def pytest_configure(config):
     import secrets
     import tempfile
 
+    # Ray Train starts a PreemptionWatcher actor in every training run (about 2.5 s of a core to
+    # start, 15-odd runs here), watching for cloud nodes being preempted, which no test does.
+    os.environ.setdefault("RAY_TRAIN_ENABLE_PREEMPTION_WATCHER", "0")
     if os.environ.get("RAY_AUTH_MODE") == "disabled" or os.environ.get("RAY_AUTH_TOKEN") or \
             os.environ.get("RAY_AUTH_TOKEN_PATH") or (Path.home() / ".ray" / "auth_token").exists():
         return
