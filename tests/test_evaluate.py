@@ -138,11 +138,22 @@ def test_a_killed_evaluation_resumes_under_ray_job_submit_and_every_metric_comes
     windows_drawn = [p for p in (out / "renders").glob("*.png") if not p.stem.endswith("_video")]
     assert windows_drawn and all(p.with_suffix(".mp4").stat().st_size > 0 for p in windows_drawn)  # an MP4 each
 
-    # A rerun redoes nothing; another protocol in the same folder is refused.
+    # A rerun redoes nothing, the report included; another setting of the report draws it again;
+    # another protocol in the same folder is refused.
     files = {p: p.stat().st_mtime_ns for p in (out / "predictions.parquet").glob("*.parquet")}
+    drawn = {p: p.stat().st_mtime_ns for p in [out / "metrics.json", out / "per_task.csv", *(out / "plots").glob("*")]}
     again = _submit(ray_head, dataset, planner_bundle, actor_bundle, mano_dir, out)
     assert again.returncode == 0 and "already evaluated" in again.stdout + again.stderr
+    assert f"report already written from these predictions and settings ({out / 'report.json'}" in \
+        again.stdout + again.stderr
     assert {p: p.stat().st_mtime_ns for p in (out / "predictions.parquet").glob("*.parquet")} == files
+    assert {p: p.stat().st_mtime_ns for p in drawn} == drawn
+    # (In this process: nothing is left to predict, so the job starts no Ray, conftest.run_job.)
+    redrawn = run_job("evaluate.py", *_args(dataset, planner_bundle, actor_bundle, mano_dir, out, "eval.renders=1"))
+    assert redrawn.returncode == 0, redrawn.stderr[-3000:]
+    assert all(p.stat().st_mtime_ns != t for p, t in drawn.items() if p.suffix in (".json", ".csv"))
+    assert json.loads((out / "report.json").read_text())["inputs"]["config"]["eval"]["renders"] == 1
+    assert json.loads((out / "metrics.json").read_text())["mpjpe_mm"] == metrics["mpjpe_mm"]  # from the same predictions
     # (In this process: a refusal at the job's checks starts no work, conftest.run_job.)
     refused = run_job("evaluate.py", *_args(dataset, planner_bundle, actor_bundle, mano_dir, out, "eval.euler_steps=10"))
     assert refused.returncode == 2 and "use a new --out" in refused.stderr and "Traceback" not in refused.stderr

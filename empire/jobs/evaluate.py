@@ -180,13 +180,51 @@ def evaluate(cfg, dataset: Store | Path | str, planner: Path | str, actor: Path 
             scored += int(part["scored"])
             logger.info("part %s written: %d windows scored, %d quarantined (%d windows scored so far, %.1f s)",
                         part["part"], part["scored"], part["quarantined"], scored, time.time() - started)
+    inputs = report_inputs(cfg, dataset, folder, sum(windows_in.values()), wanted, reference)
+    if not todo and (reported := already_reported(folder, inputs)) is not None:
+        return reported
+    for copy in (folder.store, as_store(folder.path)):  # an older record never vouches for a redraw cut short
+        if copy.is_file(REPORT_RECORD):
+            copy.delete(REPORT_RECORD)
     metrics = report(cfg, dataset, folder, sum(windows_in.values()), wanted, reference)
-    track(cfg, folder, metrics)
+    track(cfg, folder, metrics, {"inputs": inputs})
     return metrics
 
 
-def track(cfg, folder: RunFolder, metrics: dict) -> None:
+# What the report was drawn from (docs/EVALUATION.md): a rerun that predicts nothing and finds the
+# same inputs here reuses metrics.json, the plots, the renders and the MLflow run instead of
+# drawing them again (about 4 s of a core on the tiny preset, renders and MLflow uploads).
+REPORT_RECORD = "report.json"
+
+
+def report_inputs(cfg, dataset: Store, folder: RunFolder, windows_in: int, wanted: dict, reference) -> dict:
+    """Everything the report follows from: the parts that hold the predictions, the models and
+    sampler, the whole resolved config (renders, analysis splits, ...), the dataset and the reference."""
+    from empire.config import config_to_dict
+    from empire.provenance import fingerprint
+
+    parts = sorted(p["part"] for p in read_parts(folder.store, PREDICTION_FILES, PROTOCOL_FILES))
+    return {"parts": parts, "windows_in": windows_in, "protocol": wanted, "config": config_to_dict(cfg),
+            "dataset": str(dataset), "reference": None if reference is None else
+            {"path": str(reference), "fingerprint": fingerprint(local_copy(reference))}}
+
+
+def already_reported(folder: RunFolder, inputs: dict) -> dict | None:
+    """metrics.json when the report in OUT was drawn from `inputs` (json round trip: tuples are
+    lists there), else None."""
+    store = folder.store
+    if not (store.is_file(REPORT_RECORD) and store.is_file("metrics.json") and store.is_file("per_task.csv")):
+        return None
+    if store.read_json(REPORT_RECORD).get("inputs") != json.loads(json.dumps(inputs)):
+        return None
+    logger.info("report already written from these predictions and settings (%s; remove it to draw it again)",
+                store.file_uri(REPORT_RECORD))
+    return store.read_json("metrics.json")
+
+
+def track(cfg, folder: RunFolder, metrics: dict, record: dict | None = None) -> None:
     """The evaluation's MLflow run (one per OUT: a rerun updates it): numbers and files; then
+    `record` (what the report was drawn from) as OUT/report.json, once all of it is written, and
     the report's files go up to OUT when it is a URI."""
     import mlflow
 
@@ -204,6 +242,8 @@ def track(cfg, folder: RunFolder, metrics: dict) -> None:
             mlflow.log_artifact(str(path), artifact_path=path.parent.name if path.suffix in (".png", ".mp4", ".rrd")
                                 else None)
         run_file.write_text(json.dumps({"run_id": run.info.run_id}))
+    if record is not None:
+        (out / REPORT_RECORD).write_text(json.dumps(record, indent=2))
     folder.push()
 
 
