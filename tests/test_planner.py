@@ -256,9 +256,10 @@ def test_plan_targets_are_uncut_and_captions_enter_in_their_template(planner, tm
 
 
 def test_a_tiny_base_is_built_once_per_machine_and_copied_as_built(tmp_path, monkeypatch, tiny_config):
-    """save_tiny_paligemma builds a base into its cache once; the next base of the same config
-    and seed is a copy of that entry, file for file what a build makes. Another seed or config
-    is another entry, and a cache that cannot be written only means building every time."""
+    """save_tiny_paligemma builds a base into its cache once; the next base of the same
+    architecture and seed is a copy of that entry, file for file what a build makes. Another seed,
+    architecture or corpus is another entry, and a cache that cannot be written only means
+    building every time."""
     from dataclasses import replace
 
     from empire.data.synthetic import text_corpus
@@ -279,6 +280,10 @@ def test_a_tiny_base_is_built_once_per_machine_and_copied_as_built(tmp_path, mon
     assert names == sorted(p.name for p in rebuilt.iterdir()) and "model.safetensors" in names
     for name in names:
         assert (copied / name).read_bytes() == (built / name).read_bytes() == (rebuilt / name).read_bytes(), name
-    assert len({entry, cached_base(cfg, 1, corpus), cached_base(replace(cfg, vocab_size=cfg.vocab_size + 64), 0, corpus),
-                cached_base(cfg, 0, corpus[1:])}) == 4
+    keys = {cached_base(cfg, 0, corpus).name, cached_base(cfg, 1, corpus).name, cached_base(cfg, 0, corpus[1:]).name,
+            cached_base(replace(cfg, vocab_size=cfg.vocab_size + 64), 0, corpus).name}
+    assert len(keys) == 4 and entry.name in keys
+    # The planner's own fields around the base (a run's dataset names its depth encoder) share it.
+    assert cached_base(replace(cfg, depth_encoder="/another/encoder", prefix=("rgb", "caption")), 0, corpus).name == \
+        entry.name
     assert not list(tmp_path.rglob("*.tmp"))

@@ -30,6 +30,11 @@ from empire.standins.tokenizer import build_plan_tokenizer
 
 # The code a base's files follow from (with the corpus, the config, the seed and the versions).
 _SOURCES = ("standins/planner.py", "standins/tokenizer.py", "models/paligemma.py", "models/processor.py")
+# Planner fields the PaliGemma base does not read (the planner's own modules around it: the depth
+# mapper, the FoV encoder, the prefix, decoding), left out of the key so that runs whose datasets
+# name other depth encoders share a base. A field added to PlannerConfig is in the key until listed.
+_NOT_THE_BASE = ("pretrained", "depth_encoder", "depth_feature_dim", "depth_grid", "depth_layer", "max_plan_tokens",
+                 "span_eos", "max_target_tokens", "caption_template", "depth_mapper_hidden", "prefix")
 
 
 def cached_base(cfg: PlannerConfig, seed: int, corpus: list[str]) -> Path:
@@ -39,7 +44,7 @@ def cached_base(cfg: PlannerConfig, seed: int, corpus: list[str]) -> Path:
 
     package = Path(__file__).resolve().parents[1]
     key = hashlib.sha256(json.dumps({
-        "planner": asdict(cfg), "seed": seed, "corpus": corpus,
+        "planner": {k: v for k, v in asdict(cfg).items() if k not in _NOT_THE_BASE}, "seed": seed, "corpus": corpus,
         "versions": {name: version(name) for name in ("torch", "transformers", "tokenizers")},
         "code": {name: hashlib.sha256((package / name).read_bytes()).hexdigest() for name in _SOURCES}},
         sort_keys=True, default=str).encode()).hexdigest()[:32]
