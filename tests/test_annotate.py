@@ -11,7 +11,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from conftest import REPO, kill_after_first_part, windows_in_parts
+from conftest import REPO, kill_after_first_part, run_job, windows_in_parts
 from empire.annotate import prompts
 from empire.annotate.backends import BackendUnavailable, Clip, SidecarBackend
 from empire.annotate.parse import AnswerError, parse_caption, parse_label, parse_plan
@@ -374,6 +374,7 @@ def test_a_backend_that_does_not_answer_stops_the_job_and_rejects_nothing(tmp_pa
               "annotate.frame_width=64", "annotate.max_retries=0", "annotate.http_retries=1",
               "annotate.part_windows=2", "annotate.batch_size=2"]
     at = f"annotate.openai_base_url={scripted_chat.url}"
+    scripted_chat.delay_s = 0.02  # nothing here waits for parts to come one by one: where it dies counts requests
     _annotate(built_dataset, tmp_path / "healthy", at, *common)
     expected = read_annotations(tmp_path / "healthy" / "annotations")
     requests = scripted_chat.total
@@ -391,8 +392,10 @@ def test_a_backend_that_does_not_answer_stops_the_job_and_rejects_nothing(tmp_pa
 
     out = tmp_path / "annotated"
     closed = f"http://127.0.0.1:{_free_port()}/v1"
-    stopped(run(f"annotate.openai_base_url={closed}"), closed, "did not answer in 2 tries")
-    assert not out.exists()  # refused before any work, and before any write
+    # Refused at the job's probe, before any work and any write (in this process: conftest.run_job).
+    stopped(run_job("annotate.py", "--config", "tiny", "--dataset", str(built_dataset), "--out", str(out), *common,
+                    f"annotate.openai_base_url={closed}"), closed, "did not answer in 2 tries")
+    assert not out.exists()
 
     scripted_chat.dead_after = scripted_chat.total + requests // 2  # dies half-way through
     stopped(run(at), scripted_chat.url, "answered HTTP 503 2 times")

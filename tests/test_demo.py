@@ -35,7 +35,7 @@ def readme_snippets_run_on(demo):
 def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
     out = tmp_path / "demo"
     overrides = ["data.synthetic.recordings=3", "data.synthetic.width=96", "data.synthetic.height=54",
-                 "stage1.max_steps=10", "stage2.max_steps=10"]  # learning is tested elsewhere; here the chain runs
+                 "stage1.max_steps=4", "stage2.max_steps=4"]  # learning is tested elsewhere; here the chain runs
     done = _run_demo(out, *overrides)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["recordings_seen"] == 3 and summary["windows"] >= 2

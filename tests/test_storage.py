@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import REPO, STORE_CREDENTIALS as CREDENTIALS, _free_port
+from conftest import REPO, STORE_CREDENTIALS as CREDENTIALS, _free_port, run_job
 
 BUCKET = "empire"
 
@@ -209,9 +209,9 @@ def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, m
     # checkpoint, is the same engine code in both stages: conftest.stage2_run.)
     stage1_out = _uri(endpoint, "stage1")
     cmd = [sys.executable, str(REPO / "jobs" / "stage1.py"), "--config", "tiny", "--dataset", annotated,
-           "--out", stage1_out, "train.zero_stage=3", "stage1.max_steps=12",
-           "stage1.checkpoint_every_steps=4", "stage1.eval_every_steps=6", "stage1.log_every_steps=2",
-           "stage1.final_eval_windows=4", "data.test_splits=[part1]", "stage1.cache_shard=false"]
+           "--out", stage1_out, "train.zero_stage=3", "stage1.max_steps=8",
+           "stage1.checkpoint_every_steps=4", "stage1.eval_every_steps=4", "stage1.log_every_steps=2",
+           "stage1.final_eval_windows=2", "data.test_splits=[part1]", "stage1.cache_shard=false"]
     snapshot = f"{BUCKET}/stage1/ray/stage1/checkpoint_manager_snapshot.json"  # the checkpoints under OUT
 
     def step_of_snapshot() -> int:
@@ -235,7 +235,7 @@ def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, m
     os.killpg(started.pid, signal.SIGKILL)  # the job's driver: the cluster ends its workers
     started.wait()
     interrupted = step_of_snapshot()
-    assert 4 <= interrupted < 12 and fs.get_file_info(f"{BUCKET}/stage1/planner").type == pafs.FileType.NotFound
+    assert 4 <= interrupted < 8 and fs.get_file_info(f"{BUCKET}/stage1/planner").type == pafs.FileType.NotFound
     assert fs.get_file_info(f"{BUCKET}/stage1/config.yaml").type == pafs.FileType.File  # pushed before training
     runs, models = Path(env["EMPIRE_RUN_CACHE"]), Path(env["EMPIRE_MODEL_CACHE"])  # this node's caches
     working = next(runs.iterdir())  # OUT's working copy on this node
@@ -247,7 +247,7 @@ def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, m
     assert resumed and int(resumed[0]) >= interrupted, log[-4000:]
     with fs.open_input_stream(snapshot) as f:
         final = json.loads(f.read())["latest_checkpoint_result"]
-    assert final["metrics"]["step"] == 12 and final["metrics"]["final"]  # the uninterrupted run's step count
+    assert final["metrics"]["step"] == 8 and final["metrics"]["final"]  # the uninterrupted run's step count
     files = fs.get_file_info(pafs.FileSelector(f"{BUCKET}/stage1/ray/stage1/{final['checkpoint_dir_name']}",
                                                recursive=True))
     assert any(f.path.endswith("trainer_state.json") for f in files) and any(f.path.endswith(".pt") for f in files)
@@ -313,7 +313,7 @@ def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, m
     assert found["plan_cache"].data.metrics["plans_written"] == len(local)
     stage1_run = found["stage1"].info.run_id  # one run across the killed driver and the rerun
     steps = [m.step for m in client.get_metric_history(stage1_run, "loss")]
-    assert min(steps) < int(resumed[0]) < max(steps) == 12
+    assert min(steps) < int(resumed[0]) < max(steps) == 8
     assert [m.value for m in client.get_metric_history(stage1_run, "resumed_at_step")] == [0, int(resumed[0])]
     assert found["stage1"].data.params["train.zero_stage"] == "3" and "eval.planner.template" in found["stage1"].data.metrics
     assert any(a.path.startswith("plans") for a in client.list_artifacts(stage1_run))
@@ -325,11 +325,13 @@ def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, m
     assert not list(tmp_path.rglob("mlflow.db"))  # nothing went to a local store
 
 
-def test_a_model_missing_from_the_bucket_is_named(tmp_path, s3, annotated_dataset):
+def test_a_model_missing_from_the_bucket_is_named(tmp_path, monkeypatch, s3, annotated_dataset):
+    """Refused at the job's checks, before any work (in this process: conftest.run_job)."""
     endpoint, _ = s3
-    env = {**os.environ, **CREDENTIALS, "EMPIRE_MODEL_CACHE": str(tmp_path / "models")}
-    done = subprocess.run([sys.executable, str(REPO / "jobs" / "plan_cache.py"), "--dataset", str(annotated_dataset),
-                           "--planner", _uri(endpoint, "no/planner"), "--out", str(tmp_path / "plans")], env=env,
-                          capture_output=True, text=True, timeout=120, cwd=REPO, check=False)
-    assert done.returncode != 0 and "Traceback" not in done.stderr
+    for key, value in {**CREDENTIALS, "EMPIRE_MODEL_CACHE": str(tmp_path / "models")}.items():
+        monkeypatch.setenv(key, value)
+    done = run_job("plan_cache.py", "--dataset", str(annotated_dataset), "--planner", _uri(endpoint, "no/planner"),
+                   "--out", str(tmp_path / "plans"))
+    assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr[-3000:]
     assert "--planner s3://empire/no/planner" in done.stderr and "does not exist" in done.stderr
+    assert not (tmp_path / "plans").exists()
