@@ -51,7 +51,7 @@ def new_sqlite_store(db: Path) -> None:
 
     from mlflow.store.tracking.sqlalchemy_store import SqlAlchemyStore
 
-    template = store_template()
+    template, partial = store_template(), db.with_name(f".{db.name}.{os.getpid()}.partial")
     try:
         if not template.exists():
             template.parent.mkdir(parents=True, exist_ok=True)
@@ -64,11 +64,11 @@ def new_sqlite_store(db: Path) -> None:
                     con.execute("DELETE FROM experiments")
                 os.replace(building, template)  # whole or absent, when two jobs make it at once
         db.parent.mkdir(parents=True, exist_ok=True)
-        partial = db.with_name(f".{db.name}.{os.getpid()}.partial")
         shutil.copyfile(template, partial)
         os.replace(partial, db)  # a job killed mid-copy leaves no half database behind
-    except OSError:
-        return
+    except (OSError, sqlite3.Error):  # a cache that cannot be made or read: MLflow builds `db` itself
+        with contextlib.suppress(OSError):
+            partial.unlink(missing_ok=True)
 
 
 def flatten(tree: dict, prefix: str = "") -> dict[str, Any]:
