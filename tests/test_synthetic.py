@@ -114,6 +114,20 @@ def test_variants_are_invisible_in_captions_but_change_plans(tmp_path, tiny_conf
         assert max(plans_per_caption) >= 2, task
 
 
+def test_a_grasp_puts_the_grasp_point_on_its_target_and_a_callers_array_is_its_own():
+    """wrist_for_grasp is solved once per (hand, target) (the task scripts' targets recur): the
+    answer still holds the grasp point on the target, and changing it changes no later answer."""
+    from empire.data.synthetic.skeleton import grasp_point, wrist_for_grasp
+
+    for side in ("left", "right"):
+        target = np.array([0.14 if side == "right" else -0.14, 0.75, -0.45])
+        wrist = wrist_for_grasp(side, target)
+        assert np.linalg.norm(grasp_point(side, wrist) - target) < 1e-4
+        wrist += 1.0
+        again = wrist_for_grasp(side, target)
+        assert again is not wrist and np.linalg.norm(grasp_point(side, again) - target) < 1e-4
+
+
 def test_cli(tmp_path):
     from empire.data.synthetic import main
 

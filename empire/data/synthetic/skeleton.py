@@ -93,7 +93,16 @@ def grasp_point(side: str, position: np.ndarray) -> np.ndarray:
 
 def wrist_for_grasp(side: str, target: np.ndarray) -> np.ndarray:
     """Wrist position that puts the grasp point on `target` (two fixed-point steps suffice)."""
-    position = target.copy()
+    return np.array(_wrist_for_grasp(side, tuple(float(v) for v in target)))
+
+
+# The task scripts place objects on a small grid (hands x places x depths), so a few dozen targets
+# recur in every instance: `plan_catalogue` samples 8,000 instances, which took Stage I's scoring
+# about 4 s of solving the same targets again.
+@functools.lru_cache(maxsize=4096)
+def _wrist_for_grasp(side: str, target: tuple[float, float, float]) -> tuple[float, float, float]:
+    goal = np.array(target)
+    position = goal.copy()
     for _ in range(3):
-        position = position + (target - grasp_point(side, position))
-    return position
+        position = position + (goal - grasp_point(side, position))
+    return tuple(float(v) for v in position)
