@@ -68,8 +68,10 @@ def mlflow_server(tmp_path_factory):
     cmd = [str(beside) if beside.exists() else "mlflow",
            "server", "--host", "127.0.0.1", "--port", str(port), "--workers", "1",
            "--backend-store-uri", f"sqlite:///{folder / 'server.db'}", "--artifacts-destination", str(folder / "artifacts")]
+    # A tracking server for training runs: without MLflow's GenAI job execution, whose job runner
+    # and eight huey consumers (~40 s of a core to start on 2 cores) serve no tracking request.
     server = subprocess.Popen(cmd, stdout=open(folder / "server.log", "w"), stderr=subprocess.STDOUT,
-                              start_new_session=True)
+                              start_new_session=True, env={**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"})
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
@@ -209,7 +211,8 @@ def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, m
     # checkpoint, is the same engine code in both stages: conftest.stage2_run.)
     stage1_out = _uri(endpoint, "stage1")
     cmd = [sys.executable, str(REPO / "jobs" / "stage1.py"), "--config", "tiny", "--dataset", annotated,
-           "--out", stage1_out, "train.zero_stage=3", "stage1.max_steps=8",
+           "--out", stage1_out, "train.zero_stage=3", "stage1.max_steps=8", "stage1.global_batch_size=4",
+           "stage1.micro_batch=1",  # 1 x 2 accumulation x 2 workers: two steps an epoch (Ray Data reads again each)
            "stage1.checkpoint_every_steps=4", "stage1.eval_every_steps=4", "stage1.log_every_steps=2",
            "stage1.final_eval_windows=2", "data.test_splits=[part1]", "stage1.cache_shard=false"]
     snapshot = f"{BUCKET}/stage1/ray/stage1/checkpoint_manager_snapshot.json"  # the checkpoints under OUT
