@@ -59,6 +59,10 @@ def pytest_configure(config):
     # Ray Train starts a PreemptionWatcher actor in every training run (about 2.5 s of a core to
     # start, 15-odd runs here), watching for cloud nodes being preempted, which no test does.
     os.environ.setdefault("RAY_TRAIN_ENABLE_PREEMPTION_WATCHER", "0")
+    # Ray Data's Parquet reader starts a pool of footer-reading actors (8 by default, one process
+    # each) at every execution of a read, and a Ray Data-fed training run (test_storage's) reads
+    # again at every epoch: on the suite's few small files, one actor reads every footer.
+    os.environ.setdefault("RAY_DATA_PARQUET_FOOTER_NUM_ACTORS", "1")
     if os.environ.get("RAY_AUTH_MODE") == "disabled" or os.environ.get("RAY_AUTH_TOKEN") or \
             os.environ.get("RAY_AUTH_TOKEN_PATH") or (Path.home() / ".ray" / "auth_token").exists():
         return
