@@ -147,25 +147,17 @@ def tiny_qwen(tmp_path_factory):
     return save_tiny_qwen_vl(root / "vl"), save_tiny_qwen3(root / "llm")
 
 
-def test_transformers_backend_end_to_end_rejects_garbage_with_reasons(tmp_path, built_dataset, tiny_qwen):
-    vl, llm = tiny_qwen
-    out = tmp_path / "tf"
-    _annotate(built_dataset, out, "annotate.backend=transformers", f"annotate.caption_model={vl}",
-              f"annotate.consistency_model={llm}", "annotate.max_new_tokens=16", "annotate.frame_width=64")
-    manifest = json.loads((out / "manifest.json").read_text())
-    c = manifest["counts"]
-    assert c["annotated"] == c["windows_in"] > 0 and c["rejected"] == c["windows_in"] and c["windows_written"] == 0
-    assert manifest["models"] == {"caption": str(vl), "plan": str(vl), "consistency": str(llm)}
-    records = read_annotations(out / "annotations")
-    assert all(r["reject_reason"].startswith("caption: caption not of the form") for r in records.values())
-    assert all(r["attempts"] == 3 and r["caption_raw"] for r in records.values())
-
-    # The plan and consistency calls of the same backend, on real frames, validated the same way.
+def test_the_transformers_backends_calls_on_real_frames_are_validated(tiny_qwen):
+    """The transformers backend's three calls on a batch of two, in this process (the job below
+    runs them one window at a time), answers validated as a job validates them."""
     from empire.annotate.backends import TransformersBackend
 
+    vl, llm = tiny_qwen
     backend = TransformersBackend(str(vl), str(llm), max_new_tokens=16)
     frames = [np.zeros((36, 64, 3), np.uint8) + i for i in range(3)]
     clips = [Clip("a", frames), Clip("b", frames[:2])]
+    captions = backend.caption(clips, prompts.caption_prompt())
+    assert len(captions) == 2 and all(isinstance(x, str) for x in captions)
     plans = backend.plan(clips, [prompts.plan_prompt("Left hand: A. Right hand: None.")] * 2)
     labels = backend.consistency(["a", "b"], [prompts.consistency_prompt("c", "p")] * 2)
     assert len(plans) == len(labels) == 2 and all(isinstance(x, str) for x in plans + labels)
@@ -174,7 +166,11 @@ def test_transformers_backend_end_to_end_rejects_garbage_with_reasons(tmp_path, 
             parse_plan(plan)
 
 
-def test_a_killed_annotation_resumes_with_every_window_once(tmp_path, built_dataset, tiny_qwen):
+def test_a_killed_annotation_resumes_with_every_window_once_and_rejects_garbage_with_reasons(tmp_path, built_dataset,
+                                                                                           tiny_qwen):
+    """The transformers backend end to end, as a user whose first run died: killed after its
+    first part, resumed; then every claim about the whole run on the resumed output (a random
+    VLM's answers are garbage, each window rejected with its reason after its retries)."""
     vl, llm = tiny_qwen
     out = tmp_path / "killed"
     cmd = [sys.executable, str(REPO / "jobs" / "annotate.py"), "--config", "tiny", "--dataset", str(built_dataset),
@@ -196,6 +192,11 @@ def test_a_killed_annotation_resumes_with_every_window_once(tmp_path, built_data
     ids = [w for p in out.glob("annotations/*.parquet") for w in pq.read_table(p).column("window_id").to_pylist()]
     assert len(ids) == len(set(ids)) == len(records) == n == manifest["counts"]["annotated"]
     assert all(r["status"] == "rejected" and r["attempts"] == 3 for r in records.values())  # a random VLM
+    c = manifest["counts"]
+    assert c["annotated"] == c["windows_in"] > 0 and c["rejected"] == c["windows_in"] and c["windows_written"] == 0
+    assert manifest["models"] == {"caption": str(vl), "plan": str(vl), "consistency": str(llm)}
+    assert all(r["reject_reason"].startswith("caption: caption not of the form") and r["caption_raw"]
+               for r in records.values())
 
 
 @pytest.fixture(scope="module")
