@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import STAGE1_ARGS, _free_port, job_status, ray_cluster, submit
+from conftest import STAGE1_ARGS, _free_port, _without_env, job_logs, job_status, ray_cluster, submit
 from empire.data.schema import load_windows
 
 
@@ -26,9 +26,17 @@ def _ray(ray_cli, *args, env=None, timeout=180, check=True):
 
 
 def _list(ray_cli, address, env, what: str, *filters: str) -> list[dict]:
-    args = [f"--filter={f}" for f in filters]
-    return json.loads(_ray(ray_cli, "list", what, "--address", address, "--format", "json", "--detail", "--limit",
-                           "10000", *args, env=env).stdout)
+    """What `ray list <what> --detail --filter=key=value ... --format json` prints, asked of the
+    cluster at `address` through the state API in this process, as that command asks it (a `ray`
+    CLI process costs about 1 s of a core to start). RAY_ADDRESS (the session's cluster) would
+    override `address`, so it is left out. `ray_cli` and `env` are kept for the callers' signature."""
+    from ray.util import state
+
+    conditions = [(key, "=", value) for key, value in (f.split("=", 1) for f in filters)]
+    with _without_env("RAY_ADDRESS", "RAY_API_SERVER_ADDRESS"):
+        found = getattr(state, f"list_{what}")(address=address, filters=conditions, detail=True, limit=10000,
+                                                raise_on_missing_output=False)
+    return [item.asdict() for item in found]
 
 
 @pytest.fixture(scope="module")
@@ -117,7 +125,7 @@ def test_a_build_that_loses_a_node_finishes_and_stage1_runs_on_the_nodes_left(
                  if a.get("node_id") == doomed]
     os.kill(_raylet_pid(port), signal.SIGKILL)
     status = job_status(ray_cli, address, submission, max(deadline - time.time(), 60), env)
-    logs = _ray(ray_cli, "job", "logs", "--address", address, submission, env=env, check=False).stdout
+    logs = job_logs(ray_cli, address, submission)
     assert status == "SUCCEEDED", (status, logs[-4000:])
     used = _nodes_used(ray_cli, address, env, job["job_id"])
     assert left <= used and (lost_work or doomed in used), "the build did not run on every node"
