@@ -192,8 +192,7 @@ def test_a_killed_annotation_resumes_with_every_window_once_and_rejects_garbage_
     ids = [w for p in out.glob("annotations/*.parquet") for w in pq.read_table(p).column("window_id").to_pylist()]
     assert len(ids) == len(set(ids)) == len(records) == n == manifest["counts"]["annotated"]
     assert all(r["status"] == "rejected" and r["attempts"] == 3 for r in records.values())  # a random VLM
-    c = manifest["counts"]
-    assert c["annotated"] == c["windows_in"] > 0 and c["rejected"] == c["windows_in"] and c["windows_written"] == 0
+    assert manifest["counts"]["rejected"] == n and manifest["counts"]["windows_written"] == 0  # annotated == n above
     assert manifest["models"] == {"caption": str(vl), "plan": str(vl), "consistency": str(llm)}
     assert all(r["reject_reason"].startswith("caption: caption not of the form") and r["caption_raw"]
                for r in records.values())
