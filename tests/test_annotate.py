@@ -105,10 +105,16 @@ def _annotate(dataset, out, *extra):
     return done
 
 
-def test_annotate_job_with_sidecar_resumes_and_merges(tmp_path, built_dataset, synthetic_root):
+def test_annotate_job_with_sidecar_resumes_and_merges(tmp_path, annotated_dataset, built_dataset, synthetic_root,
+                                                     tiny_config):
+    """The session's annotation (conftest.annotated_dataset: the sidecar backend on the session's
+    build, the preset's part size) checked, then rerun on a copy of it: a part whose summary is
+    lost is redone once, and a rerun at another part size finds nothing to do."""
+    import shutil
+
     out = tmp_path / "annotated"
+    shutil.copytree(annotated_dataset, out)
     sidecar = f"annotate.sidecar_path={synthetic_root}"
-    _annotate(built_dataset, out, sidecar, "annotate.part_windows=3")
     manifest = json.loads((out / "manifest.json").read_text())
     truth = load_annotations(synthetic_root)
     n = len(truth)
@@ -122,21 +128,27 @@ def test_annotate_job_with_sidecar_resumes_and_merges(tmp_path, built_dataset, s
     assert (out / "statistics.json").exists()
 
     summaries = [json.loads(p.read_text()) for p in sorted((out / "parts").glob("*.json"))]
-    assert all(sum(len(v) for v in p["windows"].values()) <= 3 for p in summaries)  # annotate.part_windows
+    part_windows = tiny_config.annotate.part_windows
+    assert len(summaries) > 1 and all(sum(len(v) for v in p["windows"].values()) <= part_windows for p in summaries)
     assert len(list((out / "annotations").glob("part-*.parquet"))) == len(summaries)
     # A part whose summary is lost (killed between the writes): its files are deleted and its
-    # windows annotated again, once; the others are not redone.
+    # windows annotated again, once (here in parts of 3); the others are not redone.
     lost = sorted((out / "parts").glob("*.json"))[-1]
     missing = sum(len(v) for v in json.loads(lost.read_text())["windows"].values())
+    kept = {p: p.stat().st_mtime_ns for p in (out / "parts").glob("*.json") if p != lost}
     lost.unlink()
     done = _annotate(built_dataset, out, sidecar, "annotate.part_windows=3")
     assert f"{missing} to go" in done.stderr and "an interrupted write" in done.stderr
+    assert {p: p.stat().st_mtime_ns for p in kept} == kept
+    redone = sorted((out / "parts").glob("*.json"))
+    assert len(redone) == len(kept) + -(-missing // 3)  # annotate.part_windows=3
     assert len(read_annotations(out / "annotations")) == n
     assert {w["window_id"] for w in load_windows(out, columns=["window_id"])} == set(truth)
-    done = _annotate(built_dataset, out, sidecar)
+    files = sorted((out / "annotations").glob("part-*.parquet"))
+    done = _annotate(built_dataset, out, sidecar)  # the preset's part size again
     assert "0 to go" in done.stderr
-    assert len(list((out / "annotations").glob("part-*.parquet"))) == len(summaries)
-    assert json.loads((out / "manifest.json").read_text())["counts"] == manifest["counts"]
+    assert sorted((out / "annotations").glob("part-*.parquet")) == files
+    assert json.loads((out / "manifest.json").read_text())["counts"] == {**manifest["counts"], "parts": len(redone)}
 
 
 @pytest.fixture(scope="module")
@@ -322,16 +334,35 @@ def scripted_chat():
     chat.server.shutdown()
 
 
+# The `openai` backend's settings on a ScriptedChat (its answers a function of each request only).
+SCRIPTED = ["annotate.caption_model=vl", "annotate.consistency_model=llm", "annotate.frame_width=64",
+            "annotate.max_retries=0"]
+
+
+@pytest.fixture(scope="module")
+def scripted_reference(tmp_path_factory, built_dataset):
+    """One healthy `openai`-backend run on a ScriptedChat of its own: the records every other
+    run on a scripted server must equal (ScriptedChat's answers depend on the request alone, and
+    its one-off 503s are retried), and how many requests (503s included) a whole run makes.
+    Shared by the Ray Data chain's test and the dead backend's (one job run fewer)."""
+    chat = ScriptedChat(delay_s=0.02)
+    try:
+        out = tmp_path_factory.mktemp("scripted_reference") / "openai"
+        _annotate(built_dataset, out, "annotate.backend=openai", f"annotate.openai_base_url={chat.url}", *SCRIPTED)
+        assert chat.counts["503"] > 0  # retried by the openai client
+        return read_annotations(out / "annotations"), chat.total
+    finally:
+        chat.server.shutdown()
+
+
 def test_ray_data_llm_chain_is_one_execution_equal_to_the_openai_backend_and_resumes(tmp_path, built_dataset,
-                                                                                     scripted_chat):
+                                                                                     scripted_chat, scripted_reference):
     """`ray_http` (Ray Data's HTTP processor; `vllm` differs only in the processor's engine): the
     three steps as processors in the job's one execution, killed after its first part and rerun.
     Every window is annotated once, and every record equals the `openai` backend's on the same
-    server (asked once per step, as the chain asks)."""
-    common = [f"annotate.openai_base_url={scripted_chat.url}", "annotate.caption_model=vl",
-              "annotate.consistency_model=llm", "annotate.frame_width=64", "annotate.max_retries=0"]
-    _annotate(built_dataset, tmp_path / "openai", "annotate.backend=openai", *common)
-    expected = read_annotations(tmp_path / "openai" / "annotations")
+    answers (scripted_reference; asked once per step, as the chain asks)."""
+    common = [f"annotate.openai_base_url={scripted_chat.url}", *SCRIPTED]
+    expected, _ = scripted_reference
     statuses = Counter(r["status"] if r["status"] != "rejected" else r["reject_reason"].split(":")[0]
                        for r in expected.values())
     assert set(statuses) == {"consistent", "inconsistent", "caption", "plan"}, statuses  # every path is taken
@@ -360,24 +391,22 @@ def test_ray_data_llm_chain_is_one_execution_equal_to_the_openai_backend_and_res
     assert scripted_chat.counts["caption"] == len(rest)
     assert scripted_chat.counts["plan"] == sum(r["caption"] != "" for r in rest)
     assert scripted_chat.counts["label"] == sum(r["plan"] != "" for r in rest)
-    assert scripted_chat.counts["503"] > 0  # retried by both clients
+    assert scripted_chat.counts["503"] > 0  # retried by the chain's processor (the openai client's: scripted_reference)
 
 
-def test_a_backend_that_does_not_answer_stops_the_job_and_rejects_nothing(tmp_path, built_dataset, scripted_chat):
+def test_a_backend_that_does_not_answer_stops_the_job_and_rejects_nothing(tmp_path, built_dataset, scripted_chat,
+                                                                         scripted_reference):
     """A server that cannot be reached, or stops answering mid-run, ends the job (exit 3, one line
     naming the URL) and no window is rejected for it; the rerun once it answers annotates every
-    window once, as a healthy server's run does. Windows an older version rejected as `request
-    failed` (the server unreachable) are asked again."""
+    window once, as a healthy server's run does (scripted_reference). Windows an older version
+    rejected as `request failed` (the server unreachable) are asked again."""
     from conftest import _free_port
 
-    common = ["annotate.backend=openai", "annotate.caption_model=vl", "annotate.consistency_model=llm",
-              "annotate.frame_width=64", "annotate.max_retries=0", "annotate.http_retries=1",
-              "annotate.part_windows=2", "annotate.batch_size=2"]
+    common = ["annotate.backend=openai", *SCRIPTED, "annotate.http_retries=1", "annotate.part_windows=2",
+              "annotate.batch_size=2"]
     at = f"annotate.openai_base_url={scripted_chat.url}"
     scripted_chat.delay_s = 0.02  # nothing here waits for parts to come one by one: where it dies counts requests
-    _annotate(built_dataset, tmp_path / "healthy", at, *common)
-    expected = read_annotations(tmp_path / "healthy" / "annotations")
-    requests = scripted_chat.total
+    expected, requests = scripted_reference
 
     def run(*extra):
         cmd = [sys.executable, str(REPO / "jobs" / "annotate.py"), "--config", "tiny", "--dataset",
