@@ -63,6 +63,12 @@ def pytest_configure(config):
     # each) at every execution of a read, and a Ray Data-fed training run (test_storage's) reads
     # again at every epoch: on the suite's few small files, one actor reads every footer.
     os.environ.setdefault("RAY_DATA_PARQUET_FOOTER_NUM_ACTORS", "1")
+    # Each node's log monitor, which forwards workers' output to their drivers, globs the log
+    # folder and stats every file in it ten times a second while it holds under 1000 files: the
+    # session's cluster gathers hundreds, and that took 88 s of a core in a 29-minute session.
+    # At 0 it looks for new files every LOG_NAME_UPDATE_INTERVAL_S (0.5 s) and still reads the
+    # files it has every 0.1 s, so a worker's lines reach its driver's log as before.
+    os.environ.setdefault("RAY_LOG_MONITOR_MANY_FILES_THRESHOLD", "0")
     if os.environ.get("RAY_AUTH_MODE") == "disabled" or os.environ.get("RAY_AUTH_TOKEN") or \
             os.environ.get("RAY_AUTH_TOKEN_PATH") or (Path.home() / ".ray" / "auth_token").exists():
         return
