@@ -27,6 +27,21 @@ def test_deepspeed_config_follows_the_train_config():
         gradient_accumulation(64, 3, 8)
 
 
+def test_a_training_worker_imports_deepspeed_without_mlflow():
+    """What a rank other than 0 imports (a fresh process, as a Ray Train worker is): DeepSpeed and
+    its engine, without the MLflow that DeepSpeed's autotuner would import; MLflow still imports
+    after, and a process that has MLflow keeps it."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from empire.train.deepspeed import import_deepspeed; ds = import_deepspeed(); "
+            "assert callable(ds.initialize) and 'mlflow' not in sys.modules, sorted(m for m in sys.modules if 'mlflow' in m); "
+            "import deepspeed.runtime.engine; assert 'mlflow' not in sys.modules; "
+            "import mlflow; assert import_deepspeed() is ds and sys.modules['mlflow'] is mlflow; print('ok')")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.split()[-1:] == ["ok"], done.stdout + done.stderr[-3000:]
+
+
 def test_each_rank_trains_on_windows_fixed_by_their_ids():
     """cache_shard: every worker reads the whole train set; its share does not depend on the
     order in which the rows arrive (the placement, the part layout), and ranks get equal counts."""

@@ -12,6 +12,26 @@ from __future__ import annotations
 from empire.config.training import TrainConfig
 
 
+def import_deepspeed():
+    """`import deepspeed`, without the MLflow import it makes on the way. DeepSpeed's config
+    module imports its autotuner, which tries `import mlflow` to log autotuning experiments
+    (deepspeed/autotuning/autotuner.py): about 2.5 s of a core in every training worker that
+    logs nothing (every rank but 0; rank 0 imports MLflow itself). The autotuner is DeepSpeed's
+    launcher's (`deepspeed --autotuning`), which the jobs never run; `deepspeed.initialize` and
+    the engine do not read its flag. A process that has MLflow already keeps it as it is."""
+    import sys
+
+    hidden = "mlflow" not in sys.modules
+    if hidden:
+        sys.modules["mlflow"] = None  # `import mlflow` raises ImportError (as if not installed)
+    try:
+        import deepspeed
+    finally:
+        if hidden and sys.modules.get("mlflow", 0) is None:
+            del sys.modules["mlflow"]
+    return deepspeed
+
+
 def skip_cpu_inference_ops() -> None:
     """Before the first `deepspeed.initialize` of a CPU worker. DeepSpeed's torch backend then
     JIT-compiles its shared-memory all-reduce op (`deepspeed_shm_comm`): 42 s of both cores at

@@ -35,7 +35,7 @@ from empire.data.schema import decode_row
 from empire.device import device_and_dtype
 from empire.errors import UserError
 from empire.storage import RunFolder, Store, push
-from empire.train.deepspeed import deepspeed_config, skip_cpu_inference_ops
+from empire.train.deepspeed import deepspeed_config, import_deepspeed, skip_cpu_inference_ops
 
 logger = logging.getLogger("empire.train")
 STATE_FILE = "trainer_state.json"
@@ -203,16 +203,17 @@ def worker_context(train, use_gpu: bool) -> WorkerContext:
 
 
 def train_loop_per_worker(loop: dict) -> None:
-    import deepspeed
-    import mlflow
     import ray.train
     import torch
 
+    deepspeed = import_deepspeed()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     task: Task = loop["task"]
     train, stage = task.cfg.train, task.stage
     ctx = worker_context(train, stage.resources.use_gpu)
     rank = ctx.rank
+    if rank == 0:  # the one rank that logs to the run (the others skip importing MLflow)
+        import mlflow
     torch.manual_seed(train.seed)  # the same initialisation on every rank
     model, groups = task.build(ctx)
     optimizer = torch.optim.AdamW(groups, lr=stage.lr, betas=tuple(train.betas), weight_decay=train.weight_decay)

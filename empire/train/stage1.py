@@ -157,11 +157,11 @@ class Stage1Task(Task):
     def evaluate(self, engine, ctx: WorkerContext, step: int) -> dict[str, float]:
         if not self.eval_rows:
             return {}
-        import mlflow
-
         predicted = self.decode(engine, self.eval_rows)
         if ctx.rank != 0:
             return {}
+        import mlflow
+
         truth = [r["plan"] for r in self.eval_rows]
         mlflow.log_text("\n\n".join(f"## {r['window_id']}\ncaption: {r['caption']}\npredicted: {p}\ntruth:     {t}"
                                     for r, p, t in zip(self.eval_rows, predicted, truth)), f"plans/step-{step:07d}.md")
