@@ -38,12 +38,19 @@ def write_summary(out: Store | Path | str, summary: dict) -> str:
     return as_store(out).write_json(f"{PARTS_DIR}/{summary['part']}.json", summary)
 
 
+def summaries(out: Store | Path | str) -> list[dict]:
+    """The part summaries in OUT, read only (none where OUT does not exist): what a job's checks
+    read to know whether it has work to do, before anything is written or deleted."""
+    store = as_store(out)
+    return [store.read_json(p) for p in store.list(PARTS_DIR, ".json")]
+
+
 def read_parts(out: Store | Path | str, *outputs: str) -> list[dict]:
     """The finished parts of OUT. Data files matching the globs `outputs` (relative to OUT) that
     no summary's `files` names, a run killed between the two writes, and temporary files are
     deleted, so their rows are done again."""
     store = as_store(out)
-    parts = [store.read_json(p) for p in store.list(PARTS_DIR, ".json")]
+    parts = summaries(store)
     named = {f for p in parts for f in p["files"].values()}
     stale = [f for pattern in outputs for f in store.glob(pattern) if f not in named]
     stale += [f for pattern in outputs for f in store.glob(pattern + "*.tmp")] + store.list(PARTS_DIR, ".tmp")

@@ -35,7 +35,7 @@ from empire.data.build import (
     source_files,
     recording_rows,
 )
-from empire.data.parts import read_parts
+from empire.data.parts import read_parts, summaries
 from empire.data.schema import SCHEMA_VERSION
 
 from empire.cluster import actor_pool, job_demands, preflight, require
@@ -79,12 +79,13 @@ def build(cfg, data_root: Store | Path | str, out: Store | Path | str, mano_dir:
                         f"build into a new --out")
     provenance = {"source": data_source(data_root), "mano": mano_asset(mano_dir), "depth_encoder": asset(depth_model)}
     cfg = config_with_assets(cfg, provenance)
-    paths = recordings(data_root)
-    start_ray(progress_bars=True)  # the read tasks, the fit pool and the depth pool run at once
-    require(job_demands("build_dataset", cfg), "jobs/build_dataset.py")
+    paths, todo = to_build(data_root, out)
+    if todo:  # a rerun with every recording built starts no Ray: it rewrites the manifest only
+        start_ray(progress_bars=True)  # the read tasks, the fit pool and the depth pool run at once
+        require(job_demands("build_dataset", cfg), "jobs/build_dataset.py")
     out.make_dirs()  # once every check has passed
     out.write_text("config.yaml", config_yaml(cfg))
-    complete, written = completion(read_parts(out, WINDOW_FILES))
+    complete, written = completion(read_parts(out, WINDOW_FILES))  # an interrupted write's files deleted
     todo = [(name, frozenset(written.get(name, ()))) for name in paths if name not in complete]
     logger.info("%d recording%s to build, %d already built (of %d)", len(todo), "" if len(todo) == 1 else "s",
                 len(paths) - len(todo), len(paths))
@@ -95,6 +96,14 @@ def build(cfg, data_root: Store | Path | str, out: Store | Path | str, mano_dir:
             logger.info("part %s written: %d windows, %d quarantined (%d windows in %d parts so far, %.0f s)",
                         part["part"], part["windows"], part["quarantined"], windows, parts, time.time() - started)
     return _write_manifest(cfg, data_root, out, paths, provenance)
+
+
+def to_build(data_root: Store | Path | str, out: Store | Path | str) -> tuple[list[str], list[tuple[str, frozenset]]]:
+    """(the recordings under DATA_ROOT, those whose rows OUT's part summaries do not all hold,
+    each with the row keys already written), from the summaries alone: nothing in OUT changes."""
+    paths = recordings(data_root)
+    complete, written = completion(summaries(out))
+    return paths, [(name, frozenset(written.get(name, ()))) for name in paths if name not in complete]
 
 
 def recordings(data_root: Store | Path | str) -> list[str]:
@@ -182,14 +191,16 @@ def main(argv: list[str] | None = None) -> dict:
     from empire.hands.mano import check_mano_dir
 
     checks = Checks()  # every shortfall in one message
+    todo = []
     with checks:
-        recordings(args.data_root)
+        todo = to_build(args.data_root, args.out)[1]
     # The depth pool's and the fit pool's actors load these, where an error would come back wrapped.
     with checks:
         check_depth_model(depth_model, "--depth-model" if args.depth_model else "planner.depth_encoder")
     with checks:
         check_mano_dir(mano_dir, "--mano-dir" if args.mano_dir else "hands.mano_dir")
-    preflight(checks, "build_dataset", cfg)  # the read tasks, the fit pool and the depth pool at once
+    # The read tasks, the fit pool and the depth pool at once, when there is something to build.
+    preflight(checks, "build_dataset", cfg, needed=bool(todo))
     out = as_store(args.out)
     manifest = build(cfg, args.data_root, out, mano_dir, depth_model)
     counts = manifest["counts"]

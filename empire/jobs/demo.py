@@ -45,7 +45,7 @@ import logging
 import os
 from pathlib import Path
 
-from empire.cli import job_config, job_parser
+from empire.cli import job_config, job_parser, start_ray
 from empire.config import config_to_dict, load_config, row_overrides
 from empire.cluster import preflight
 from empire.depth.encoder import check_depth_model
@@ -146,6 +146,7 @@ def serve_one_request(out: Path, mano_dir: str, depth_model: str) -> dict:
         return result
     hands = {side: {"mano": np.asarray(window["states"][0][h]).tolist()}
              for h, side in enumerate(("left", "right")) if window["valid"][0][h]}
+    start_ray()  # a rerun whose stages had nothing to do has not connected yet
     ray_serve.start(http_options={"host": "127.0.0.1", "port": port})
     try:
         ray_serve.run(build_app(args), name="empire", route_prefix="/")
