@@ -513,24 +513,35 @@ def run_job(script: str, *args: str):
     stderr, its exit status, the folders it leaves) without the seconds that starting Python and
     importing torch and Ray cost each subprocess on 2 cores. As the command line runs it:
     `sys.argv` is the script's, the working directory is the checkout, and the environment is
-    restored afterwards (the demo points MLflow at its own database). What the process itself
-    promises (no traceback at any import, variables read at import such as HF_HUB_OFFLINE) stays
-    with the subprocess tests. Returns a CompletedProcess-like object: returncode (SystemExit's
-    code; 1 and the traceback on stderr for an uncaught exception), stdout, stderr, seconds."""
+    restored afterwards (the demo points MLflow at its own database), and the log lines go to its
+    stderr as the job's `logging.basicConfig` sends them there (empire.cli.job_config; under
+    pytest the root logger has pytest's handlers already, so that call adds none). What the
+    process itself promises (no traceback at any import, variables read at import such as
+    HF_HUB_OFFLINE) stays with the subprocess tests. Returns a CompletedProcess-like object:
+    returncode (SystemExit's code; 1 and the traceback on stderr for an uncaught exception),
+    stdout, stderr, seconds."""
     import importlib.util
     import io
+    import logging
     import subprocess
     import sys
     import time
     import traceback
 
+    from empire.cli import LOG_FORMAT
+
     path = REPO / "jobs" / script
     out, err, code = io.StringIO(), io.StringIO(), 0
     environ, argv, cwd = dict(os.environ), sys.argv, os.getcwd()
+    root, to_stderr = logging.getLogger(), logging.StreamHandler(err)
+    to_stderr.setFormatter(logging.Formatter(LOG_FORMAT))
+    level = root.level
     started = time.monotonic()
     try:
         sys.argv = [str(path), *args]
         os.chdir(REPO)
+        root.addHandler(to_stderr)
+        root.setLevel(logging.INFO)
         if script not in _JOB_MODULES:
             spec = importlib.util.spec_from_file_location(f"_empire_job_{path.stem}", path)
             module = importlib.util.module_from_spec(spec)
@@ -545,6 +556,8 @@ def run_job(script: str, *args: str):
                 traceback.print_exc()
                 code = 1
     finally:
+        root.removeHandler(to_stderr)
+        root.setLevel(level)
         sys.argv = argv
         os.chdir(cwd)
         os.environ.clear()

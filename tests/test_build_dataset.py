@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import REPO, SAMPLE_RECORDINGS, kill_after_first_part
+from conftest import REPO, SAMPLE_RECORDINGS, kill_after_first_part, run_job
 from empire.config import SyntheticConfig, load_config
 from empire.data.schema import COLUMNS, load_windows
 from empire.data.synthetic import generate, load_annotations
@@ -128,12 +128,18 @@ def test_a_killed_build_resumes_under_ray_job_submit_with_counts_schema_statisti
                                        rtol=1e-6, atol=1e-9)
     assert manifest["layout_version"] == 2 and manifest["parts"] == len(list((out / "parts").glob("*.json"))) > 1
 
-    # A rerun skips the recordings whose rows are all written and rewrites nothing.
+    # A rerun skips the recordings whose rows are all written, rewrites nothing and, with nothing
+    # to build, joins no cluster (in this process, conftest.run_job: Ray stays unconnected here).
+    import ray
+
     files = sorted((out / "windows").rglob("*.parquet"))
     before = {f: f.stat().st_mtime_ns for f in files}
-    done = _build(root, out, mano_dir, depth_model, *small)
-    assert "0 recordings to build, 9 already built (of 9)" in done.stderr
+    done = run_job("build_dataset.py", "--config", "tiny", "--data-root", str(root), "--out", str(out),
+                   "--mano-dir", str(mano_dir), "--depth-model", str(depth_model), *small)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "0 recordings to build, 9 already built (of 9)" in done.stderr and not ray.is_initialized()
     assert {f: f.stat().st_mtime_ns for f in files} == before
+    assert json.loads((out / "manifest.json").read_text())["counts"] == counts
     # A part whose summary is lost (a run killed between the Parquet write and the summary) is
     # deleted and its rows built again, once.
     lost = sorted((out / "parts").glob("*.json"))[0]

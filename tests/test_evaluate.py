@@ -142,13 +142,14 @@ def test_a_killed_evaluation_resumes_under_ray_job_submit_and_every_metric_comes
     # another protocol in the same folder is refused.
     files = {p: p.stat().st_mtime_ns for p in (out / "predictions.parquet").glob("*.parquet")}
     drawn = {p: p.stat().st_mtime_ns for p in [out / "metrics.json", out / "per_task.csv", *(out / "plots").glob("*")]}
-    again = _submit(ray_head, dataset, planner_bundle, actor_bundle, mano_dir, out)
-    assert again.returncode == 0 and "already evaluated" in again.stdout + again.stderr
+    # (In this process: with nothing to predict the job starts no Ray, conftest.run_job; the
+    # resumption above was `ray job submit`.)
+    again = run_job("evaluate.py", *_args(dataset, planner_bundle, actor_bundle, mano_dir, out))
+    assert again.returncode == 0 and "already evaluated" in again.stdout + again.stderr, again.stderr[-3000:]
     assert f"report already written from these predictions and settings ({out / 'report.json'}" in \
         again.stdout + again.stderr
     assert {p: p.stat().st_mtime_ns for p in (out / "predictions.parquet").glob("*.parquet")} == files
     assert {p: p.stat().st_mtime_ns for p in drawn} == drawn
-    # (In this process: nothing is left to predict, so the job starts no Ray, conftest.run_job.)
     redrawn = run_job("evaluate.py", *_args(dataset, planner_bundle, actor_bundle, mano_dir, out, "eval.renders=1"))
     assert redrawn.returncode == 0, redrawn.stderr[-3000:]
     assert all(p.stat().st_mtime_ns != t for p, t in drawn.items() if p.suffix in (".json", ".csv"))

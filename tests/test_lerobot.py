@@ -202,7 +202,8 @@ def test_a_killed_export_resumes_and_a_rerun_does_nothing(export):
     ids = [e["window_id"] for p in (out / "parts").glob("*.json") for e in json.loads(p.read_text())["episodes"]]
     assert len(ids) == len(set(ids))
     files = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
-    again = run("--dataset", str(export["dataset"]), "--out", str(out))
+    # (In this process, conftest.run_job: with nothing to export the job starts no Ray.)
+    again = run_job("export_lerobot.py", "--config", "tiny", "--dataset", str(export["dataset"]), "--out", str(out))
     assert again.returncode == 0, again.stderr[-3000:]
     assert "nothing to do" in again.stdout
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()} == files
@@ -245,19 +246,18 @@ def test_mistakes_are_refused_before_any_write(tmp_path, built_dataset):
     assert not out.exists()
 
 
-def test_a_relative_path_under_ray_job_submit_is_refused(ray_head, built_dataset):
+def test_a_relative_path_under_ray_job_submit_is_refused(monkeypatch, built_dataset):
     """Under `ray job submit --working-dir .` a relative --out would be written into Ray's
-    temporary copy of the checkout and lost: refused in one line before any work."""
-    ray_cli, address = ray_head
-    cmd = [ray_cli, "job", "submit", "--address", address, "--working-dir", str(REPO), "--",
-           "python", "jobs/export_lerobot.py", "--config", "tiny", "--dataset", str(built_dataset),
-           "--out", "runs/lerobot-rel"]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=REPO, check=False)
-    log = done.stdout + done.stderr
-    assert done.returncode != 0, log[-3000:]
-    lines = {line for line in log.splitlines() if line.startswith("jobs/export_lerobot.py:")}
-    assert len(lines) == 1 and "Traceback" not in log, log[-3000:]
-    assert "--out runs/lerobot-rel is relative" in lines.pop()
+    temporary copy of the checkout and lost: refused in one line before any work. (In this
+    process, conftest.run_job, with the job config Ray hands a job's entrypoint, naming the
+    uploaded working directory: empire.cli.ray_job_working_dir. test_plan_cache submits a job
+    with relative paths to the session's cluster.)"""
+    monkeypatch.setenv("RAY_JOB_CONFIG_JSON_ENV_VAR",
+                       json.dumps({"runtime_env": {"working_dir": "gcs://_ray_pkg_0123456789abcdef.zip"}}))
+    done = refusal("--dataset", str(built_dataset), "--out", "runs/lerobot-rel")
+    lines = [line for line in done.stderr.splitlines() if line.startswith("jobs/export_lerobot.py:")]
+    assert done.returncode == 2 and len(lines) == 1 and "Traceback" not in done.stderr, done.stderr[-3000:]
+    assert "--out runs/lerobot-rel is relative" in lines[0] and "Ray's uploaded copy" in lines[0]
     assert not (REPO / "runs" / "lerobot-rel").exists()
 
 

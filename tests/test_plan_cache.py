@@ -74,10 +74,13 @@ def test_a_killed_plan_cache_resumes_under_ray_job_submit_with_the_planners_own_
             np.testing.assert_allclose(plan["hidden"].astype(np.float32), expected["hidden"].astype(np.float32),
                                        rtol=1e-2, atol=1e-2)
 
-    # A rerun finds every shard cached and rewrites nothing.
+    # A rerun finds every shard cached and rewrites nothing. (In this process: with nothing to
+    # plan the job starts no Ray, conftest.run_job; the resumption above was `ray job submit`.)
     files = {p: p.stat().st_mtime_ns for p in (out / "plans").rglob("*.parquet")}
-    again = _submit(ray_head, dataset, planner_bundle, out)
-    assert again.returncode == 0 and "already cached" in again.stdout + again.stderr
+    again = run_job("plan_cache.py", "--config", "tiny", "--dataset", str(dataset), "--planner", str(planner_bundle),
+                    "--out", str(out), *SMALL)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert re.search(r"0 window shards to cache, (\d+) already cached \(of \1\)", again.stderr), again.stderr[-3000:]
     assert {p: p.stat().st_mtime_ns for p in (out / "plans").rglob("*.parquet")} == files
 
     # Plans of another planner are never mixed into this cache.
