@@ -115,10 +115,13 @@ def test_a_config_mistake_is_one_line(tmp_path, script):
 def test_a_finished_run_rerun_with_other_settings_says_so(annotated_dataset, stage1_run):
     """A finished Stage I is not trained again; asked for more steps it says so instead of
     "already finished" and exit 0, and leaves the run's files as they were."""
+    import ray
+
     args = ["--dataset", str(annotated_dataset), "--out", str(stage1_run), *STAGE1_ARGS]
     files = {p: p.stat().st_mtime_ns for p in stage1_run.rglob("*") if p.is_file()}
-    again = _job("stage1.py", *args, timeout=300, process=True)
-    assert again.returncode == 0 and "Stage I already finished" in again.stderr
+    again = _job("stage1.py", *args)  # in this process: a finished run joins no cluster
+    assert again.returncode == 0 and "Stage I already finished" in again.stderr, again.stderr[-3000:]
+    assert not ray.is_initialized()
     _refused(_job("stage1.py", *args, "stage1.max_steps=5"), "stage1.py", "stage1.max_steps=4 -> 5", "use a new --out")
     assert {p: p.stat().st_mtime_ns for p in stage1_run.rglob("*") if p.is_file()} == files
 
@@ -226,47 +229,82 @@ def _offline(tmp_path) -> dict:
     return {"HF_HUB_OFFLINE": "1", "HF_HUB_CACHE": str(tmp_path / "hf-cache")}
 
 
-def test_the_readme_build_with_a_hub_depth_model_offline_is_one_line(tmp_path, sample_root, mano_dir):
+@pytest.fixture(scope="module")
+def offline(tmp_path_factory, sample_root, mano_dir):
+    """The jobs below as a user runs them with no hub: one process started with HF_HUB_OFFLINE
+    (huggingface_hub reads it at import) runs each job's `main` in turn (conftest.run_job), and
+    records whether it had joined or started a Ray cluster by then. -> {name: (folder, result)}."""
+    import json
+
+    tmp_path = tmp_path_factory.mktemp("offline")
+    missing = str(tmp_path / "nothing")
+    stage1 = ["--config", "tiny", "--dataset", str(tmp_path / "annotated"), "--out", str(tmp_path / "run")]
+    calls = {
+        "build": ("build_dataset.py", ["--config", "tiny", "--data-root", str(sample_root), "--out",
+                                       str(tmp_path / "x"), "--mano-dir", str(mano_dir), "--depth-model", PAPER_DEPTH]),
+        "stage1 planner.pretrained": ("stage1.py", [*stage1, f"planner.pretrained={PAPER_BASE}"]),
+        "stage1 --base": ("stage1.py", [*stage1, "--base", PAPER_BASE]),
+        "annotate": ("annotate.py", ["--config", "tiny", "--dataset", missing, "--out", str(tmp_path / "a"),
+                                     "annotate.backend=transformers"]),
+        "evaluate": ("evaluate.py", ["--config", "tiny", "--dataset", missing, "--planner", missing, "--actor", missing,
+                                     "--mano-dir", missing, "--out", str(tmp_path / "e"), "--depth-model", PAPER_DEPTH]),
+    }
+    code = ("import json, sys\n"
+            f"sys.path.insert(0, {str(REPO / 'tests')!r})\n"
+            "from conftest import run_job\n"
+            "results = {}\n"
+            "for name, (script, args) in json.loads(sys.argv[1]).items():\n"
+            "    done = run_job(script, *args)\n"
+            "    ray = sys.modules.get('ray')\n"
+            "    results[name] = {'returncode': done.returncode, 'stdout': done.stdout, 'stderr': done.stderr,\n"
+            "                     'seconds': done.seconds, 'ray': bool(ray and ray.is_initialized())}\n"
+            "print('RESULTS ' + json.dumps(results))\n")
+    done = subprocess.run([sys.executable, "-c", code, json.dumps(calls)], capture_output=True, text=True, timeout=300,
+                          cwd=REPO, env={**os.environ, **_offline(tmp_path)})
+    line = [x for x in done.stdout.splitlines() if x.startswith("RESULTS ")]
+    assert done.returncode == 0 and line, done.stdout[-3000:] + done.stderr[-3000:]
+    results = json.loads(line[0].removeprefix("RESULTS "))
+    return {name: (tmp_path, subprocess.CompletedProcess(calls[name], r["returncode"], r["stdout"], r["stderr"]),
+                   r["seconds"], r["ray"]) for name, r in results.items()}
+
+
+def test_the_readme_build_with_a_hub_depth_model_offline_is_one_line(offline):
     """The README's build command with the paper's depth encoder, not cached and no hub: one line
     naming --depth-model, the id and the download command, before Ray starts."""
     from empire.hub import download_command
 
-    out = tmp_path / "x"
-    done = _job("build_dataset.py", "--config", "tiny", "--data-root", str(sample_root), "--out", str(out),
-                "--mano-dir", str(mano_dir), "--depth-model", PAPER_DEPTH, env=_offline(tmp_path))
+    tmp_path, done, seconds, ray_started = offline["build"]
     _refused(done, "build_dataset.py", f"--depth-model {PAPER_DEPTH} is not a local folder nor in the local Hugging "
              "Face cache", "HF_HUB_OFFLINE is set", download_command(PAPER_DEPTH), "pass DIR, or pass a local folder")
-    assert done.seconds < 60 and "Started a local Ray instance" not in done.stderr
-    assert not (out / "windows").exists()
+    assert seconds < 60 and not ray_started and "Started a local Ray instance" not in done.stderr
+    assert not (tmp_path / "x" / "windows").exists()
 
 
-def test_stage1_names_a_paper_base_that_is_not_here(tmp_path):
+def test_stage1_names_a_paper_base_that_is_not_here(offline):
     """The paper preset's PaliGemma-2 base, from the config or --base, offline: one line naming
     the argument and the id, beside the line for the dataset that is not there either."""
     from empire.hub import download_command
 
-    args = ["--config", "tiny", "--dataset", str(tmp_path / "annotated"), "--out", str(tmp_path / "run")]
-    for extra, argument in (([f"planner.pretrained={PAPER_BASE}"], "planner.pretrained"), (["--base", PAPER_BASE], "--base")):
-        done = _job("stage1.py", *args, *extra, env=_offline(tmp_path))
+    for name, argument in (("stage1 planner.pretrained", "planner.pretrained"), ("stage1 --base", "--base")):
+        tmp_path, done, seconds, ray_started = offline[name]
         _refused(done, "stage1.py", f"{argument} {PAPER_BASE} is not a local folder nor in the local Hugging Face cache",
                  download_command(PAPER_BASE), count=2)
-        assert done.seconds < 60
+        assert seconds < 60 and not ray_started
     assert not (tmp_path / "run" / "config.yaml").exists()
 
 
-def test_annotation_and_evaluation_models_that_are_not_here_are_one_line(tmp_path):
+def test_annotation_and_evaluation_models_that_are_not_here_are_one_line(offline):
     """The transformers annotation backend's paper models and the evaluation's --depth-model,
     offline: one line each, before any dataset is read or Ray starts."""
-    missing = str(tmp_path / "nothing")
-    done = _job("annotate.py", "--config", "tiny", "--dataset", missing, "--out", str(tmp_path / "a"),
-                "annotate.backend=transformers", env=_offline(tmp_path))
+    _, done, _, ray_started = offline["annotate"]
     _refused(done, "annotate.py", "annotate.caption_model Qwen/Qwen2.5-VL-7B-Instruct is not a local folder nor in "
              "the local Hugging Face cache", "download Qwen/Qwen2.5-VL-7B-Instruct --local-dir DIR")
-    done = _job("evaluate.py", "--config", "tiny", "--dataset", missing, "--planner", missing, "--actor", missing,
-                "--mano-dir", missing, "--out", str(tmp_path / "e"), "--depth-model", PAPER_DEPTH, env=_offline(tmp_path))
+    assert not ray_started
+    _, done, _, ray_started = offline["evaluate"]
     # ... beside the bundles, the MANO folder and the windows, none of which is there: 5 lines.
     _refused(done, "evaluate.py", f"--depth-model {PAPER_DEPTH} is not a local folder", f"download {PAPER_DEPTH}",
              count=5)
+    assert not ray_started
 
 
 def test_a_folder_that_is_not_a_model_is_named(tmp_path, sample_root, mano_dir):

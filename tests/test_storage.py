@@ -213,7 +213,9 @@ def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, m
     cmd = [sys.executable, str(REPO / "jobs" / "stage1.py"), "--config", "tiny", "--dataset", annotated,
            "--out", stage1_out, "train.zero_stage=3", "stage1.max_steps=8", "stage1.global_batch_size=4",
            "stage1.micro_batch=1",  # 1 x 2 accumulation x 2 workers: two steps an epoch (Ray Data reads again each)
-           "stage1.checkpoint_every_steps=4", "stage1.eval_every_steps=4", "stage1.log_every_steps=2",
+           # The held-out plans decoded once, after the last step (the rerun's: plans/ of the run below);
+           # a decode under ZeRO-3 gathers every layer's weights per token, about 8 s here each time.
+           "stage1.checkpoint_every_steps=4", "stage1.eval_every_steps=0", "stage1.log_every_steps=2",
            "stage1.final_eval_windows=2", "data.test_splits=[part1]", "stage1.cache_shard=false"]
     snapshot = f"{BUCKET}/stage1/ray/stage1/checkpoint_manager_snapshot.json"  # the checkpoints under OUT
 
