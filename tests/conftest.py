@@ -69,6 +69,11 @@ def pytest_configure(config):
     # At 0 it looks for new files every LOG_NAME_UPDATE_INTERVAL_S (0.5 s) and still reads the
     # files it has every 0.1 s, so a worker's lines reach its driver's log as before.
     os.environ.setdefault("RAY_LOG_MONITOR_MANY_FILES_THRESHOLD", "0")
+    # Ray Train's controller polls its workers every 2 s, and a worker's ray.train.report waits
+    # in a queue of one until a poll takes the report before it: a run's end, a killed worker
+    # and each checkpoint after the first are seen up to 2 s late, and the suite's tiny runs
+    # report every second or two. Polled every 0.5 s (a poll is a small call to each worker).
+    os.environ.setdefault("RAY_TRAIN_HEALTH_CHECK_INTERVAL_S", "0.5")
     if os.environ.get("RAY_AUTH_MODE") == "disabled" or os.environ.get("RAY_AUTH_TOKEN") or \
             os.environ.get("RAY_AUTH_TOKEN_PATH") or (Path.home() / ".ray" / "auth_token").exists():
         return
@@ -164,32 +169,38 @@ def depth_model(tmp_path_factory, tiny_config) -> Path:
                                    tiny_config.planner.depth_grid)
 
 
-@pytest.fixture(scope="session")
-def built_dataset(tmp_path_factory, synthetic_root, mano_dir, depth_model) -> Path:
-    """jobs/build_dataset.py run on the session's synthetic recordings (a subprocess, local Ray)."""
-    import subprocess
-    import sys
-
-    out = tmp_path_factory.mktemp("dataset")
-    cmd = [sys.executable, str(REPO / "jobs" / "build_dataset.py"), "--config", "tiny", "--data-root",
-           str(synthetic_root), "--out", str(out), "--mano-dir", str(mano_dir), "--depth-model", str(depth_model)]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    return out
+def all_succeeded(jobs: dict) -> dict:
+    """jobs_in_one_process's results, each job having exited 0 (the jobs after a failed one are not run)."""
+    for name, done in jobs.items():
+        assert done.returncode == 0, f"{name}: " + done.stdout[-2000:] + done.stderr[-3000:] + done.process_log
+    return jobs
 
 
 @pytest.fixture(scope="session")
-def annotated_dataset(tmp_path_factory, built_dataset, synthetic_root) -> Path:
-    """jobs/annotate.py (sidecar backend: the synthetic ground truth) on the built dataset."""
-    import subprocess
-    import sys
+def _session_data(tmp_path_factory, synthetic_root, mano_dir, depth_model) -> tuple[Path, Path]:
+    """(built, annotated): jobs/build_dataset.py on the session's synthetic recordings, then
+    jobs/annotate.py (sidecar backend: the synthetic ground truth) on its output, one after the
+    other in one driver process on the session's cluster (conftest.jobs_in_one_process)."""
+    built, annotated = tmp_path_factory.mktemp("dataset"), tmp_path_factory.mktemp("annotated")
+    all_succeeded(jobs_in_one_process({
+        "build_dataset": ("build_dataset.py", ["--config", "tiny", "--data-root", str(synthetic_root), "--out",
+                                               str(built), "--mano-dir", str(mano_dir), "--depth-model",
+                                               str(depth_model)]),
+        "annotate": ("annotate.py", ["--config", "tiny", "--dataset", str(built), "--out", str(annotated),
+                                     f"annotate.sidecar_path={synthetic_root}"])}, timeout=900))
+    return built, annotated
 
-    out = tmp_path_factory.mktemp("annotated")
-    cmd = [sys.executable, str(REPO / "jobs" / "annotate.py"), "--config", "tiny", "--dataset", str(built_dataset),
-           "--out", str(out), f"annotate.sidecar_path={synthetic_root}"]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=REPO, check=False)
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    return out
+
+@pytest.fixture(scope="session")
+def built_dataset(_session_data) -> Path:
+    """jobs/build_dataset.py run on the session's synthetic recordings (conftest._session_data)."""
+    return _session_data[0]
+
+
+@pytest.fixture(scope="session")
+def annotated_dataset(_session_data) -> Path:
+    """jobs/annotate.py (sidecar backend: the synthetic ground truth) on the built dataset (conftest._session_data)."""
+    return _session_data[1]
 
 
 @pytest.fixture(scope="session")
@@ -239,8 +250,8 @@ STAGE1_ARGS = ["--config", "tiny", "stage1.max_steps=4", "stage1.checkpoint_ever
 
 @pytest.fixture(scope="session")
 def stage1_run(tmp_path_factory, annotated_dataset) -> Path:
-    """A finished Stage I (jobs/stage1.py with STAGE1_ARGS, its own local Ray: one node, both
-    1-CPU workers) on the annotated dataset. Session scope: made before a module's cluster starts."""
+    """A finished Stage I (jobs/stage1.py with STAGE1_ARGS, a driver on the session's cluster:
+    both 1-CPU workers) on the annotated dataset."""
     import subprocess
     import sys
 
@@ -254,7 +265,7 @@ def stage1_run(tmp_path_factory, annotated_dataset) -> Path:
 
 @pytest.fixture(scope="session")
 def plan_cache(tmp_path_factory, annotated_dataset, planner_bundle) -> Path:
-    """jobs/plan_cache.py (tiny preset: H_plan kept) on the annotated dataset (a subprocess, local Ray)."""
+    """jobs/plan_cache.py (tiny preset: H_plan kept) on the annotated dataset (a driver on the session's cluster)."""
     import subprocess
     import sys
 
@@ -393,7 +404,7 @@ def kill_a_worker(ray_cli: str, address: str, started, snapshot: Path, timeout: 
     assert kill_a_training_worker(ray_cli, address) >= 2  # a group of training workers, one of them killed
     deadline, resumed = time.time() + timeout, []
     while not resumed and time.time() < deadline:  # the restarted group has loaded a checkpoint
-        time.sleep(2)
+        time.sleep(1)
         resumed = [int(s) for s in re.findall(r"resumed from \S+ at step (\d+)", job_logs(ray_cli, address, job_id))]
     assert resumed and resumed[0] >= killed_after, job_logs(ray_cli, address, job_id)[-4000:]
     return job_id, killed_after, resumed[0]
@@ -462,7 +473,7 @@ def job_status(ray_cli: str, address: str, submission_id: str, timeout: float = 
             if not status and timeout > 0 and error is not None:
                 raise AssertionError(f"the job server at {address} did not answer for {submission_id}: {error}")
             return status
-        time.sleep(2)
+        time.sleep(1)
 
 
 @contextlib.contextmanager
@@ -565,6 +576,54 @@ def run_job(script: str, *args: str):
     done = subprocess.CompletedProcess([str(path), *args], code, out.getvalue(), err.getvalue())
     done.seconds = time.monotonic() - started
     return done
+
+
+# What jobs_in_one_process runs in its process: each call's `main` by run_job, in turn.
+_JOBS_RUNNER = """
+import json, sys
+sys.path.insert(0, sys.argv[1])
+from conftest import run_job
+calls, results = json.loads(sys.argv[2]), {}
+for name, (script, args) in calls.items():
+    done = run_job(script, *args)
+    ray = sys.modules.get("ray")
+    results[name] = {"returncode": done.returncode, "stdout": done.stdout, "stderr": done.stderr,
+                     "seconds": done.seconds, "ray": bool(ray and ray.is_initialized())}
+    if done.returncode != 0 and sys.argv[4] == "stop":
+        break
+with open(sys.argv[3], "w") as f:
+    json.dump(results, f)
+"""
+
+
+def jobs_in_one_process(calls: dict[str, tuple[str, list[str]]], env: dict | None = None, timeout: float = 900,
+                        stop_at_failure: bool = True) -> dict:
+    """`calls` ({name: (script, [arguments])}) run in turn by one Python process started with
+    `env` (this process's environment where None), each job's `main` as conftest.run_job runs
+    it: as a user's script that runs several jobs (jobs/demo.py runs its stages so), which pays
+    once for starting Python, importing torch and Ray and joining the cluster, and whose later
+    jobs find the Ray workers of the earlier ones started. Stops after a job that does not exit
+    0 where `stop_at_failure`. -> {name: CompletedProcess-like, with .seconds and .ray (whether
+    Ray was connected when the job returned)}; each also carries the process's own output
+    (where Ray's log lines go) as .process_log."""
+    import json
+    import subprocess
+    import sys
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as folder:
+        results_file = Path(folder) / "results.json"
+        done = subprocess.run([sys.executable, "-c", _JOBS_RUNNER, str(REPO / "tests"), json.dumps(calls),
+                               str(results_file), "stop" if stop_at_failure else "go on"],
+                              capture_output=True, text=True, timeout=timeout, cwd=REPO, env=env, check=False)
+        assert done.returncode == 0 and results_file.exists(), done.stdout[-3000:] + done.stderr[-3000:]
+        results = json.loads(results_file.read_text())
+    jobs = {}
+    for name, r in results.items():
+        jobs[name] = subprocess.CompletedProcess(calls[name], r["returncode"], r["stdout"], r["stderr"])
+        jobs[name].seconds, jobs[name].ray = r["seconds"], r["ray"]
+        jobs[name].process_log = done.stdout[-4000:] + done.stderr[-4000:]
+    return jobs
 
 
 def windows_in_parts(parts, quarantined: bool = False) -> int:

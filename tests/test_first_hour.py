@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from conftest import REPO, STAGE1_ARGS, run_job
+from conftest import REPO, STAGE1_ARGS, jobs_in_one_process, run_job
 
 
 def _job(script: str, *args: str, timeout: float = 180, env: dict | None = None, process: bool = False
@@ -232,10 +232,8 @@ def _offline(tmp_path) -> dict:
 @pytest.fixture(scope="module")
 def offline(tmp_path_factory, sample_root, mano_dir):
     """The jobs below as a user runs them with no hub: one process started with HF_HUB_OFFLINE
-    (huggingface_hub reads it at import) runs each job's `main` in turn (conftest.run_job), and
-    records whether it had joined or started a Ray cluster by then. -> {name: (folder, result)}."""
-    import json
-
+    (huggingface_hub reads it at import) runs each job's `main` in turn
+    (conftest.jobs_in_one_process). -> {name: (folder, result)}."""
     tmp_path = tmp_path_factory.mktemp("offline")
     missing = str(tmp_path / "nothing")
     stage1 = ["--config", "tiny", "--dataset", str(tmp_path / "annotated"), "--out", str(tmp_path / "run")]
@@ -249,23 +247,8 @@ def offline(tmp_path_factory, sample_root, mano_dir):
         "evaluate": ("evaluate.py", ["--config", "tiny", "--dataset", missing, "--planner", missing, "--actor", missing,
                                      "--mano-dir", missing, "--out", str(tmp_path / "e"), "--depth-model", PAPER_DEPTH]),
     }
-    code = ("import json, sys\n"
-            f"sys.path.insert(0, {str(REPO / 'tests')!r})\n"
-            "from conftest import run_job\n"
-            "results = {}\n"
-            "for name, (script, args) in json.loads(sys.argv[1]).items():\n"
-            "    done = run_job(script, *args)\n"
-            "    ray = sys.modules.get('ray')\n"
-            "    results[name] = {'returncode': done.returncode, 'stdout': done.stdout, 'stderr': done.stderr,\n"
-            "                     'seconds': done.seconds, 'ray': bool(ray and ray.is_initialized())}\n"
-            "print('RESULTS ' + json.dumps(results))\n")
-    done = subprocess.run([sys.executable, "-c", code, json.dumps(calls)], capture_output=True, text=True, timeout=300,
-                          cwd=REPO, env={**os.environ, **_offline(tmp_path)})
-    line = [x for x in done.stdout.splitlines() if x.startswith("RESULTS ")]
-    assert done.returncode == 0 and line, done.stdout[-3000:] + done.stderr[-3000:]
-    results = json.loads(line[0].removeprefix("RESULTS "))
-    return {name: (tmp_path, subprocess.CompletedProcess(calls[name], r["returncode"], r["stdout"], r["stderr"]),
-                   r["seconds"], r["ray"]) for name, r in results.items()}
+    jobs = jobs_in_one_process(calls, env={**os.environ, **_offline(tmp_path)}, timeout=300, stop_at_failure=False)
+    return {name: (tmp_path, done) for name, done in jobs.items()}
 
 
 def test_the_readme_build_with_a_hub_depth_model_offline_is_one_line(offline):
@@ -273,10 +256,10 @@ def test_the_readme_build_with_a_hub_depth_model_offline_is_one_line(offline):
     naming --depth-model, the id and the download command, before Ray starts."""
     from empire.hub import download_command
 
-    tmp_path, done, seconds, ray_started = offline["build"]
+    tmp_path, done = offline["build"]
     _refused(done, "build_dataset.py", f"--depth-model {PAPER_DEPTH} is not a local folder nor in the local Hugging "
              "Face cache", "HF_HUB_OFFLINE is set", download_command(PAPER_DEPTH), "pass DIR, or pass a local folder")
-    assert seconds < 60 and not ray_started and "Started a local Ray instance" not in done.stderr
+    assert done.seconds < 60 and not done.ray and "Started a local Ray instance" not in done.process_log
     assert not (tmp_path / "x" / "windows").exists()
 
 
@@ -286,25 +269,25 @@ def test_stage1_names_a_paper_base_that_is_not_here(offline):
     from empire.hub import download_command
 
     for name, argument in (("stage1 planner.pretrained", "planner.pretrained"), ("stage1 --base", "--base")):
-        tmp_path, done, seconds, ray_started = offline[name]
+        tmp_path, done = offline[name]
         _refused(done, "stage1.py", f"{argument} {PAPER_BASE} is not a local folder nor in the local Hugging Face cache",
                  download_command(PAPER_BASE), count=2)
-        assert seconds < 60 and not ray_started
+        assert done.seconds < 60 and not done.ray
     assert not (tmp_path / "run" / "config.yaml").exists()
 
 
 def test_annotation_and_evaluation_models_that_are_not_here_are_one_line(offline):
     """The transformers annotation backend's paper models and the evaluation's --depth-model,
     offline: one line each, before any dataset is read or Ray starts."""
-    _, done, _, ray_started = offline["annotate"]
+    _, done = offline["annotate"]
     _refused(done, "annotate.py", "annotate.caption_model Qwen/Qwen2.5-VL-7B-Instruct is not a local folder nor in "
              "the local Hugging Face cache", "download Qwen/Qwen2.5-VL-7B-Instruct --local-dir DIR")
-    assert not ray_started
-    _, done, _, ray_started = offline["evaluate"]
+    assert not done.ray
+    _, done = offline["evaluate"]
     # ... beside the bundles, the MANO folder and the windows, none of which is there: 5 lines.
     _refused(done, "evaluate.py", f"--depth-model {PAPER_DEPTH} is not a local folder", f"download {PAPER_DEPTH}",
              count=5)
-    assert not ray_started
+    assert not done.ray
 
 
 def test_a_folder_that_is_not_a_model_is_named(tmp_path, sample_root, mano_dir):

@@ -10,7 +10,9 @@ checkpoints under it; each worker fed by Ray Data from the bucket, as the paper 
 resumes from the bucket, ends at the step count and leaves its bundle there; Stage II trains on the planner and
 plans in the bucket into an --out there (Ray Data-fed too); the evaluation loads that actor, the planner it names
 and the MANO folder from the bucket and writes its report there. Every job's run
-(params, metrics, artifacts) is on the tracking server, none in a local SQLite file."""
+(params, metrics, artifacts) is on the tracking server, none in a local SQLite file. The three
+data jobs run in one driver process, and Stage II and the evaluation in another, as a user's
+script (or the demo) runs several jobs: conftest.jobs_in_one_process."""
 
 import json
 import os
@@ -21,7 +23,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import REPO, STORE_CREDENTIALS as CREDENTIALS, _free_port, run_job
+from conftest import REPO, STORE_CREDENTIALS as CREDENTIALS, _free_port, all_succeeded, jobs_in_one_process, run_job
 
 BUCKET = "empire"
 
@@ -168,9 +170,16 @@ def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, m
         pafs.copy_files(str(local), f"{BUCKET}/{key}", source_filesystem=pafs.LocalFileSystem(),
                         destination_filesystem=fs)
     egodex, dataset, annotated = _uri(endpoint, "egodex"), _uri(endpoint, "dataset"), _uri(endpoint, "annotated")
-    mano, planner = _uri(endpoint, "models/mano"), _uri(endpoint, "models/planner")
-    _run([sys.executable, str(REPO / "jobs" / "build_dataset.py"), "--config", "tiny", "--data-root",
-          egodex, "--out", dataset, "--mano-dir", mano, "--depth-model", _uri(endpoint, "models/depth")], env)
+    mano, planner, plans = _uri(endpoint, "models/mano"), _uri(endpoint, "models/planner"), _uri(endpoint, "plans")
+    # The three data jobs one after the other in one driver process (as a user's script, or the
+    # demo, runs them): each reads its inputs from the bucket and writes its output there.
+    all_succeeded(jobs_in_one_process({
+        "build_dataset": ("build_dataset.py", ["--config", "tiny", "--data-root", egodex, "--out", dataset,
+                                               "--mano-dir", mano, "--depth-model", _uri(endpoint, "models/depth")]),
+        "annotate": ("annotate.py", ["--config", "tiny", "--dataset", dataset, "--out", annotated,
+                                     f"annotate.sidecar_path={synthetic_root}"]),
+        "plan_cache": ("plan_cache.py", ["--config", "tiny", "--dataset", annotated, "--planner", planner,
+                                         "--out", plans])}, env))
     assert fs.get_file_info(f"{BUCKET}/dataset/manifest.json").type == pafs.FileType.File
     for key, value in CREDENTIALS.items():  # for this process's reads of the bucket
         monkeypatch.setenv(key, value)
@@ -187,15 +196,10 @@ def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, m
         assert built["provenance"][name]["path"].startswith(f"s3://{BUCKET}/models/")
         assert built["provenance"][name]["fingerprint"] == local_manifest["provenance"][name]["fingerprint"]
 
-    _run([sys.executable, str(REPO / "jobs" / "annotate.py"), "--config", "tiny", "--dataset", dataset, "--out",
-          annotated, f"annotate.sidecar_path={synthetic_root}"], env)
     manifest = Store(annotated).read_json("manifest.json")
     assert manifest["dataset"] == dataset and manifest["counts"]["windows_in"] == len(local_windows)
     assert manifest["counts"]["windows_written"] > 0 and Store(annotated).is_file("statistics.json")
 
-    plans = _uri(endpoint, "plans")
-    _run([sys.executable, str(REPO / "jobs" / "plan_cache.py"), "--config", "tiny", "--dataset", annotated,
-          "--planner", planner, "--out", plans], env)
     remote = {p["window_id"]: p for p in load_plans(Store(plans))}
     local = {p["window_id"]: p for p in load_plans(plan_cache)}
     assert remote.keys() == local.keys() and remote
@@ -280,22 +284,23 @@ def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, m
     assert targets["plans"] > 0 and targets["generation_limit"] == 96 and 0 <= targets["over_limit"] <= targets["plans"]
     assert targets["max_tokens"] >= targets["mean_tokens"] > 0
 
-    # Stage II into the bucket, on the planner, its plan cache and MANO there.
-    stage2_out = _uri(endpoint, "stage2")
-    _run([sys.executable, str(REPO / "jobs" / "stage2.py"), "--config", "tiny", "--dataset", annotated, "--plans", plans,
-          "--planner", planner, "--mano-dir", mano, "--out", stage2_out, "stage2.max_steps=4",
-          "stage2.checkpoint_every_steps=2", "stage2.eval_every_steps=0", "stage2.log_every_steps=2",
-          "data.test_splits=[part1]", "stage2.cache_shard=false"], env)
+    # Stage II into the bucket, on the planner, its plan cache and MANO there; then the evaluation
+    # of that actor (and of the planner its bundle names) from the bucket, its report into it: one
+    # driver process, as above.
+    stage2_out, evaluation = _uri(endpoint, "stage2"), _uri(endpoint, "evaluation")
+    all_succeeded(jobs_in_one_process({
+        "stage2": ("stage2.py", ["--config", "tiny", "--dataset", annotated, "--plans", plans, "--planner", planner,
+                                 "--mano-dir", mano, "--out", stage2_out, "stage2.max_steps=4",
+                                 "stage2.checkpoint_every_steps=2", "stage2.eval_every_steps=0",
+                                 "stage2.log_every_steps=2", "data.test_splits=[part1]", "stage2.cache_shard=false"]),
+        "evaluate": ("evaluate.py", ["--config", "tiny", "--dataset", annotated, "--actor",
+                                     _uri(endpoint, "stage2/actor"), "--mano-dir", mano, "--out", evaluation,
+                                     "eval.splits=[part1]", "eval.num_samples=2", "eval.renders=1"])}, env))
     acted = Store(stage2_out)
     assert acted.read_json("actor/actor.json")["planner"] == planner and acted.is_file("actor/actor.safetensors")
     assert all(acted.is_file(f) for f in ("eval.json", "statistics.json", "coverage.json", "config.yaml"))
     assert acted.is_file("ray/stage2/checkpoint_manager_snapshot.json")  # its checkpoints under OUT
 
-    # The evaluation of that actor (and of the planner its bundle names) from the bucket, the report into it.
-    evaluation = _uri(endpoint, "evaluation")
-    log = _run([sys.executable, str(REPO / "jobs" / "evaluate.py"), "--config", "tiny", "--dataset", annotated,
-                "--actor", _uri(endpoint, "stage2/actor"), "--mano-dir", mano, "--out", evaluation,
-                "eval.splits=[part1]", "eval.num_samples=2", "eval.renders=1"], env)
     report = Store(evaluation)
     metrics = report.read_json("metrics.json")
     assert metrics["num_windows"] > 0 and metrics["windows_in"] == metrics["num_windows"] + len(metrics["quarantined"])
