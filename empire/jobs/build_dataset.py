@@ -80,7 +80,7 @@ def build(cfg, data_root: Store | Path | str, out: Store | Path | str, mano_dir:
     provenance = {"source": data_source(data_root), "mano": mano_asset(mano_dir), "depth_encoder": asset(depth_model)}
     cfg = config_with_assets(cfg, provenance)
     paths, todo = to_build(data_root, out)
-    if todo:  # a rerun with every recording built starts no Ray: it rewrites the manifest only
+    if todo:  # a rerun with every recording built starts no Ray: it rewrites config.yaml, the manifest and the statistics
         start_ray(progress_bars=True)  # the read tasks, the fit pool and the depth pool run at once
         require(job_demands("build_dataset", cfg), "jobs/build_dataset.py")
     out.make_dirs()  # once every check has passed
