@@ -12,16 +12,15 @@ import pytest
 from conftest import REPO, STAGE1_ARGS, jobs_in_one_process, run_job
 
 
-def _job(script: str, *args: str, timeout: float = 180, env: dict | None = None, process: bool = False
-         ) -> subprocess.CompletedProcess:
-    """The job as a user runs it: a subprocess where `process` is set or `env` adds variables
-    (some, such as HF_HUB_OFFLINE, are read when a library is imported), else its `main` in this
-    process (`conftest.run_job`: the same stderr and exit status, seconds sooner)."""
-    if not process and env is None:
+def _job(script: str, *args: str, process: bool = False) -> subprocess.CompletedProcess:
+    """The job as a user runs it: a subprocess where `process` is set, else its `main` in this
+    process (`conftest.run_job`: the same stderr and exit status, seconds sooner). (The jobs
+    that need an environment variable read at import run in the `offline` fixture's process.)"""
+    if not process:
         return run_job(script, *args)
     started = time.monotonic()
     done = subprocess.run([sys.executable, str(REPO / "jobs" / script), *args], capture_output=True, text=True,
-                          timeout=timeout, cwd=REPO, env={**os.environ, **env} if env else None)
+                          timeout=180, cwd=REPO)
     done.seconds = time.monotonic() - started
     return done
 
