@@ -8,20 +8,9 @@ import os
 import shutil
 from pathlib import Path
 
-# torch's OpenMP runtime (libgomp) keeps each of a process's threads spinning on a core after a
-# parallel region, waiting for the next one, before it sleeps. Ray's workers run one thread each
-# (Ray sets OMP_NUM_THREADS to their CPUs), but this process, the jobs' drivers, `transformers
-# serve` and the in-process jobs run two, beside the workers, on 2 cores: their spinning threads
-# take the cores from the others' work. Measured here, a tiny model's 300 training steps (the
-# small ops of the tiny preset): alone 1.0 s (default) against 3.2 s (PASSIVE: idle threads
-# sleep); two such processes at once 6.9 s each (default) against 1.8 s (PASSIVE). Set before
-# torch is loaded in this process (libgomp reads it once, at load); inherited by every process
-# the session starts: the clusters' nodes and so their workers, the jobs, the servers.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+import pytest
 
-import pytest  # noqa: E402 - after the environment above
-
-from empire.config import SyntheticConfig, load_config  # noqa: E402
+from empire.config import SyntheticConfig, load_config
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE_ROOT = Path(os.environ.get("EMPIRE_EGODEX_SAMPLE", REPO.parent / "shared" / "egodex-sample"))
