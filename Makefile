@@ -10,20 +10,26 @@ $(STAMP): pyproject.toml constraints.txt Makefile
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	# The CPU build of torch first (pinned; an unpinned torch pulls a multi-GB CUDA build).
-	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q --no-compile torch==2.13.0
 	# Every other package at the version the suite passed with (constraints.txt).
-	$(PY) -m pip install -q -c constraints.txt -e '.[test]'
+	$(PY) -m pip install -q --no-compile -c constraints.txt -e '.[test]'
 	# Depth Anything 3 (the paper's depth encoder) without its declared dependencies (pyproject.toml).
-	$(PY) -m pip install -q --no-deps -c constraints.txt depth-anything-3==0.1.1
+	$(PY) -m pip install -q --no-compile --no-deps -c constraints.txt depth-anything-3==0.1.1
 	# openpi's client (tests/test_serve.py drives the openpi route with it) without its declared
 	# dependencies: its metadata pins numpy<2; what it imports is installed already (pyproject.toml).
-	$(PY) -m pip install -q --no-deps openpi-client==0.1.2
+	$(PY) -m pip install -q --no-compile --no-deps openpi-client==0.1.2
+	# The bytecode of every installed module, on every core (pip compiles one file at a time: 124 s
+	# against 95 s for the whole install on 2 cores). Where PYTHONDONTWRITEBYTECODE is set, no import
+	# writes it. A file written for a newer Python (torch's py312 test helper) fails here as under pip.
+	$(PY) -m compileall -qq -j 0 $(VENV)/lib || true
 	touch $(STAMP)
 
 demo: $(STAMP)
 	$(PY) jobs/demo.py --config tiny --out runs/demo
 
-test: $(STAMP) browser
+# The environment and the browser are installed side by side (two makes: -j 2).
+test:
+	@$(MAKE) --no-print-directory -j 2 $(STAMP) browser
 	$(PY) -m pytest -q --durations=15 tests
 
 # Everyday work: the tests that build nothing expensive (no dataset, model, cluster or server;
