@@ -250,29 +250,21 @@ STAGE1_ARGS = ["--config", "tiny", "stage1.max_steps=4", "stage1.checkpoint_ever
 
 @pytest.fixture(scope="session")
 def stage1_run(tmp_path_factory, annotated_dataset) -> Path:
-    """A finished Stage I (jobs/stage1.py with STAGE1_ARGS, a driver on the session's cluster:
-    both 1-CPU workers) on the annotated dataset."""
-    import subprocess
-    import sys
-
+    """A finished Stage I (jobs/stage1.py with STAGE1_ARGS, its `main` in this process by run_job:
+    a driver on the session's cluster, both 1-CPU workers) on the annotated dataset."""
     out = tmp_path_factory.mktemp("stage1_run")
-    done = subprocess.run([sys.executable, str(REPO / "jobs" / "stage1.py"), "--dataset", str(annotated_dataset),
-                           "--out", str(out), *STAGE1_ARGS], capture_output=True, text=True, timeout=900, cwd=REPO,
-                          check=False)
+    done = run_job("stage1.py", "--dataset", str(annotated_dataset), "--out", str(out), *STAGE1_ARGS)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     return out
 
 
 @pytest.fixture(scope="session")
 def plan_cache(tmp_path_factory, annotated_dataset, planner_bundle) -> Path:
-    """jobs/plan_cache.py (tiny preset: H_plan kept) on the annotated dataset (a driver on the session's cluster)."""
-    import subprocess
-    import sys
-
+    """jobs/plan_cache.py (tiny preset: H_plan kept) on the annotated dataset (run_job: a driver
+    on the session's cluster)."""
     out = tmp_path_factory.mktemp("plan_cache")
-    cmd = [sys.executable, str(REPO / "jobs" / "plan_cache.py"), "--config", "tiny", "--dataset",
-           str(annotated_dataset), "--planner", str(planner_bundle), "--out", str(out)]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
+    done = run_job("plan_cache.py", "--config", "tiny", "--dataset", str(annotated_dataset), "--planner",
+                   str(planner_bundle), "--out", str(out))
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     return out
 
@@ -335,15 +327,11 @@ STAGE2_EVAL_ARGS = ["--config", "tiny", "eval.splits=[part1]", "eval.renders=2",
 
 @pytest.fixture(scope="session")
 def stage2_evaluation(tmp_path_factory, annotated_dataset, stage2_run, mano_dir) -> dict:
-    """jobs/evaluate.py (STAGE2_EVAL_ARGS, a driver on the session's cluster) on stage2_run's
-    actor and the planner its bundle names. Returns {"out", the job's "stdout"}."""
-    import subprocess
-    import sys
-
+    """jobs/evaluate.py (STAGE2_EVAL_ARGS; run_job: a driver on the session's cluster) on
+    stage2_run's actor and the planner its bundle names. Returns {"out", the job's "stdout"}."""
     out = tmp_path_factory.mktemp("stage2_evaluation") / "evaluation"
-    cmd = [sys.executable, str(REPO / "jobs" / "evaluate.py"), *STAGE2_EVAL_ARGS, "--dataset", str(annotated_dataset),
-           "--actor", str(stage2_run["out"] / "actor"), "--mano-dir", str(mano_dir), "--out", str(out)]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
+    done = run_job("evaluate.py", *STAGE2_EVAL_ARGS, "--dataset", str(annotated_dataset), "--actor",
+                   str(stage2_run["out"] / "actor"), "--mano-dir", str(mano_dir), "--out", str(out))
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     return {"out": out, "stdout": done.stdout}
 
@@ -519,7 +507,7 @@ def kill_after_first_part(cmd: list[str], out: Path, finished: str, timeout: flo
 _JOB_MODULES: dict[str, object] = {}
 
 
-def run_job(script: str, *args: str):
+def run_job(script: str, *args: str, keep_ray: bool = False):
     """A job's `main` run in this process, for the tests of its refusals: what a user sees (its
     stderr, its exit status, the folders it leaves) without the seconds that starting Python and
     importing torch and Ray cost each subprocess on 2 cores. As the command line runs it:
@@ -528,9 +516,18 @@ def run_job(script: str, *args: str):
     stderr as the job's `logging.basicConfig` sends them there (empire.cli.job_config; under
     pytest the root logger has pytest's handlers already, so that call adds none). What the
     process itself promises (no traceback at any import, variables read at import such as
-    HF_HUB_OFFLINE) stays with the subprocess tests. Returns a CompletedProcess-like object:
-    returncode (SystemExit's code; 1 and the traceback on stderr for an uncaught exception),
-    stdout, stderr, seconds."""
+    HF_HUB_OFFLINE) stays with the subprocess tests.
+
+    A job that does its work joins the session's cluster from this process, as a driver, as a
+    user's script that calls a job's `main` does (the demo runs its stages so); it leaves Ray
+    connected, and its connection is closed when it returns, as the process's exit would close
+    it, unless `keep_ray` (jobs_in_one_process: the next job finds this one's connection). What
+    the job does is the command line's; what this saves is the 3-7 s of a core that starting
+    Python and importing torch, Ray and the job's modules cost a subprocess on 2 cores.
+
+    Returns a CompletedProcess-like object: returncode (SystemExit's code; 1 and the traceback on
+    stderr for an uncaught exception), stdout, stderr, seconds, and ray (whether Ray was
+    connected when the job returned)."""
     import importlib.util
     import io
     import logging
@@ -548,6 +545,7 @@ def run_job(script: str, *args: str):
     to_stderr.setFormatter(logging.Formatter(LOG_FORMAT))
     level = root.level
     started = time.monotonic()
+    connected = False
     try:
         sys.argv = [str(path), *args]
         os.chdir(REPO)
@@ -566,6 +564,10 @@ def run_job(script: str, *args: str):
             except Exception:  # noqa: BLE001 - as the interpreter would: the traceback, exit 1
                 traceback.print_exc()
                 code = 1
+            ray = sys.modules.get("ray")
+            connected = bool(ray and ray.is_initialized())
+            if connected and not keep_ray:  # as the process's exit: its workers' last lines still come here
+                ray.shutdown()
     finally:
         root.removeHandler(to_stderr)
         root.setLevel(level)
@@ -574,7 +576,7 @@ def run_job(script: str, *args: str):
         os.environ.clear()
         os.environ.update(environ)
     done = subprocess.CompletedProcess([str(path), *args], code, out.getvalue(), err.getvalue())
-    done.seconds = time.monotonic() - started
+    done.seconds, done.ray = time.monotonic() - started, connected
     return done
 
 
@@ -585,10 +587,9 @@ sys.path.insert(0, sys.argv[1])
 from conftest import run_job
 calls, results = json.loads(sys.argv[2]), {}
 for name, (script, args) in calls.items():
-    done = run_job(script, *args)
-    ray = sys.modules.get("ray")
+    done = run_job(script, *args, keep_ray=True)
     results[name] = {"returncode": done.returncode, "stdout": done.stdout, "stderr": done.stderr,
-                     "seconds": done.seconds, "ray": bool(ray and ray.is_initialized())}
+                     "seconds": done.seconds, "ray": done.ray}
     if done.returncode != 0 and sys.argv[4] == "stop":
         break
 with open(sys.argv[3], "w") as f:

@@ -98,11 +98,18 @@ def test_pipeline_statuses_retries_and_reasons(tmp_path):
 
 
 def _annotate(dataset, out, *extra):
-    cmd = [sys.executable, str(REPO / "jobs" / "annotate.py"), "--config", "tiny", "--dataset", str(dataset),
-           "--out", str(out), *extra]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=REPO, check=False)
+    """jobs/annotate.py run to its end, its `main` in this process (conftest.run_job: a driver on
+    the session's cluster, as a user's script that calls it; the killed runs are subprocesses)."""
+    done = run_job("annotate.py", "--config", "tiny", "--dataset", str(dataset), "--out", str(out), *extra)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     return done
+
+
+def _rerun(cmd: list[str]):
+    """The command line of a killed run (python jobs/annotate.py ...), run again to its end by
+    conftest.run_job."""
+    assert cmd[1] == str(REPO / "jobs" / "annotate.py")
+    return run_job("annotate.py", *cmd[2:])
 
 
 def test_annotate_job_with_sidecar_resumes_and_merges(tmp_path, annotated_dataset, built_dataset, synthetic_root,
@@ -192,7 +199,7 @@ def test_a_killed_annotation_resumes_with_every_window_once_and_rejects_garbage_
     before = kill_after_first_part(cmd, out, "manifest.json")
     done_before = windows_in_parts(before)
 
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
+    done = _rerun(cmd)
     assert done.returncode == 0, done.stderr[-3000:]
     manifest = json.loads((out / "manifest.json").read_text())
     n = manifest["counts"]["windows_in"]
@@ -373,7 +380,7 @@ def test_ray_data_llm_chain_is_one_execution_equal_to_the_openai_backend_and_res
            "annotate.part_windows=2", *common]
     before = kill_after_first_part(cmd, out, "manifest.json")
     scripted_chat.counts.update(caption=0, plan=0, label=0)
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
+    done = _rerun(cmd)
     assert done.returncode == 0, done.stderr[-3000:]
     n, done_before = len(expected), windows_in_parts(before)
     assert 0 < done_before < n
@@ -409,9 +416,8 @@ def test_a_backend_that_does_not_answer_stops_the_job_and_rejects_nothing(tmp_pa
     expected, requests = scripted_reference
 
     def run(*extra):
-        cmd = [sys.executable, str(REPO / "jobs" / "annotate.py"), "--config", "tiny", "--dataset",
-               str(built_dataset), "--out", str(out), *common, *extra]
-        return subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=REPO, check=False)
+        return run_job("annotate.py", "--config", "tiny", "--dataset", str(built_dataset), "--out", str(out),
+                       *common, *extra)
 
     def stopped(done, url: str, why: str) -> None:
         assert done.returncode == 3 and "Traceback" not in done.stderr, done.stderr[-3000:]
@@ -421,9 +427,8 @@ def test_a_backend_that_does_not_answer_stops_the_job_and_rejects_nothing(tmp_pa
 
     out = tmp_path / "annotated"
     closed = f"http://127.0.0.1:{_free_port()}/v1"
-    # Refused at the job's probe, before any work and any write (in this process: conftest.run_job).
-    stopped(run_job("annotate.py", "--config", "tiny", "--dataset", str(built_dataset), "--out", str(out), *common,
-                    f"annotate.openai_base_url={closed}"), closed, "did not answer in 2 tries")
+    # Refused at the job's probe, before any work and any write.
+    stopped(run(f"annotate.openai_base_url={closed}"), closed, "did not answer in 2 tries")
     assert not out.exists()
 
     scripted_chat.dead_after = scripted_chat.total + requests // 2  # dies half-way through

@@ -37,10 +37,14 @@ def data_root(tmp_path_factory, sample_root, tiny_config):
 
 
 def _build(data_root, out, mano_dir, depth_model, *extra, runner=None):
-    cmd = runner or [sys.executable, str(JOB)]
-    cmd = [*cmd, "--config", "tiny", "--data-root", str(data_root), "--out", str(out), "--mano-dir", str(mano_dir),
-           "--depth-model", str(depth_model), *extra]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
+    """The build to its end: by `runner` (a command line: `ray job submit ...`), else its `main`
+    in this process (conftest.run_job: a driver on the session's cluster)."""
+    args = ["--config", "tiny", "--data-root", str(data_root), "--out", str(out), "--mano-dir", str(mano_dir),
+            "--depth-model", str(depth_model), *extra]
+    if runner:
+        done = subprocess.run([*runner, *args], capture_output=True, text=True, timeout=900, cwd=REPO, check=False)
+    else:
+        done = run_job(JOB.name, *args)
     assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-4000:]
     return done
 
@@ -137,7 +141,8 @@ def test_a_killed_build_resumes_under_ray_job_submit_with_counts_schema_statisti
     done = run_job("build_dataset.py", "--config", "tiny", "--data-root", str(root), "--out", str(out),
                    "--mano-dir", str(mano_dir), "--depth-model", str(depth_model), *small)
     assert done.returncode == 0, done.stderr[-3000:]
-    assert "0 recordings to build, 9 already built (of 9)" in done.stderr and not ray.is_initialized()
+    assert "0 recordings to build, 9 already built (of 9)" in done.stderr
+    assert not done.ray and not ray.is_initialized()  # connected when the job returned, or now
     assert {f: f.stat().st_mtime_ns for f in files} == before
     assert json.loads((out / "manifest.json").read_text())["counts"] == counts
     # A part whose summary is lost (a run killed between the Parquet write and the summary) is

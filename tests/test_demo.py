@@ -4,7 +4,7 @@ import json
 import subprocess
 import sys
 
-from conftest import REPO
+from conftest import REPO, run_job
 
 
 def _run_demo(out, *extra):
@@ -131,13 +131,12 @@ def test_demo_on_the_real_sample(tmp_path, sample_root, planner_bundle, actor_bu
     line = next(x for x in done.stdout.splitlines() if x.startswith("not run: annotation, Stage I"))
     assert "without captions and plans" in line and "jobs/annotate.py" in done.stdout
 
-    # The evaluation runs on the real windows, with renders on the observation and the video. (A
-    # subprocess, as every Ray job here: a Ray driver inside pytest dies with the next `ray stop`.)
+    # The evaluation runs on the real windows, with renders on the observation and the video (its
+    # `main` in this process, conftest.run_job: a driver on the session's cluster).
     split = sample_root.name  # splits are folder names
-    cmd = [sys.executable, str(REPO / "jobs" / "evaluate.py"), "--config", "tiny", "--dataset", str(out / "dataset"),
-           "--planner", str(planner_bundle), "--actor", str(actor_bundle), "--mano-dir", str(mano_dir),
-           "--out", str(tmp_path / "eval"), f"eval.splits=[{split}]"]
-    evaluated = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=REPO)
+    evaluated = run_job("evaluate.py", "--config", "tiny", "--dataset", str(out / "dataset"), "--planner",
+                        str(planner_bundle), "--actor", str(actor_bundle), "--mano-dir", str(mano_dir),
+                        "--out", str(tmp_path / "eval"), f"eval.splits=[{split}]")
     assert evaluated.returncode == 0, evaluated.stdout + evaluated.stderr
     metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     assert metrics["num_windows"] == 2 and metrics["mpjpe_mm"] > 0 and "evaluation (2 windows" in evaluated.stdout

@@ -120,7 +120,7 @@ def test_a_finished_run_rerun_with_other_settings_says_so(annotated_dataset, sta
     files = {p: p.stat().st_mtime_ns for p in stage1_run.rglob("*") if p.is_file()}
     again = _job("stage1.py", *args)  # in this process: a finished run joins no cluster
     assert again.returncode == 0 and "Stage I already finished" in again.stderr, again.stderr[-3000:]
-    assert not ray.is_initialized()
+    assert not again.ray and not ray.is_initialized()
     _refused(_job("stage1.py", *args, "stage1.max_steps=5"), "stage1.py", "stage1.max_steps=4 -> 5", "use a new --out")
     assert {p: p.stat().st_mtime_ns for p in stage1_run.rglob("*") if p.is_file()} == files
 

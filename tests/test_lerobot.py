@@ -10,7 +10,6 @@ checked against the dataset's and its recording's."""
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -32,9 +31,10 @@ JOB = [sys.executable, str(REPO / "jobs" / "export_lerobot.py"), "--config", "ti
 FRAMES, FPS = 60, 12
 
 
-def run(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([*JOB, *args], capture_output=True, text=True, timeout=900, cwd=REPO, check=False,
-                          env={**os.environ, **(env or {})})
+def run(*args: str) -> subprocess.CompletedProcess:
+    """The export to its end, its `main` in this process (conftest.run_job: a driver on the
+    session's cluster); the killed run is a subprocess (`export`)."""
+    return run_job("export_lerobot.py", "--config", "tiny", *args)
 
 
 def refusal(*args: str) -> subprocess.CompletedProcess:
