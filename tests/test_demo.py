@@ -102,7 +102,10 @@ def test_demo_end_to_end_and_rerun_reuses_data(tmp_path):
 
     mp4 = next((out / "egodex").rglob("*.mp4"))
     before, rrd = mp4.stat().st_mtime_ns, (out / "predict" / "forecast.rrd").stat().st_mtime_ns
-    done = _run_demo(out, *overrides)
+    # The rerun: the demo's `main` in this process (conftest.run_job), on the --out the first run
+    # made absolute before any work (empire.cli.absolute_paths); with every step done it starts no Ray.
+    done = run_job("demo.py", "--config", "tiny", "--out", str(out), *overrides)
+    assert done.returncode == 0 and not done.ray, done.stdout[-3000:] + done.stderr[-3000:]
     assert "synthetic data already in" in done.stderr
     assert "0 recordings to build, 3 already built (of 3)" in done.stderr
     assert mp4.stat().st_mtime_ns == before

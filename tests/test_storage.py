@@ -10,9 +10,10 @@ checkpoints under it; each worker fed by Ray Data from the bucket, as the paper 
 resumes from the bucket, ends at the step count and leaves its bundle there; Stage II trains on the planner and
 plans in the bucket into an --out there (Ray Data-fed too); the evaluation loads that actor, the planner it names
 and the MANO folder from the bucket and writes its report there. Every job's run
-(params, metrics, artifacts) is on the tracking server, none in a local SQLite file. The three
-data jobs run in one driver process, and Stage II and the evaluation in another, as a user's
-script (or the demo) runs several jobs: conftest.jobs_in_one_process."""
+(params, metrics, artifacts) is on the tracking server, none in a local SQLite file. The jobs
+that run to their end run one after the other in the test's process, with the cluster's
+environment, as a user's script (or the demo) runs several jobs (conftest.run_job); the Stage I
+whose driver is killed is a process of its own."""
 
 import json
 import os
@@ -23,7 +24,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import REPO, STORE_CREDENTIALS as CREDENTIALS, _free_port, all_succeeded, jobs_in_one_process, run_job
+from conftest import REPO, STORE_CREDENTIALS as CREDENTIALS, _free_port, run_job
 
 BUCKET = "empire"
 
@@ -51,11 +52,18 @@ def _uri(endpoint: str, key: str) -> str:
     return f"s3://{BUCKET}/{key}?endpoint_override={endpoint}&scheme=http"
 
 
-def _run(cmd: list[str], env: dict) -> str:
-    done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=900, check=False)
-    log = done.stdout + done.stderr
-    assert done.returncode == 0, log[-4000:]
-    return log
+def _jobs(monkeypatch, env: dict, calls: list[tuple[str, list[str]]]) -> list[str]:
+    """Each (script, arguments) of `calls` in turn, its `main` in this process with `env` (as the
+    process of a user's script that runs several jobs: conftest.run_job, each a driver on the
+    session's cluster), each to exit 0; -> their logs (stdout and stderr)."""
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    logs = []
+    for script, args in calls:
+        done = run_job(script, *args)
+        logs.append(done.stdout + done.stderr)
+        assert done.returncode == 0, f"{script}: {logs[-1][-4000:]}"
+    return logs
 
 
 @pytest.fixture(scope="module")
@@ -171,15 +179,14 @@ def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, m
                         destination_filesystem=fs)
     egodex, dataset, annotated = _uri(endpoint, "egodex"), _uri(endpoint, "dataset"), _uri(endpoint, "annotated")
     mano, planner, plans = _uri(endpoint, "models/mano"), _uri(endpoint, "models/planner"), _uri(endpoint, "plans")
-    # The three data jobs one after the other in one driver process (as a user's script, or the
-    # demo, runs them): each reads its inputs from the bucket and writes its output there.
-    all_succeeded(jobs_in_one_process({
-        "build_dataset": ("build_dataset.py", ["--config", "tiny", "--data-root", egodex, "--out", dataset,
-                                               "--mano-dir", mano, "--depth-model", _uri(endpoint, "models/depth")]),
-        "annotate": ("annotate.py", ["--config", "tiny", "--dataset", dataset, "--out", annotated,
-                                     f"annotate.sidecar_path={synthetic_root}"]),
-        "plan_cache": ("plan_cache.py", ["--config", "tiny", "--dataset", annotated, "--planner", planner,
-                                         "--out", plans])}, env))
+    # The three data jobs one after the other in this process (as a user's script, or the demo,
+    # runs them): each reads its inputs from the bucket and writes its output there.
+    _jobs(monkeypatch, env, [
+        ("build_dataset.py", ["--config", "tiny", "--data-root", egodex, "--out", dataset, "--mano-dir", mano,
+                              "--depth-model", _uri(endpoint, "models/depth")]),
+        ("annotate.py", ["--config", "tiny", "--dataset", dataset, "--out", annotated,
+                         f"annotate.sidecar_path={synthetic_root}"]),
+        ("plan_cache.py", ["--config", "tiny", "--dataset", annotated, "--planner", planner, "--out", plans])])
     assert fs.get_file_info(f"{BUCKET}/dataset/manifest.json").type == pafs.FileType.File
     for key, value in CREDENTIALS.items():  # for this process's reads of the bucket
         monkeypatch.setenv(key, value)
@@ -251,7 +258,7 @@ def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, m
     assert not (working / "ray").exists()  # nothing of Ray Train's on the local disk
 
     shutil.rmtree(runs)  # the rerun as on another node: only the bucket knows the first run
-    log = _run(cmd, env)
+    log, = _jobs(monkeypatch, env, [("stage1.py", cmd[2:])])
     resumed = re.findall(r"resumed from \S+ at step (\d+)", log)
     assert resumed and int(resumed[0]) >= interrupted, log[-4000:]
     with fs.open_input_stream(snapshot) as f:
@@ -285,17 +292,17 @@ def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, m
     assert targets["max_tokens"] >= targets["mean_tokens"] > 0
 
     # Stage II into the bucket, on the planner, its plan cache and MANO there; then the evaluation
-    # of that actor (and of the planner its bundle names) from the bucket, its report into it: one
-    # driver process, as above.
+    # of that actor (and of the planner its bundle names) from the bucket, its report into it: in
+    # this process, as above.
     stage2_out, evaluation = _uri(endpoint, "stage2"), _uri(endpoint, "evaluation")
-    all_succeeded(jobs_in_one_process({
-        "stage2": ("stage2.py", ["--config", "tiny", "--dataset", annotated, "--plans", plans, "--planner", planner,
-                                 "--mano-dir", mano, "--out", stage2_out, "stage2.max_steps=4",
-                                 "stage2.checkpoint_every_steps=2", "stage2.eval_every_steps=0",
-                                 "stage2.log_every_steps=2", "data.test_splits=[part1]", "stage2.cache_shard=false"]),
-        "evaluate": ("evaluate.py", ["--config", "tiny", "--dataset", annotated, "--actor",
-                                     _uri(endpoint, "stage2/actor"), "--mano-dir", mano, "--out", evaluation,
-                                     "eval.splits=[part1]", "eval.num_samples=2", "eval.renders=1"])}, env))
+    _jobs(monkeypatch, env, [
+        ("stage2.py", ["--config", "tiny", "--dataset", annotated, "--plans", plans, "--planner", planner,
+                       "--mano-dir", mano, "--out", stage2_out, "stage2.max_steps=4", "stage2.checkpoint_every_steps=2",
+                       "stage2.eval_every_steps=0", "stage2.log_every_steps=2", "data.test_splits=[part1]",
+                       "stage2.cache_shard=false"]),
+        ("evaluate.py", ["--config", "tiny", "--dataset", annotated, "--actor", _uri(endpoint, "stage2/actor"),
+                         "--mano-dir", mano, "--out", evaluation, "eval.splits=[part1]", "eval.num_samples=2",
+                         "eval.renders=1"])])
     acted = Store(stage2_out)
     assert acted.read_json("actor/actor.json")["planner"] == planner and acted.is_file("actor/actor.safetensors")
     assert all(acted.is_file(f) for f in ("eval.json", "statistics.json", "coverage.json", "config.yaml"))
