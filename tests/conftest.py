@@ -663,12 +663,14 @@ def _own_ports(head: bool, index: int) -> list[str]:
 
 def _ray_processes(temp_dir: str, gcs_port: int) -> list:
     """The processes of one cluster: those naming its temp folder or its GCS port, and their
-    children (the workers, whose command lines are their titles)."""
+    children (the workers, whose command lines are their titles). The head's Ray Client server
+    (`ray.util.client.server --address=IP:PORT`) names the GCS by `--address` and is no child
+    of the processes above: missed, it outlived its cluster by a minute or two, polling for it."""
     import re
 
     import psutil
 
-    mine = re.compile(rf"(gcs[-_]address[= ]\S*:{gcs_port}|gcs_server_port[= ]{gcs_port})\b")
+    mine = re.compile(rf"(gcs[-_]address[= ]\S*:{gcs_port}|gcs_server_port[= ]{gcs_port}|--address[= ]\S*:{gcs_port})\b")
     found = {}
     for process in psutil.process_iter(["pid", "cmdline"]):
         command = " ".join(process.info["cmdline"] or ())
