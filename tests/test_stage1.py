@@ -96,3 +96,68 @@ def test_a_finished_stage1_exports_a_bundle_that_loads_alone_and_tracks_beside_t
     assert "eval.planner.template" in run.data.metrics
     assert any(a.path.startswith("plans") for a in client.list_artifacts(tracking["run_id"]))
     assert run.info.artifact_uri.startswith((out / "mlartifacts").resolve().as_uri())
+
+
+def _leaves(value, path: str = "") -> dict:
+    """A JSON document's leaves by their dotted path."""
+    if isinstance(value, dict):
+        return {k: v for key, item in value.items() for k, v in _leaves(item, f"{path}{key}.").items()}
+    return {path.rstrip("."): value}
+
+
+def _final_state(out) -> dict:
+    """The trainer state (step, epoch, windows seen) of a finished run's last checkpoint."""
+    from pathlib import Path
+
+    snapshot = json.loads((Path(out) / "ray" / "stage1" / "checkpoint_manager_snapshot.json").read_text())
+    latest = snapshot["latest_checkpoint_result"]
+    assert latest["metrics"]["final"]
+    return json.loads((Path(out) / "ray" / "stage1" / latest["checkpoint_dir_name"] / "trainer_state.json").read_text())
+
+
+def test_a_ray_data_fed_stage1_trains_as_the_cached_path_on_the_same_windows(tmp_path, annotated_dataset):
+    """`stage1.cache_shard=false` (each worker fed its shard of a Ray Data stream, the paper
+    preset's path) against `true` (each worker reads the train set itself, the tiny preset's), on
+    the same windows with the same config. One worker and one micro-batch of every training
+    window a step make a step's gradient independent of the order the rows arrive in (the
+    stream's local shuffle, the cached path's permutation), so the two runs must take the same
+    steps over the same windows and give the same losses and the same held-out numbers, up to the
+    order of float sums. (A worker's share of a stream split between several is Ray Data's:
+    test_storage trains so on two workers, ZeRO-3.)"""
+    import mlflow
+    import pyarrow.parquet as pq
+    from conftest import run_job
+
+    n = sum(pq.ParquetFile(f).metadata.num_rows for f in (annotated_dataset / "windows" / "part1").glob("*.parquet"))
+    args = ["stage1.max_steps=3",
+            "stage1.checkpoint_every_steps=3", "stage1.eval_every_steps=0", "stage1.log_every_steps=1",
+            "stage1.final_eval_windows=2", "data.test_splits=[part1]", "stage1.resources.workers=1",
+            f"stage1.global_batch_size={n}", f"stage1.micro_batch={n}"]
+    runs = {}
+    for cached in ("true", "false"):
+        out = tmp_path / f"cache_shard_{cached}"
+        done = run_job("stage1.py", "--config", "tiny", "--dataset", str(annotated_dataset), "--out", str(out), *args,
+                       f"stage1.cache_shard={cached}")
+        assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+        tracking = json.loads((out / "mlflow_run.json").read_text())
+        client = mlflow.MlflowClient(tracking_uri=tracking["tracking_uri"])
+        run = client.get_run(tracking["run_id"])
+        assert run.data.params["stage1.cache_shard"] == cached.capitalize()
+        runs[cached] = {"state": _final_state(out), "eval": json.loads((out / "eval.json").read_text()),
+                        "loss": [(m.step, m.value) for m in client.get_metric_history(run.info.run_id, "loss")],
+                        "heldout": {k: v for k, v in run.data.metrics.items() if k.startswith("heldout.")}}
+    cached, streamed = runs["true"], runs["false"]
+    # The same steps over the same windows: three steps, one epoch each, every window once a step.
+    assert cached["state"] == streamed["state"]
+    assert cached["state"]["global_step"] == 3 and cached["state"]["windows_seen"] == 3 * n
+    assert [s for s, _ in cached["loss"]] == [s for s, _ in streamed["loss"]] == [1, 2, 3]
+    assert [v for _, v in streamed["loss"]] == pytest.approx([v for _, v in cached["loss"]], rel=1e-4)
+    assert cached["loss"][-1][1] < cached["loss"][0][1]  # it trained
+    # The same held-out numbers: during training (heldout.*) and the final evaluation (eval.json).
+    assert cached["heldout"] and streamed["heldout"] == pytest.approx(cached["heldout"], rel=1e-4)
+    assert cached["eval"]["planner"]["windows"] == 2
+    numbers = {k: v for k, v in _leaves(cached["eval"]).items() if isinstance(v, (int, float))}
+    assert numbers and {k: v for k, v in _leaves(streamed["eval"]).items() if k in numbers} == \
+        pytest.approx(numbers, rel=1e-4)
+    assert {k: v for k, v in _leaves(streamed["eval"]).items() if k not in numbers} == \
+        {k: v for k, v in _leaves(cached["eval"]).items() if k not in numbers}

@@ -307,6 +307,15 @@ def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, m
     assert acted.read_json("actor/actor.json")["planner"] == planner and acted.is_file("actor/actor.safetensors")
     assert all(acted.is_file(f) for f in ("eval.json", "statistics.json", "coverage.json", "config.yaml"))
     assert acted.is_file("ray/stage2/checkpoint_manager_snapshot.json")  # its checkpoints under OUT
+    # Fed by Ray Data (stage2.cache_shard=false), it took the steps the cached path takes on these
+    # windows: each of the 2 workers an equal share of the train set (windows_of_rank's; the stream
+    # is split equally), micro-batches of 2 with the last short one dropped, one step each.
+    latest = acted.read_json("ray/stage2/checkpoint_manager_snapshot.json")["latest_checkpoint_result"]
+    state = acted.read_json(f"ray/stage2/{latest['checkpoint_dir_name']}/trainer_state.json")
+    steps_per_epoch = len(local_windows) // 2 // 2
+    assert latest["metrics"]["final"] and state == {
+        "global_step": 4, "windows_seen": 4 * 2 * 2, "epoch": (4 - 1) // steps_per_epoch,
+        "micro_batches_in_epoch": 4 - (4 - 1) // steps_per_epoch * steps_per_epoch}, state
 
     report = Store(evaluation)
     metrics = report.read_json("metrics.json")
