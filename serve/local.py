@@ -35,10 +35,15 @@ def _default_sigint() -> None:
 
 class LocalService:
     def __init__(self, args: dict, folder: Path, name: str = "serve", timeout_s: float = 600.0,
-                 env: dict | None = None):
+                 env: dict | None = None, address: str = "local"):
         """`args` update the application's args of serve/config.yaml (a dict value is merged);
-        `env` is added to the environment of `serve run` (EMPIRE_API_KEY: the client sends it too)."""
+        `env` is added to the environment of `serve run` (EMPIRE_API_KEY: the client sends it too).
+        `address` is the cluster `serve run` deploys to (its RAY_ADDRESS): "local" starts one of
+        its own, which lives and dies with it; a running cluster's GCS address deploys there, and
+        stopping shuts Serve down on it (`serve run`'s Ctrl-C). The replicas then run in that
+        cluster's worker processes, with that cluster's environment, not this `env`."""
         self.folder, self.name, self.timeout_s, self.env = Path(folder), name, timeout_s, dict(env or {})
+        self.address = address
         self.port = free_port()
         config = yaml.safe_load((REPO / "serve" / "config.yaml").read_text())
         config["http_options"]["port"] = self.port
@@ -54,7 +59,7 @@ class LocalService:
     def __enter__(self) -> Client:
         self._log = open(self.log, "w")
         env = {k: v for k, v in os.environ.items() if k not in ("EMPIRE_API_KEY", "EMPIRE_API_KEY_FILE")}
-        env["RAY_ADDRESS"] = "local"  # its own local cluster, never one `ray start` left running here
+        env["RAY_ADDRESS"] = self.address  # "local": its own, never one `ray start` left running here
         env.update(self.env)  # a key only when given
         self.process = subprocess.Popen([str(Path(sys.executable).with_name("serve")), "run", str(self.config)],
                                         cwd=REPO, stdout=self._log, stderr=subprocess.STDOUT,

@@ -34,12 +34,15 @@ def _observation(dataset: Path) -> dict:
 
 
 @pytest.fixture(scope="module")
-def service(tmp_path_factory, planner_bundle, actor_bundle, mano_dir, depth_model):
-    """`serve run` of serve/config.yaml on the test's bundles (serve.local.LocalService)."""
+def service(tmp_path_factory, ray_session, planner_bundle, actor_bundle, mano_dir, depth_model):
+    """`serve run` of serve/config.yaml on the test's bundles (serve.local.LocalService), deployed
+    to the session's cluster as to a user's (`guarded` starts a local one of its own: its key is
+    in its environment, which a local cluster's replicas inherit)."""
     folder = tmp_path_factory.mktemp("serve")
     service = LocalService({"planner": planner_bundle, "actor": actor_bundle, "mano_dir": mano_dir,
                             "depth_model": depth_model, "limits": {"max_body_bytes": 2 * 2**20,
-                                                                   "max_image_side": 2048}}, folder)
+                                                                   "max_image_side": 2048}}, folder,
+                           address=ray_session[2]["RAY_ADDRESS"])
     try:
         with service as client:
             yield client
