@@ -508,7 +508,7 @@ _JOB_MODULES: dict[str, object] = {}
 
 
 def run_job(script: str, *args: str, keep_ray: bool = False):
-    """A job's `main` run in this process, for the tests of its refusals: what a user sees (its
+    """A job's `main` run in this process, for its refusals and its runs to the end: what a user sees (its
     stderr, its exit status, the folders it leaves) without the seconds that starting Python and
     importing torch and Ray cost each subprocess on 2 cores. As the command line runs it:
     `sys.argv` is the script's, the working directory is the checkout, and the environment is
