@@ -32,13 +32,8 @@ FRAMES, FPS = 60, 12
 
 
 def run(*args: str) -> subprocess.CompletedProcess:
-    """The export to its end, its `main` in this process (conftest.run_job: a driver on the
-    session's cluster); the killed run is a subprocess (`export`)."""
-    return run_job("export_lerobot.py", "--config", "tiny", *args)
-
-
-def refusal(*args: str) -> subprocess.CompletedProcess:
-    """The export's checks, run in this process (conftest.run_job): they refuse before any work."""
+    """The export's `main` in this process (conftest.run_job): a run to its end joins the session's
+    cluster as a driver; a refusal comes before any work. The killed run is a subprocess (`export`)."""
     return run_job("export_lerobot.py", "--config", "tiny", *args)
 
 
@@ -203,8 +198,8 @@ def test_a_killed_export_resumes_and_a_rerun_does_nothing(export):
     assert len(ids) == len(set(ids))
     files = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
     # (In this process, conftest.run_job: with nothing to export the job starts no Ray.)
-    again = run_job("export_lerobot.py", "--config", "tiny", "--dataset", str(export["dataset"]), "--out", str(out))
-    assert again.returncode == 0, again.stderr[-3000:]
+    again = run("--dataset", str(export["dataset"]), "--out", str(out))
+    assert again.returncode == 0 and not again.ray, again.stderr[-3000:]
     assert "nothing to do" in again.stdout
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()} == files
 
@@ -227,7 +222,7 @@ def test_actions_in_the_declared_representation(tmp_path, annotated_dataset):
         state, action = expected(windows[window_id], "delta_euler")
         np.testing.assert_allclose(got["state"], state, atol=1e-5)
         np.testing.assert_allclose(got["action"], action, atol=1e-5)
-    refused = refusal("--dataset", str(annotated_dataset), "--out", str(out), "actor.representation=rot6d")
+    refused = run("--dataset", str(annotated_dataset), "--out", str(out), "actor.representation=rot6d")
     assert refused.returncode == 2 and "Traceback" not in refused.stderr
     assert refused.stderr.strip().count("\n") == 0 and "representation delta_euler" in refused.stderr
 
@@ -236,12 +231,12 @@ def test_mistakes_are_refused_before_any_write(tmp_path, built_dataset):
     """A missing --dataset, a --data-root that is not there, and an --out that is a window
     dataset: one line each, exit 2, nothing written."""
     out = tmp_path / "never"
-    missing = refusal("--dataset", str(tmp_path / "nope"), "--out", str(out))
+    missing = run("--dataset", str(tmp_path / "nope"), "--out", str(out))
     assert missing.returncode == 2 and "Traceback" not in missing.stderr
     assert missing.stderr.startswith("jobs/export_lerobot.py: --dataset") and "does not exist" in missing.stderr
-    no_root = refusal("--dataset", str(built_dataset), "--out", str(out), "--data-root", str(tmp_path / "gone"))
+    no_root = run("--dataset", str(built_dataset), "--out", str(out), "--data-root", str(tmp_path / "gone"))
     assert no_root.returncode == 2 and "--data-root" in no_root.stderr and "does not exist" in no_root.stderr
-    onto = refusal("--dataset", str(built_dataset), "--out", str(built_dataset))
+    onto = run("--dataset", str(built_dataset), "--out", str(built_dataset))
     assert onto.returncode == 2 and "is a window dataset" in onto.stderr
     assert not out.exists()
 
@@ -254,7 +249,7 @@ def test_a_relative_path_under_ray_job_submit_is_refused(monkeypatch, built_data
     with relative paths to the session's cluster.)"""
     monkeypatch.setenv("RAY_JOB_CONFIG_JSON_ENV_VAR",
                        json.dumps({"runtime_env": {"working_dir": "gcs://_ray_pkg_0123456789abcdef.zip"}}))
-    done = refusal("--dataset", str(built_dataset), "--out", "runs/lerobot-rel")
+    done = run("--dataset", str(built_dataset), "--out", "runs/lerobot-rel")
     lines = [line for line in done.stderr.splitlines() if line.startswith("jobs/export_lerobot.py:")]
     assert done.returncode == 2 and len(lines) == 1 and "Traceback" not in done.stderr, done.stderr[-3000:]
     assert "--out runs/lerobot-rel is relative" in lines[0] and "Ray's uploaded copy" in lines[0]

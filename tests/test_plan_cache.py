@@ -79,7 +79,7 @@ def test_a_killed_plan_cache_resumes_under_ray_job_submit_with_the_planners_own_
     files = {p: p.stat().st_mtime_ns for p in (out / "plans").rglob("*.parquet")}
     again = run_job("plan_cache.py", "--config", "tiny", "--dataset", str(dataset), "--planner", str(planner_bundle),
                     "--out", str(out), *SMALL)
-    assert again.returncode == 0, again.stderr[-3000:]
+    assert again.returncode == 0 and not again.ray, again.stderr[-3000:]
     assert re.search(r"0 window shards to cache, (\d+) already cached \(of \1\)", again.stderr), again.stderr[-3000:]
     assert {p: p.stat().st_mtime_ns for p in (out / "plans").rglob("*.parquet")} == files
 

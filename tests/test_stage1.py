@@ -98,13 +98,6 @@ def test_a_finished_stage1_exports_a_bundle_that_loads_alone_and_tracks_beside_t
     assert run.info.artifact_uri.startswith((out / "mlartifacts").resolve().as_uri())
 
 
-def _leaves(value, path: str = "") -> dict:
-    """A JSON document's leaves by their dotted path."""
-    if isinstance(value, dict):
-        return {k: v for key, item in value.items() for k, v in _leaves(item, f"{path}{key}.").items()}
-    return {path.rstrip("."): value}
-
-
 def _final_state(out) -> dict:
     """The trainer state (step, epoch, windows seen) of a finished run's last checkpoint."""
     from pathlib import Path
@@ -127,6 +120,8 @@ def test_a_ray_data_fed_stage1_trains_as_the_cached_path_on_the_same_windows(tmp
     import mlflow
     import pyarrow.parquet as pq
     from conftest import run_job
+
+    from empire.tracking import flatten
 
     n = sum(pq.ParquetFile(f).metadata.num_rows for f in (annotated_dataset / "windows" / "part1").glob("*.parquet"))
     args = ["stage1.max_steps=3",
@@ -156,8 +151,8 @@ def test_a_ray_data_fed_stage1_trains_as_the_cached_path_on_the_same_windows(tmp
     # The same held-out numbers: during training (heldout.*) and the final evaluation (eval.json).
     assert cached["heldout"] and streamed["heldout"] == pytest.approx(cached["heldout"], rel=1e-4)
     assert cached["eval"]["planner"]["windows"] == 2
-    numbers = {k: v for k, v in _leaves(cached["eval"]).items() if isinstance(v, (int, float))}
-    assert numbers and {k: v for k, v in _leaves(streamed["eval"]).items() if k in numbers} == \
+    numbers = {k: v for k, v in flatten(cached["eval"]).items() if isinstance(v, (int, float))}
+    assert numbers and {k: v for k, v in flatten(streamed["eval"]).items() if k in numbers} == \
         pytest.approx(numbers, rel=1e-4)
-    assert {k: v for k, v in _leaves(streamed["eval"]).items() if k not in numbers} == \
-        {k: v for k, v in _leaves(cached["eval"]).items() if k not in numbers}
+    assert {k: v for k, v in flatten(streamed["eval"]).items() if k not in numbers} == \
+        {k: v for k, v in flatten(cached["eval"]).items() if k not in numbers}

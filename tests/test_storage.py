@@ -188,8 +188,7 @@ def _bucket_pipeline(tmp_path, monkeypatch, s3, mlflow_server, synthetic_root, m
                          f"annotate.sidecar_path={synthetic_root}"]),
         ("plan_cache.py", ["--config", "tiny", "--dataset", annotated, "--planner", planner, "--out", plans])])
     assert fs.get_file_info(f"{BUCKET}/dataset/manifest.json").type == pafs.FileType.File
-    for key, value in CREDENTIALS.items():  # for this process's reads of the bucket
-        monkeypatch.setenv(key, value)
+    # (_jobs set the cluster's environment here, its store credentials too: this process reads the bucket.)
     remote = {w["window_id"]: w for w in load_windows(Store(dataset), columns=["window_id", "states"])}
     local_windows = {w["window_id"]: w for w in load_windows(built_dataset, columns=["window_id", "states"])}
     assert remote.keys() == local_windows.keys() and remote
