@@ -145,7 +145,8 @@ def test_a_killed_evaluation_resumes_under_ray_job_submit_and_every_metric_comes
     # (In this process: with nothing to predict the job starts no Ray, conftest.run_job; the
     # resumption above was `ray job submit`.)
     again = run_job("evaluate.py", *_args(dataset, planner_bundle, actor_bundle, mano_dir, out))
-    assert again.returncode == 0 and "already evaluated" in again.stdout + again.stderr, again.stderr[-3000:]
+    assert again.returncode == 0 and not again.ray and "already evaluated" in again.stdout + again.stderr, \
+        again.stderr[-3000:]
     assert f"report already written from these predictions and settings ({out / 'report.json'}" in \
         again.stdout + again.stderr
     assert {p: p.stat().st_mtime_ns for p in (out / "predictions.parquet").glob("*.parquet")} == files
