@@ -74,6 +74,11 @@ def pytest_configure(config):
     # and each checkpoint after the first are seen up to 2 s late, and the suite's tiny runs
     # report every second or two. Polled every 0.5 s (a poll is a small call to each worker).
     os.environ.setdefault("RAY_TRAIN_HEALTH_CHECK_INTERVAL_S", "0.5")
+    # The session's clusters start with usage stats off (`ray_cluster`); its drivers (the jobs run
+    # in this process and their subprocesses) agree. Otherwise Ray Data, at every execution a driver
+    # runs, asks Prometheus for cluster metrics and sends a record to a usage-collection actor it
+    # starts on the cluster (`ray.data._internal.usage`): about 11 s of a core in a whole session.
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     if os.environ.get("RAY_AUTH_MODE") == "disabled" or os.environ.get("RAY_AUTH_TOKEN") or \
             os.environ.get("RAY_AUTH_TOKEN_PATH") or (Path.home() / ".ray" / "auth_token").exists():
         return
@@ -366,14 +371,17 @@ def _snapshot_step(snapshot: Path) -> int:
 
 def kill_a_training_worker(ray_cli: str, address: str) -> int:
     """SIGKILL one of the cluster's Ray Train worker processes (the state API's alive
-    `RayTrainWorker` actors of the one training job running there); -> how many were alive."""
-    import json
+    `RayTrainWorker` actors of the one training job running there); -> how many were alive.
+    `ray_cli` is kept for the callers' signature."""
     import signal
-    import subprocess
 
-    actors = json.loads(subprocess.run(
-        [ray_cli, "list", "actors", "--address", address, "--format", "json", "--detail", "--filter",
-         "state=ALIVE", "--limit", "1000"], capture_output=True, text=True, timeout=120, check=True).stdout)
+    from ray.util import state
+
+    # What `ray list actors --detail --filter state=ALIVE` prints, asked through the state API in
+    # this process, as that command asks it (a `ray` CLI process costs about 3 s of a core to start).
+    with _without_env("RAY_ADDRESS", "RAY_API_SERVER_ADDRESS"):  # they would override `address`
+        actors = [a.asdict() for a in state.list_actors(address=address, filters=[("state", "=", "ALIVE")],
+                                                         detail=True, limit=1000, raise_on_missing_output=False)]
     alive = [a for a in actors if a.get("class_name") == "RayTrainWorker" and a.get("pid")]
     assert alive, [a.get("class_name") for a in actors]
     os.kill(int(alive[-1]["pid"]), signal.SIGKILL)
