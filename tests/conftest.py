@@ -369,19 +369,27 @@ def _snapshot_step(snapshot: Path) -> int:
     raise AssertionError(f"{snapshot} did not parse")
 
 
-def kill_a_training_worker(ray_cli: str, address: str) -> int:
-    """SIGKILL one of the cluster's Ray Train worker processes (the state API's alive
-    `RayTrainWorker` actors of the one training job running there); -> how many were alive.
-    `ray_cli` is kept for the callers' signature."""
-    import signal
-
+def ray_list(address: str, what: str, *filters: str) -> list[dict]:
+    """What `ray list <what> --detail --filter=key=value ... --format json` prints, asked of the
+    cluster at `address` (its dashboard) through the state API in this process, as that command
+    asks it (a `ray` CLI process costs 1-3 s of a core to start). RAY_ADDRESS (the session's
+    cluster) would override `address`, so it is left out while asking."""
     from ray.util import state
 
-    # What `ray list actors --detail --filter state=ALIVE` prints, asked through the state API in
-    # this process, as that command asks it (a `ray` CLI process costs about 3 s of a core to start).
-    with _without_env("RAY_ADDRESS", "RAY_API_SERVER_ADDRESS"):  # they would override `address`
-        actors = [a.asdict() for a in state.list_actors(address=address, filters=[("state", "=", "ALIVE")],
-                                                         detail=True, limit=1000, raise_on_missing_output=False)]
+    conditions = [(key, "=", value) for key, value in (f.split("=", 1) for f in filters)]
+    with _without_env("RAY_ADDRESS", "RAY_API_SERVER_ADDRESS"):
+        found = getattr(state, f"list_{what}")(address=address, filters=conditions, detail=True, limit=10000,
+                                                raise_on_missing_output=False)
+    return [item.asdict() for item in found]
+
+
+def kill_a_training_worker(ray_cli: str, address: str) -> int:
+    """SIGKILL one of the cluster's Ray Train worker processes (the alive `RayTrainWorker` actors
+    of the one training job running there); -> how many were alive. `ray_cli` is kept for the
+    callers' signature."""
+    import signal
+
+    actors = ray_list(address, "actors", "state=ALIVE")
     alive = [a for a in actors if a.get("class_name") == "RayTrainWorker" and a.get("pid")]
     assert alive, [a.get("class_name") for a in actors]
     os.kill(int(alive[-1]["pid"]), signal.SIGKILL)

@@ -17,26 +17,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import STAGE1_ARGS, _free_port, _without_env, job_logs, job_status, ray_cluster, submit
+from conftest import STAGE1_ARGS, _free_port, job_logs, job_status, ray_cluster, ray_list, submit
 from empire.data.schema import load_windows
 
 
 def _ray(ray_cli, *args, env=None, timeout=180, check=True):
     return subprocess.run([ray_cli, *args], capture_output=True, text=True, timeout=timeout, env=env, check=check)
-
-
-def _list(ray_cli, address, env, what: str, *filters: str) -> list[dict]:
-    """What `ray list <what> --detail --filter=key=value ... --format json` prints, asked of the
-    cluster at `address` through the state API in this process, as that command asks it (a `ray`
-    CLI process costs about 1 s of a core to start). RAY_ADDRESS (the session's cluster) would
-    override `address`, so it is left out. `ray_cli` and `env` are kept for the callers' signature."""
-    from ray.util import state
-
-    conditions = [(key, "=", value) for key, value in (f.split("=", 1) for f in filters)]
-    with _without_env("RAY_ADDRESS", "RAY_API_SERVER_ADDRESS"):
-        found = getattr(state, f"list_{what}")(address=address, filters=conditions, detail=True, limit=10000,
-                                                raise_on_missing_output=False)
-    return [item.asdict() for item in found]
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +37,7 @@ def three_nodes():
     with ray_cluster([1, 1, 1], {0: ["--system-config", health],
                                  2: ["--node-manager-port", str(port), "--resources", '{"doomed": 1}']}) as \
             (ray_cli, address, env):
-        nodes = _list(ray_cli, address, env, "nodes")
+        nodes = ray_list(address, "nodes")
         assert len([n for n in nodes if n["state"] == "ALIVE"]) == 3, nodes
         yield ray_cli, address, env, port
 
@@ -74,14 +60,14 @@ def _submit(ray_cli, address, env, script, *args, wait: bool = True):
     return re.search(r"raysubmit_\w+", log).group(0)
 
 
-def _job_id(ray_cli, address, env, submission: str) -> str:
+def _job_id(address: str, submission: str) -> str:
     """The Ray job id of a submission (set once its driver runs; its tasks carry it)."""
-    return next(j for j in _list(ray_cli, address, env, "jobs") if j.get("submission_id") == submission)["job_id"]
+    return next(j for j in ray_list(address, "jobs") if j.get("submission_id") == submission)["job_id"]
 
 
-def _nodes_used(ray_cli, address, env, job_id: str) -> set[str]:
+def _nodes_used(address: str, job_id: str) -> set[str]:
     """The nodes on which the job's tasks and actors ran."""
-    return {t["node_id"] for t in _list(ray_cli, address, env, "tasks", f"job_id={job_id}") if t.get("node_id")}
+    return {t["node_id"] for t in ray_list(address, "tasks", f"job_id={job_id}") if t.get("node_id")}
 
 
 def _raylet_pid(node_manager_port: int) -> int:
@@ -101,7 +87,7 @@ def _raylet_pid(node_manager_port: int) -> int:
 def test_a_build_that_loses_a_node_finishes_and_stage1_runs_on_the_nodes_left(
         tmp_path, stage1_run, three_nodes, synthetic_root, mano_dir, depth_model, built_dataset, annotated_dataset):
     ray_cli, address, env, port = three_nodes
-    nodes = _list(ray_cli, address, env, "nodes")
+    nodes = ray_list(address, "nodes")
     doomed = next(n["node_id"] for n in nodes if "doomed" in (n.get("resources_total") or {}))
     left = {n["node_id"] for n in nodes} - {doomed}
 
@@ -119,19 +105,19 @@ def test_a_build_that_loses_a_node_finishes_and_stage1_runs_on_the_nodes_left(
             assert job_status(ray_cli, address, submission, 0, env) not in ("FAILED", "STOPPED"), \
                 _ray(ray_cli, "job", "logs", "--address", address, submission, env=env, check=False).stdout[-4000:]
         time.sleep(0.2)
-    job = next(j for j in _list(ray_cli, address, env, "jobs") if j.get("submission_id") == submission)
+    job = next(j for j in ray_list(address, "jobs") if j.get("submission_id") == submission)
     assert job["status"] == "RUNNING", job  # mid-run: windows still to build
-    lost_work = [a for a in _list(ray_cli, address, env, "actors", f"job_id={job['job_id']}", "state=ALIVE")
+    lost_work = [a for a in ray_list(address, "actors", f"job_id={job['job_id']}", "state=ALIVE")
                  if a.get("node_id") == doomed]
     os.kill(_raylet_pid(port), signal.SIGKILL)
     status = job_status(ray_cli, address, submission, max(deadline - time.time(), 60), env)
     logs = job_logs(ray_cli, address, submission)
     assert status == "SUCCEEDED", (status, logs[-4000:])
-    used = _nodes_used(ray_cli, address, env, job["job_id"])
+    used = _nodes_used(address, job["job_id"])
     assert left <= used and (lost_work or doomed in used), "the build did not run on every node"
     state = ""
     for _ in range(60):  # the head marks the node dead after its missed health checks
-        state = {n["node_id"]: n["state"] for n in _list(ray_cli, address, env, "nodes")}[doomed]
+        state = {n["node_id"]: n["state"] for n in ray_list(address, "nodes")}[doomed]
         if state == "DEAD":
             break
         time.sleep(1)
@@ -157,7 +143,7 @@ def test_a_build_that_loses_a_node_finishes_and_stage1_runs_on_the_nodes_left(
     stage1 = tmp_path / "stage1"
     submission = _submit(ray_cli, address, env, "jobs/stage1.py", "--dataset", str(annotated_dataset), "--out",
                          str(stage1), *STAGE1_ARGS)
-    assert _nodes_used(ray_cli, address, env, _job_id(ray_cli, address, env, submission)) == left
+    assert _nodes_used(address, _job_id(address, submission)) == left
     snapshot = json.loads((stage1 / "ray" / "stage1" / "checkpoint_manager_snapshot.json").read_text())
     assert snapshot["latest_checkpoint_result"]["metrics"]["step"] == 4
 
