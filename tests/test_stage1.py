@@ -42,6 +42,46 @@ def test_a_training_worker_imports_deepspeed_without_mlflow():
     assert done.returncode == 0 and done.stdout.split()[-1:] == ["ok"], done.stdout + done.stderr[-3000:]
 
 
+MUON_DEFERRED = """
+import sys, torch
+from empire.train.deepspeed import MUON, import_deepspeed, import_muon_uncompiled
+import_deepspeed()
+compile_now = torch.compile
+import_muon_uncompiled()
+import deepspeed.runtime.engine
+assert MUON in sys.modules and torch.compile is compile_now
+assert 'torch._inductor.compile_fx' not in sys.modules  # nothing imported torch's inductor
+for name in [m for m in sys.modules if m.startswith('deepspeed.runtime.zero.muon')]:
+    del sys.modules[name]
+calls = []
+def recording(model, **options):  # what a kernel is compiled with, once it is called
+    calls.append(options)
+    return model
+torch.compile = recording
+import_muon_uncompiled()
+from deepspeed.runtime.zero.muon import original_muon
+assert calls == [] and torch.compile is recording
+G = torch.randn(4, 3)
+out = original_muon.zeropower_via_newtonschulz5(G, 2)
+assert calls == [{}] and torch.equal(out, original_muon.zeropower_via_newtonschulz5.__wrapped__(G, 2))
+original_muon.zeropower_via_newtonschulz5(G, 2)
+assert calls == [{}]  # compiled once
+print('ok')
+"""
+
+
+def test_a_training_worker_starts_deepspeed_without_compiling_muon():
+    """DeepSpeed's ZeRO start-up imports its Muon optimizer module, whose kernels `torch.compile`
+    decorates at import (torch's inductor: 1.4 s of a core per worker start). After
+    `import_muon_uncompiled` nothing has imported the inductor, `torch.compile` is itself again,
+    and a kernel is compiled at its first call, once, with the decorator's options."""
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", MUON_DEFERRED], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.split()[-1:] == ["ok"], done.stdout + done.stderr[-3000:]
+
+
 def test_each_rank_trains_on_windows_fixed_by_their_ids():
     """cache_shard: every worker reads the whole train set; its share does not depend on the
     order in which the rows arrive (the placement, the part layout), and ranks get equal counts."""

@@ -46,6 +46,49 @@ def skip_cpu_inference_ops() -> None:
     deepspeed.ops.__compatible_ops__ = {"deepspeed_shm_comm": False}
 
 
+MUON = "deepspeed.runtime.zero.muon.muon_optimizer"
+
+
+def import_muon_uncompiled() -> None:
+    """Before the first `deepspeed.initialize` with ZeRO. The engine's optimizer check (and each
+    ZeRO stage's set-up) imports DeepSpeed's Muon optimizer module to ask whether the optimizer is
+    one (ours is torch's AdamW), and that module decorates three kernels with `torch.compile` at
+    import. Each decoration imports torch's inductor: 1.4 s of a core in every training worker
+    at every start, before any step (measured here; the engine's whole start-up is 1.4-2.2 s).
+    Imported first with `torch.compile` deferred to a kernel's first call, the module is the same
+    for every question asked of it, and a kernel that is ever called is compiled then, with the
+    same arguments (`torch.compile` compiles at the first call anyway)."""
+    import functools
+    import importlib
+    import sys
+
+    import torch
+
+    if MUON in sys.modules:
+        return
+    compile_now = torch.compile
+
+    def compile_later(model=None, **options):
+        if model is None:  # `@torch.compile(...)`: the decorator
+            return functools.partial(compile_later, **options)
+        compiled = None
+
+        @functools.wraps(model)
+        def first_call_compiles(*args, **kwargs):
+            nonlocal compiled
+            if compiled is None:
+                compiled = compile_now(model, **options)
+            return compiled(*args, **kwargs)
+
+        return first_call_compiles
+
+    torch.compile = compile_later
+    try:
+        importlib.import_module(MUON)
+    finally:
+        torch.compile = compile_now
+
+
 def gradient_accumulation(global_batch: int, micro_batch: int, workers: int) -> int:
     per_step = micro_batch * workers
     if global_batch % per_step:

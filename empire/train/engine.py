@@ -35,7 +35,8 @@ from empire.data.schema import decode_row
 from empire.device import device_and_dtype
 from empire.errors import UserError
 from empire.storage import RunFolder, Store, push
-from empire.train.deepspeed import deepspeed_config, import_deepspeed, skip_cpu_inference_ops
+from empire.train.deepspeed import (deepspeed_config, import_deepspeed, import_muon_uncompiled,
+                                    skip_cpu_inference_ops)
 
 logger = logging.getLogger("empire.train")
 STATE_FILE = "trainer_state.json"
@@ -221,6 +222,7 @@ def train_loop_per_worker(loop: dict) -> None:
     started = time.time()
     if not ctx.on_gpu:
         skip_cpu_inference_ops()
+    import_muon_uncompiled()
     engine, _, _, _ = deepspeed.initialize(model=model, optimizer=optimizer, config=ds_config)
     if rank == 0:
         logger.info("%s: DeepSpeed ZeRO-%d engine on %d workers in %.1f s (accumulation %d)", task.name,
