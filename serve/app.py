@@ -729,11 +729,14 @@ def build_app(args: dict) -> serve.Application:
 
     def options(name: str, ongoing: int, queued: int) -> dict:
         part = args.get(name, {})
-        return {"num_replicas": part.get("replicas", 1),
-                "ray_actor_options": {"num_cpus": part.get("cpus", 1), "num_gpus": part.get("gpus", 0)},
-                "max_ongoing_requests": part.get("max_ongoing_requests", ongoing),
-                "max_queued_requests": part.get("max_queued_requests", queued),
-                "backpressure_config": backpressure}
+        found = {"num_replicas": part.get("replicas", 1),
+                 "ray_actor_options": {"num_cpus": part.get("cpus", 1), "num_gpus": part.get("gpus", 0)},
+                 "max_ongoing_requests": part.get("max_ongoing_requests", ongoing),
+                 "max_queued_requests": part.get("max_queued_requests", queued),
+                 "backpressure_config": backpressure}
+        if "shutdown_wait_s" in part:  # else Serve's own (2 s)
+            found["graceful_shutdown_wait_loop_s"] = float(part["shutdown_wait_s"])
+        return found
 
     def batching(name: str) -> dict:
         part = args.get(name, {})

@@ -20,7 +20,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import yaml
 
+from conftest import REPO
 from serve.api import FIELDS, Admission, Limits, observation_width, parse_forecast, request_model
 from serve.local import LocalService, free_port
 
@@ -218,6 +220,28 @@ def test_a_host_that_is_not_loopback_needs_a_key_or_an_explicit_opt_out(monkeypa
     assert guard.allowed([(b"authorization", f"Bearer {KEY}".encode())])
     assert guard.allowed([(b"Authorization", f"Api-Key {KEY}".encode())])
     assert not guard.allowed([(b"authorization", f"Bearer {KEY}x".encode())]) and not guard.allowed([])
+
+
+def test_each_deployment_stops_at_the_configs_shutdown_wait(monkeypatch, planner_bundle, actor_bundle, mano_dir,
+                                                             depth_model):
+    """serve/config.yaml's `shutdown_wait_s` is each deployment's graceful_shutdown_wait_loop_s
+    (how often a stopping replica looks whether its requests are done); unset, Serve's own 2 s."""
+    import serve.app as app
+
+    monkeypatch.setattr(app, "_http_host", lambda: "127.0.0.1")
+    args = {**yaml.safe_load((REPO / "serve" / "config.yaml").read_text())["applications"][0]["args"],
+            **{k: str(v) for k, v in _bundles(planner_bundle, actor_bundle, mano_dir, depth_model).items()}}
+
+    def waits(args: dict) -> dict:
+        ingress = app.build_app(args)._bound_deployment
+        deployments = [ingress, *(bound._bound_deployment for bound in ingress.init_args[:2])]
+        return {d.name: d._deployment_config.graceful_shutdown_wait_loop_s for d in deployments}
+
+    parts = ("ingress", "planner_deployment", "actor_deployment")
+    assert {args[part]["shutdown_wait_s"] for part in parts} == {0.25}
+    assert waits(args) == {"Forecaster": 0.25, "Planner": 0.25, "Actor": 0.25}
+    unset = {**args, **{part: {k: v for k, v in args[part].items() if k != "shutdown_wait_s"} for part in parts}}
+    assert waits(unset) == {"Forecaster": 2.0, "Planner": 2.0, "Actor": 2.0}
 
 
 def _strings(value):
