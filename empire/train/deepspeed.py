@@ -53,7 +53,7 @@ def import_muon_uncompiled() -> None:
     """Before the first `deepspeed.initialize` with ZeRO. The engine's optimizer check (and each
     ZeRO stage's set-up) imports DeepSpeed's Muon optimizer module to ask whether the optimizer is
     one (ours is torch's AdamW), and that module decorates three kernels with `torch.compile` at
-    import. Each decoration imports torch's inductor: 1.4 s of a core in every training worker
+    import. The first decoration imports torch's inductor: 1.0-1.4 s of a core in every training worker
     at every start, before any step (measured here; the engine's whole start-up is 1.4-2.2 s).
     Imported first with `torch.compile` deferred to a kernel's first call, the module is the same
     for every question asked of it, and a kernel that is ever called is compiled then, with the
